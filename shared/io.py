@@ -1,0 +1,45 @@
+"""File I/O every side uses: atomic writes and one-line read errors that name the file."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from pydantic import BaseModel
+
+
+def read_text(path: Path, error: type[Exception]) -> str:
+    """The file's UTF-8 text; ``error`` with a one-line message naming the file otherwise."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: file is missing") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: corrupt JSON (not UTF-8 text)") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file in the same folder and rename, so a killed writer never
+    leaves half a file and a reader never sees one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomic(path: Path, data: dict | BaseModel, indent: int | None = None) -> None:
+    if isinstance(data, BaseModel):
+        text = data.model_dump_json(indent=indent)
+    else:
+        text = json.dumps(data, indent=indent)
+    write_text_atomic(path, text + ("\n" if indent else ""))

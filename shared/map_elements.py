@@ -1,0 +1,166 @@
+"""Vector map elements: classes, arc-length resampling, clipping and permutation groups.
+
+Following the paper (after MapTRv2), pedestrian crossings are closed polygons and
+lane dividers and stop lines are open polylines. A closed polygon is stored as its
+distinct vertices (the closing edge from the last vertex back to the first is
+implicit); an open polyline as its vertices in order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from shapely.geometry import LineString, Polygon, box
+
+from shared.geometry import Pose
+
+
+class MapClass(StrEnum):
+    PED_CROSSING = "ped_crossing"
+    DIVIDER = "divider"
+    STOP_LINE = "stop_line"
+
+    @property
+    def closed(self) -> bool:
+        return self is MapClass.PED_CROSSING
+
+    @property
+    def index(self) -> int:
+        return CLASSES.index(self)
+
+
+CLASSES: tuple[MapClass, ...] = (MapClass.PED_CROSSING, MapClass.DIVIDER, MapClass.STOP_LINE)
+
+
+@dataclass(frozen=True)
+class MapElement:
+    """cls: class; points: (M, 2|3) vertices in the frame named by whoever holds it."""
+
+    cls: MapClass
+    points: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cls", MapClass(self.cls))
+        object.__setattr__(self, "points", np.asarray(self.points, dtype=np.float64))
+
+    @property
+    def closed(self) -> bool:
+        return self.cls.closed
+
+    def resampled(self, n: int) -> np.ndarray:
+        return resample(self.points[:, :2], n, self.closed)
+
+    def to_dict(self) -> dict:
+        return {"cls": self.cls.value, "pts": np.round(self.points[:, :2], 4).tolist()}
+
+
+def transform_elements(elements: list[MapElement], target_from_source: Pose) -> list[MapElement]:
+    """Move planar elements between frames (e.g. world -> ego with ego_pose.inverse())."""
+    return [MapElement(e.cls, target_from_source.transform_points(e.points[:, :2])) for e in elements]
+
+
+def drop_closing_vertex(points: np.ndarray) -> np.ndarray:
+    """A ring given with its first vertex repeated at the end -> distinct vertices."""
+    if len(points) > 1 and np.allclose(points[0], points[-1]):
+        return points[:-1]
+    return points
+
+
+def resample(points: np.ndarray, n: int, closed: bool) -> np.ndarray:
+    """(M, 2) -> (n, 2) points evenly spaced by arc length.
+
+    Open polylines keep both end points. Closed rings are walked once around
+    (closing edge included) and return n distinct points starting at vertex 0.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if closed:
+        pts = drop_closing_vertex(pts)
+        pts = np.concatenate([pts, pts[:1]])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    total = arc[-1]
+    if total <= 0:
+        return np.repeat(pts[:1], n, axis=0)
+    if closed:
+        targets = np.linspace(0.0, total, n, endpoint=False)
+    else:
+        targets = np.linspace(0.0, total, n)
+    x = np.interp(targets, arc, pts[:, 0])
+    y = np.interp(targets, arc, pts[:, 1])
+    return np.stack([x, y], axis=1)
+
+
+def permutations(points: np.ndarray, closed: bool) -> np.ndarray:
+    """(Nv, 2) -> (P, Nv, 2): the element's equivalent orderings (the paper's Gamma).
+
+    Open polyline: P = 2 (as given, reversed). Closed polygon: P = 2 * Nv (every
+    starting vertex, each in both directions), ordered gamma^0, gamma^1, ... as in the
+    paper: gamma^{2k}(j) = (j + k) % Nv, gamma^{2k+1}(j) = (Nv - 1) - (j + k) % Nv.
+    """
+    return points[permutation_indices(len(points), closed)]
+
+
+def permutation_indices(nv: int, closed: bool) -> np.ndarray:
+    """(P, Nv) integer index arrays of the permutation group (see ``permutations``)."""
+    j = np.arange(nv)
+    if not closed:
+        return np.stack([j, nv - 1 - j])
+    rows = []
+    for k in range(nv):
+        shifted = (j + k) % nv
+        rows.append(shifted)
+        rows.append(nv - 1 - shifted)
+    return np.stack(rows)
+
+
+def clip_element(
+    element: MapElement, x_range: tuple[float, float], y_range: tuple[float, float]
+) -> list[MapElement]:
+    """Clip to an axis-aligned box; a polyline may split into several pieces.
+
+    A polygon keeps the exterior of its intersection with the box (a crossing cut
+    by the range edge stays a closed polygon along that edge, as MapTR's GT does).
+    """
+    window = box(x_range[0], y_range[0], x_range[1], y_range[1])
+    pts = element.points[:, :2]
+    if element.closed:
+        ring = drop_closing_vertex(pts)
+        if len(ring) < 3:
+            return []
+        clipped = Polygon(ring).buffer(0).intersection(window)
+        return [
+            MapElement(element.cls, np.asarray(poly.exterior.coords)[:-1])
+            for poly in _polygons(clipped)
+            if poly.area > 1e-6
+        ]
+    if len(pts) < 2:
+        return []
+    clipped = LineString(pts).intersection(window)
+    return [
+        MapElement(element.cls, np.asarray(line.coords)) for line in _lines(clipped) if line.length > 1e-6
+    ]
+
+
+def clip_elements(
+    elements: list[MapElement], x_range: tuple[float, float], y_range: tuple[float, float]
+) -> list[MapElement]:
+    return [piece for element in elements for piece in clip_element(element, x_range, y_range)]
+
+
+def _polygons(geom) -> list[Polygon]:
+    if geom.is_empty:
+        return []
+    if isinstance(geom, Polygon):
+        return [geom]
+    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
+
+
+def _lines(geom) -> list[LineString]:
+    """LineStrings of a clip result; touching points in a GeometryCollection are dropped."""
+    if geom.is_empty:
+        return []
+    if isinstance(geom, LineString):
+        return [geom]
+    return [line for g in getattr(geom, "geoms", []) for line in _lines(g) if isinstance(line, LineString)]
