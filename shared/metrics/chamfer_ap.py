@@ -1,0 +1,221 @@
+"""Chamfer-distance average precision for vectorized HD maps, as the MapTR protocol computes it.
+
+Every GT and predicted element is resampled to ``num_points`` (100) points evenly spaced by
+arc length (a ped_crossing ring includes its closing edge). The pair score is the negative
+symmetric chamfer distance ``-(mean_pred->gt + mean_gt->pred) / 2`` in metres. Per frame and
+class, predictions are visited by descending confidence; each takes its single best-scoring GT
+and is a TP when that score >= -threshold and the GT is still free, otherwise a FP (there is
+no fallback to the second-best GT). Detections of all frames are pooled per class, sorted by
+confidence (stable) and scored by the VOC all-point AP; class AP is the mean over thresholds
+and mAP the mean over the three classes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.distance import cdist
+
+from shared.map_elements import CLASSES, MapClass, MapElement, resample
+
+NUM_POINTS = 100
+DEFAULT_THRESHOLDS: tuple[float, ...] = (0.2, 0.5, 1.0)
+_CDIST_BUDGET = 4_000_000  # distance-matrix entries held at once by chamfer_scores
+
+
+@dataclass(frozen=True)
+class FrameVectors:
+    """One frame's map: ``elements`` (E) and, for predictions, their confidences ``scores`` (E,)."""
+
+    token: str
+    elements: list[MapElement]
+    scores: np.ndarray | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        if self.scores is not None:
+            scores = np.asarray(self.scores, dtype=np.float64).reshape(-1)
+            if len(scores) != len(self.elements):
+                raise ValueError(
+                    f"frame {self.token!r}: {len(scores)} scores for {len(self.elements)} elements"
+                )
+            object.__setattr__(self, "scores", scores)
+
+
+def threshold_key(threshold: float) -> str:
+    """The key a threshold has in result dicts: 0.2 -> "0.2", 1 -> "1.0"."""
+    return str(float(threshold))
+
+
+def resample_elements(elements: Sequence[MapElement], num_points: int = NUM_POINTS) -> np.ndarray:
+    """E elements -> (E, num_points, 2) arc-length resampled x, y (closed rings walked once around)."""
+    if not elements:
+        return np.zeros((0, num_points, 2))
+    return np.stack([resample(e.points[:, :2], num_points, e.closed) for e in elements])
+
+
+def chamfer_scores(preds: np.ndarray, gts: np.ndarray) -> np.ndarray:
+    """(P, N, 2) predictions, (G, M, 2) GT -> (P, G) pair scores -(d_pred->gt + d_gt->pred) / 2.
+
+    d_a->b is the mean over a's points of the distance to the nearest point of b. Scores are
+    <= 0; 0 means identical point sets. Predictions are processed in chunks to bound memory.
+    """
+    preds = np.asarray(preds, dtype=np.float64)
+    gts = np.asarray(gts, dtype=np.float64)
+    num_p, num_g = len(preds), len(gts)
+    out = np.zeros((num_p, num_g))
+    if num_p == 0 or num_g == 0:
+        return out
+    n, m = preds.shape[1], gts.shape[1]
+    flat_gts = gts.reshape(-1, 2)
+    chunk = max(1, _CDIST_BUDGET // (n * num_g * m))
+    for start in range(0, num_p, chunk):
+        block = preds[start : start + chunk]
+        d = cdist(block.reshape(-1, 2), flat_gts).reshape(len(block), n, num_g, m)
+        pred_to_gt = d.min(axis=3).mean(axis=1)  # (p, G)
+        gt_to_pred = d.min(axis=1).mean(axis=2)  # (p, G)
+        out[start : start + chunk] = -(pred_to_gt + gt_to_pred) / 2.0
+    return out
+
+
+def match_frame(pair_scores: np.ndarray, confidences: np.ndarray, threshold: float) -> np.ndarray:
+    """Greedy MapTR matching of one frame and class -> (P,) bool TP flags in the input order.
+
+    pair_scores: (P, G) from ``chamfer_scores``; confidences: (P,). Predictions are visited by
+    descending confidence (stable); each looks only at its best GT (highest pair score, first on
+    ties) and is a TP iff that score >= -threshold and the GT is not yet taken.
+    """
+    pair_scores = np.asarray(pair_scores, dtype=np.float64)
+    confidences = np.asarray(confidences, dtype=np.float64).reshape(-1)
+    num_p = len(confidences)
+    tp = np.zeros(num_p, dtype=bool)
+    if num_p == 0 or pair_scores.shape[1] == 0:
+        return tp
+    best_gt = pair_scores.argmax(axis=1)
+    best_score = pair_scores[np.arange(num_p), best_gt]
+    taken = np.zeros(pair_scores.shape[1], dtype=bool)
+    for i in np.argsort(-confidences, kind="stable"):
+        if best_score[i] >= -threshold and not taken[best_gt[i]]:
+            taken[best_gt[i]] = True
+            tp[i] = True
+    return tp
+
+
+def average_precision(tp_flags: np.ndarray, scores: np.ndarray, num_gt: int) -> float:
+    """VOC all-point AP in [0, 1] of detections (D,) TP flags with (D,) confidences.
+
+    Detections are ranked by descending confidence (stable); recall = TP / num_gt; AP is the
+    area under the monotone (right-to-left running max) precision envelope. 0 when num_gt == 0.
+    """
+    tp_flags = np.asarray(tp_flags, dtype=bool).reshape(-1)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(tp_flags) != len(scores):
+        raise ValueError(f"{len(tp_flags)} TP flags for {len(scores)} scores")
+    if num_gt <= 0 or len(scores) == 0:
+        return 0.0
+    ranked = tp_flags[np.argsort(-scores, kind="stable")]
+    tp = np.cumsum(ranked)
+    fp = np.cumsum(~ranked)
+    recall = tp / float(num_gt)
+    precision = tp / np.maximum(tp + fp, np.finfo(np.float64).eps)
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    steps = np.flatnonzero(mrec[1:] != mrec[:-1])
+    return float(np.sum((mrec[steps + 1] - mrec[steps]) * mpre[steps + 1]))
+
+
+def _by_class(elements: Sequence[MapElement], scores: np.ndarray | None) -> dict[MapClass, tuple]:
+    """Split a frame into {class: (elements, (k,) confidences or None)}."""
+    out: dict[MapClass, tuple] = {}
+    for cls in CLASSES:
+        idx = [i for i, e in enumerate(elements) if e.cls is cls]
+        out[cls] = ([elements[i] for i in idx], None if scores is None else scores[idx])
+    return out
+
+
+def _index_frames(frames: Sequence[FrameVectors], what: str) -> dict[str, FrameVectors]:
+    index: dict[str, FrameVectors] = {}
+    for frame in frames:
+        if frame.token in index:
+            raise ValueError(f"duplicated {what} token {frame.token!r}")
+        index[frame.token] = frame
+    return index
+
+
+def evaluate(
+    pred_frames: Sequence[FrameVectors],
+    gt_frames: Sequence[FrameVectors],
+    thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
+    num_points: int = NUM_POINTS,
+) -> dict:
+    """Chamfer AP of predictions against GT; AP values are percentages (0-100, as papers report).
+
+    Every prediction frame needs ``scores`` and a token present in ``gt_frames``; GT frames
+    without a prediction frame count with all their GT missed. Detections are pooled over frames
+    in GT frame order, then ranked stably by confidence. Returns::
+
+        {"mAP": float, "mAP_per_threshold": {"0.2": float, ...}, "thresholds": [float, ...],
+         "classes": {name: {"AP": float, "per_threshold": {"0.2": float, ...}, "num_gt": int,
+                            "num_pred": int, "no_gt": bool}},
+         "classes_without_gt": [name, ...], "frames": int}
+
+    A class without any GT gets AP 0 (still averaged into mAP) and ``no_gt`` True.
+    """
+    thresholds = [float(t) for t in thresholds]
+    if not thresholds or any(not np.isfinite(t) or t <= 0 for t in thresholds):
+        raise ValueError(f"thresholds must be a non-empty list of positive numbers, got {thresholds}")
+    gt_index = _index_frames(gt_frames, "GT")
+    pred_index = _index_frames(pred_frames, "prediction")
+    for token, frame in pred_index.items():
+        if token not in gt_index:
+            raise ValueError(f"prediction token {token!r} is not in the GT")
+        if frame.scores is None:
+            raise ValueError(f"prediction frame {token!r} has no scores")
+
+    flags = {(c, t): [] for c in CLASSES for t in thresholds}
+    confs: dict[MapClass, list[np.ndarray]] = {c: [] for c in CLASSES}
+    num_gt = dict.fromkeys(CLASSES, 0)
+    for token, gt_frame in gt_index.items():
+        gt_split = _by_class(gt_frame.elements, None)
+        pred_frame = pred_index.get(token)
+        pred_split = _by_class(pred_frame.elements, pred_frame.scores) if pred_frame else None
+        for cls in CLASSES:
+            gt_elems = gt_split[cls][0]
+            num_gt[cls] += len(gt_elems)
+            if pred_split is None or not pred_split[cls][0]:
+                continue
+            pred_elems, pred_conf = pred_split[cls]
+            pair = chamfer_scores(
+                resample_elements(pred_elems, num_points), resample_elements(gt_elems, num_points)
+            )
+            confs[cls].append(pred_conf)
+            for t in thresholds:
+                flags[(cls, t)].append(match_frame(pair, pred_conf, t))
+
+    classes: dict[str, dict] = {}
+    for cls in CLASSES:
+        conf = np.concatenate(confs[cls]) if confs[cls] else np.zeros(0)
+        per_threshold = {}
+        for t in thresholds:
+            tp = np.concatenate(flags[(cls, t)]) if flags[(cls, t)] else np.zeros(0, dtype=bool)
+            per_threshold[threshold_key(t)] = 100.0 * average_precision(tp, conf, num_gt[cls])
+        classes[cls.value] = {
+            "AP": float(np.mean(list(per_threshold.values()))),
+            "per_threshold": per_threshold,
+            "num_gt": int(num_gt[cls]),
+            "num_pred": int(len(conf)),
+            "no_gt": num_gt[cls] == 0,
+        }
+    return {
+        "mAP": float(np.mean([c["AP"] for c in classes.values()])),
+        "mAP_per_threshold": {
+            threshold_key(t): float(np.mean([c["per_threshold"][threshold_key(t)] for c in classes.values()]))
+            for t in thresholds
+        },
+        "thresholds": thresholds,
+        "classes": classes,
+        "classes_without_gt": [name for name, c in classes.items() if c["no_gt"]],
+        "frames": len(gt_index),
+    }

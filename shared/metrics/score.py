@@ -1,0 +1,244 @@
+"""File-level chamfer-AP scoring: ``v2i score PRED.json GT.json [--thresholds ...] [--out metrics.json]``.
+
+Both files hold ``{"frames": [{"token": str, "vectors": [{"cls": str, "pts": [[x, y], ...],
+"score": float}]}]}``; GT vectors carry no ``score`` (one there is ignored). Files are validated
+with pydantic; any problem raises ``ScoreError`` whose one-line message names the file.
+AP values in the metrics are percentages (0-100), as papers report them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError, field_validator
+
+from shared.io import read_text, write_json_atomic
+from shared.map_elements import CLASSES, MapElement
+from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
+
+Kind = Literal["prediction", "gt"]
+Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
+_ALLOWED = [c.value for c in CLASSES]
+
+
+class ScoreError(Exception):
+    """A score input is missing, unreadable or invalid; the one-line message names the file."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(strict=True, extra="ignore")
+
+
+class GTVector(_Model):
+    cls: str
+    pts: list[Point]
+
+    @field_validator("cls")
+    @classmethod
+    def _known_class(cls, value: str) -> str:
+        if value not in _ALLOWED:
+            raise ValueError(f"unknown class {value!r} (allowed: {', '.join(_ALLOWED)})")
+        return value
+
+    @field_validator("pts")
+    @classmethod
+    def _enough_points(cls, value: list[list[float]]) -> list[list[float]]:
+        if len(value) < 2:
+            raise ValueError(f"pts needs at least 2 points, got {len(value)}")
+        return value
+
+
+class PredVector(GTVector):
+    score: FiniteFloat
+
+
+class GTFrame(_Model):
+    token: Annotated[str, Field(min_length=1)]
+    vectors: list[GTVector]
+
+
+class PredFrame(_Model):
+    token: Annotated[str, Field(min_length=1)]
+    vectors: list[PredVector]
+
+
+class GTFile(_Model):
+    frames: list[GTFrame]
+
+
+class PredFile(_Model):
+    frames: list[PredFrame]
+
+
+def _where(loc: tuple[int | str, ...]) -> str:
+    """("frames", 0, "vectors", 2, "pts") -> "frames[0].vectors[2].pts"."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "<root>"
+
+
+def _validation_message(exc: ValidationError, kind: Kind) -> str:
+    errors = exc.errors()
+    err = errors[0]
+    loc = tuple(err["loc"])
+    if err["type"] == "missing" and loc and loc[-1] == "score" and kind == "prediction":
+        msg = "missing 'score' (every prediction needs a confidence)"
+    elif err["type"] == "missing":
+        msg = f"missing required field {str(loc[-1])!r}" if loc else "missing required field"
+    else:
+        msg = err["msg"].removeprefix("Value error, ")
+    more = f" (+{len(errors) - 1} more errors)" if len(errors) > 1 else ""
+    return f"{_where(loc)}: {msg}{more}"
+
+
+def _read_json(path: Path) -> object:
+    text = read_text(path, ScoreError)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ScoreError(
+            f"{path}: corrupt JSON ({exc.msg} at line {exc.lineno} column {exc.colno})"
+        ) from None
+
+
+def load_frames(path: str | Path, kind: Kind) -> list[FrameVectors]:
+    """Read and validate a predictions (``kind="prediction"``) or GT file -> frames in file order.
+
+    Prediction frames carry (E,) confidences; GT frames have ``scores=None``. Raises ScoreError.
+    """
+    path = Path(path)
+    raw = _read_json(path)
+    schema: type[PredFile] | type[GTFile] = PredFile if kind == "prediction" else GTFile
+    try:
+        parsed = schema.model_validate(raw)
+    except ValidationError as exc:
+        raise ScoreError(f"{path}: {_validation_message(exc, kind)}") from None
+    frames: list[FrameVectors] = []
+    seen: dict[str, int] = {}
+    for i, frame in enumerate(parsed.frames):
+        if frame.token in seen:
+            raise ScoreError(
+                f"{path}: duplicated token {frame.token!r} (frames[{seen[frame.token]}] and frames[{i}])"
+            )
+        seen[frame.token] = i
+        elements = [MapElement(v.cls, np.asarray(v.pts, dtype=np.float64)) for v in frame.vectors]
+        scores = None
+        if kind == "prediction":
+            scores = np.array([v.score for v in frame.vectors if isinstance(v, PredVector)], dtype=np.float64)
+        frames.append(FrameVectors(frame.token, elements, scores))
+    return frames
+
+
+def score_files(
+    pred_path: str | Path, gt_path: str | Path, thresholds: Sequence[float] = DEFAULT_THRESHOLDS
+) -> dict:
+    """Score a predictions file against a GT file -> metrics dict (see ``chamfer_ap.evaluate``).
+
+    Keys: "mAP", "mAP_per_threshold", "thresholds", "classes" (per class "AP", "per_threshold",
+    "num_gt", "num_pred", "no_gt"), "classes_without_gt", "frames" (number of GT frames).
+    """
+    thresholds = [float(t) for t in thresholds]
+    if not thresholds or any(not np.isfinite(t) or t <= 0 for t in thresholds):
+        raise ScoreError(f"thresholds must be positive numbers of metres, got {thresholds}")
+    gt = load_frames(gt_path, "gt")
+    preds = load_frames(pred_path, "prediction")
+    gt_tokens = {f.token for f in gt}
+    for i, frame in enumerate(preds):
+        if frame.token not in gt_tokens:
+            raise ScoreError(
+                f"{pred_path}: prediction token {frame.token!r} (frames[{i}]) is not in GT file {gt_path}"
+            )
+    return evaluate(preds, gt, thresholds)
+
+
+def format_table(metrics: dict) -> str:
+    """Readable terminal table: rows classes (GT/pred counts, AP@threshold, AP), last row mAP."""
+    keys = list(next(iter(metrics["classes"].values()))["per_threshold"]) if metrics["classes"] else []
+    head = f"{'class':<14}{'GT':>6}{'pred':>7}" + "".join(f"{'AP@' + k:>9}" for k in keys) + f"{'AP':>9}"
+    lines = [head, "-" * len(head)]
+    for name, c in metrics["classes"].items():
+        label = name + ("*" if c.get("no_gt") else "")
+        cells = "".join(f"{c['per_threshold'][k]:>9.2f}" for k in keys)
+        lines.append(f"{label:<14}{c['num_gt']:>6d}{c['num_pred']:>7d}{cells}{c['AP']:>9.2f}")
+    lines.append("-" * len(head))
+    per_t = metrics.get("mAP_per_threshold", {})
+    cells = "".join(f"{per_t[k]:>9.2f}" if k in per_t else f"{'':>9}" for k in keys)
+    lines.append(f"{'mAP':<14}{'':>6}{'':>7}{cells}{metrics['mAP']:>9.2f}")
+    lines.append(f"{metrics['frames']} frames; chamfer thresholds in metres; AP in percent")
+    if any(c.get("no_gt") for c in metrics["classes"].values()):
+        lines.append("* no GT of this class in any frame: AP counted as 0")
+    return "\n".join(lines)
+
+
+def write_metrics(metrics: dict, path: str | Path) -> None:
+    """Write metrics as JSON atomically (temporary file in the same folder + os.replace)."""
+    try:
+        write_json_atomic(Path(path), metrics, indent=2)
+    except OSError as exc:
+        raise ScoreError(f"{path}: cannot write metrics ({exc.strerror or exc})") from None
+
+
+def _thresholds_arg(text: str) -> list[float]:
+    """argparse type: "0.5" or "0.5,1.0,1.5" -> [0.5, ...], every value positive."""
+    try:
+        values = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number list: {text!r}") from None
+    if not values or any(not np.isfinite(v) or v <= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"thresholds must be positive metres: {text!r}")
+    return values
+
+
+def run_score(args: argparse.Namespace) -> int:
+    """The ``score`` subcommand: print the table, write --out; on ScoreError exit with code 2."""
+    thresholds = [t for group in args.thresholds for t in group] if args.thresholds else DEFAULT_THRESHOLDS
+    try:
+        metrics = score_files(args.pred, args.gt, thresholds)
+        print(format_table(metrics))
+        if args.out is not None:
+            write_metrics(metrics, args.out)
+    except ScoreError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return 0
+
+
+def add_score_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``score PRED GT [--thresholds ...] [--out FILE]`` to an argparse subparsers object."""
+    parser = subparsers.add_parser(
+        "score",
+        help="chamfer-distance AP of predicted vector maps against GT (MapTR protocol)",
+        description="Chamfer-distance AP (MapTR protocol) of PRED against GT; AP in percent.",
+    )
+    parser.add_argument("pred", type=Path, help="predictions JSON (vectors with 'score')")
+    parser.add_argument("gt", type=Path, help="ground-truth JSON")
+    parser.add_argument(
+        "--thresholds",
+        type=_thresholds_arg,
+        nargs="+",
+        default=None,
+        help="chamfer thresholds in metres, space- or comma-separated (default: 0.2 0.5 1.0)",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="write the metrics JSON here")
+    parser.set_defaults(func=run_score)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Standalone ``v2i``-like entry: ``main(["score", PRED, GT, ...])`` -> exit code."""
+    parser = argparse.ArgumentParser(prog="v2i")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    add_score_parser(subparsers)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
