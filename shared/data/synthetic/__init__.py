@@ -1,0 +1,1 @@
+"""Procedural V2I intersections: layout -> traffic -> camera rigs -> rendering -> dataset files."""

@@ -1,0 +1,105 @@
+"""Pictures of samples and maps: vectors projected into the cameras and drawn in BEV."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from shared.data.sample import Sample
+from shared.geometry import BevGrid, PinholeCamera
+from shared.map_elements import MapClass, MapElement
+
+# BGR; the paper's figures show dividers yellow, stop lines blue, crossings purple.
+COLORS = {
+    MapClass.DIVIDER: (0, 210, 255),
+    MapClass.STOP_LINE: (255, 140, 0),
+    MapClass.PED_CROSSING: (200, 60, 170),
+}
+PANEL_WIDTH = 640
+
+
+def draw_on_camera(
+    image: np.ndarray, camera: PinholeCamera, elements_world: list[MapElement], thickness: int = 2
+) -> np.ndarray:
+    """World-frame elements (z = 0) projected into a camera image, clipped at the near plane."""
+    out = image.copy()
+    for e in elements_world:
+        pts = np.column_stack([e.points[:, :2], np.zeros(len(e.points))])
+        for piece in camera.project_polyline(pts, closed=e.closed):
+            px = np.round(np.clip(piece, -1e5, 1e5) * 4).astype(np.int32)
+            cv2.polylines(out, [px], False, COLORS[e.cls], thickness, cv2.LINE_AA, shift=2)
+    return out
+
+
+def draw_bev(
+    elements: list[MapElement],
+    bev: BevGrid,
+    px_per_m: float = 8.0,
+    predictions: list[MapElement] | None = None,
+    title: str = "",
+) -> np.ndarray:
+    """Ego-frame elements on a top-down canvas (forward up, left left); predictions dashed-thin."""
+    h = int(round((bev.front + bev.rear) * px_per_m))
+    w = int(round((bev.left + bev.right) * px_per_m))
+    canvas = np.full((h, w, 3), 30, np.uint8)
+
+    def to_px(xy: np.ndarray) -> np.ndarray:
+        col = (bev.left - xy[:, 1]) * px_per_m
+        row = (bev.front - xy[:, 0]) * px_per_m
+        return np.round(np.column_stack([col, row]) * 4).astype(np.int32)
+
+    for x in np.arange(np.ceil(-bev.rear / 10) * 10, bev.front + 1e-6, 10.0):
+        r = int((bev.front - x) * px_per_m)
+        cv2.line(canvas, (0, r), (w, r), (55, 55, 55), 1)
+    ego = np.array([[3.7, 0.93], [-1.0, 0.93], [-1.0, -0.93], [3.7, -0.93]])
+    cv2.fillPoly(canvas, [to_px(ego)], (220, 220, 220), cv2.LINE_AA, shift=2)
+    for e in elements:
+        cv2.polylines(canvas, [to_px(e.points[:, :2])], e.closed, COLORS[e.cls], 2, cv2.LINE_AA, shift=2)
+    for e in predictions or []:
+        cv2.polylines(canvas, [to_px(e.points[:, :2])], e.closed, (255, 255, 255), 1, cv2.LINE_AA, shift=2)
+        color = COLORS[e.cls]
+        for p in to_px(e.points[:, :2]):
+            cv2.circle(canvas, (int(p[0]) // 4, int(p[1]) // 4), 2, color, -1)
+    if title:
+        cv2.putText(canvas, title, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return canvas
+
+
+def _fit_width(image: np.ndarray, width: int) -> np.ndarray:
+    scale = width / image.shape[1]
+    return cv2.resize(image, (width, int(round(image.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+
+
+def _label(image: np.ndarray, text: str) -> np.ndarray:
+    (w, h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+    cv2.rectangle(image, (4, 4), (12 + w, 12 + h), (0, 0, 0), -1)
+    cv2.putText(image, text, (8, 8 + h), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return image
+
+
+def sample_figure(
+    sample: Sample,
+    front_image: np.ndarray,
+    roadside_images: list[np.ndarray],
+    predictions: list[MapElement] | None = None,
+) -> np.ndarray:
+    """Front camera and roadside cameras with the GT projected, and the BEV GT map, side by side."""
+    gt_world = sample.gt_world()
+    panels = [
+        _label(
+            _fit_width(draw_on_camera(front_image, sample.front.camera, gt_world), PANEL_WIDTH),
+            f"vehicle front  {sample.token}",
+        )
+    ]
+    half = PANEL_WIDTH // 2
+    tiles = [
+        _label(_fit_width(draw_on_camera(img, r.view.camera, gt_world), half), r.view.name)
+        for img, r in zip(roadside_images, sample.roadside, strict=True)
+    ]
+    if len(tiles) % 2:
+        tiles.append(np.zeros_like(tiles[0]))
+    panels += [np.hstack(tiles[i : i + 2]) for i in range(0, len(tiles), 2)]
+    left = np.vstack(panels)
+    bev = draw_bev(sample.gt, sample.bev, predictions=predictions, title="BEV GT (ego frame)")
+    bev = cv2.resize(bev, (int(round(bev.shape[1] * left.shape[0] / bev.shape[0])), left.shape[0]))
+    return np.hstack([left, bev])
