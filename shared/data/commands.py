@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 
+from shared.data.dair_v2x import add_import_parser
 from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset, validate_dataset
 from shared.data.synthetic.config import PRESETS, load_config
@@ -111,3 +112,5 @@ def add_dataset_parser(subparsers: argparse._SubParsersAction) -> None:
     val.add_argument("dir", type=Path)
     val.add_argument("--skip-images", action="store_true", help="check JSON and calibration only")
     val.set_defaults(func=cmd_validate)
+
+    add_import_parser(sub)
