@@ -8,6 +8,7 @@ from pathlib import Path
 
 from shared.data.commands import add_dataset_parser, cmd_generate, cmd_show
 from shared.metrics.score import add_score_parser
+from shared.training.commands import add_training_parsers
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -44,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     add_dataset_parser(sub)
     add_score_parser(sub)
+    add_training_parsers(sub)
     demo = sub.add_parser("demo", help="the end-to-end demo (make demo)")
     demo.add_argument("--out", type=Path, default=Path("demo_out"))
     demo.add_argument("--seed", type=int, default=0)

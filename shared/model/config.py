@@ -1,0 +1,130 @@
+"""Typed model and training configuration, with the presets tiny / paper-r18 / paper-r50.
+
+Loaded once from a preset plus an optional YAML file of overrides (nested keys), then
+passed around as plain pydantic objects.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.geometry import BevGrid
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class GridConfig(Strict):
+    front: float
+    rear: float
+    left: float
+    right: float
+    resolution: float = Field(gt=0)
+
+    def to_grid(self) -> BevGrid:
+        return BevGrid(self.front, self.rear, self.left, self.right, self.resolution)
+
+
+class BackboneConfig(Strict):
+    name: Literal["resnet18", "resnet50"] = "resnet18"
+    channels: int = Field(64, ge=8)
+    pretrained: str | None = Field(None, description="local torchvision ResNet .pth; never downloaded")
+    stages: tuple[str, ...] = ("layer2", "layer3", "layer4")
+
+
+class ViewTransformConfig(Strict):
+    kind: Literal["gkt", "ipm", "lss"] = "gkt"
+    kernel: tuple[int, int] = (3, 3)
+    heads: int = 4
+
+
+class DecoderConfig(Strict):
+    instances: int = Field(50, ge=1)
+    points: int = Field(20, ge=2)
+    layers: int = Field(6, ge=1)
+    heads: int = 4
+    ffn: int = 256
+    self_attn: Literal["decoupled", "vanilla"] = "decoupled"
+    sampling_points: int = 4
+    dropout: float = 0.1
+
+
+class LossConfig(Strict):
+    cls: float = 2.0
+    pts: float = 5.0
+    dir: float = 0.005
+
+
+class TrainConfig(Strict):
+    mode: Literal["v", "vi", "vi-dropout"] = "vi-dropout"
+    epochs: int = Field(24, ge=1)
+    batch_size: int = Field(4, ge=1)
+    lr: float = 2e-4
+    backbone_lr_mult: float = 0.1
+    weight_decay: float = 1e-4
+    milestones: tuple[float, float] = (0.7, 0.9)
+    gamma: float = 1.0 / 3.0
+    warmup_steps: int = Field(100, ge=0, description="linear warm-up from lr/1000")
+    grad_clip: float = 35.0
+    rsu_drop_prob: float = Field(0.2, ge=0, le=1, description="vi-dropout: train as if the link failed")
+    rsu_delay_prob: float = Field(0.2, ge=0, le=1, description="vi-dropout: use the previous RSU frame")
+    seed: int = 0
+    workers: int = 0
+
+
+class ModelConfig(Strict):
+    image_size: tuple[int, int] = Field((1080, 1920), description="(H, W) the network sees")
+    backbone: BackboneConfig = BackboneConfig()
+    view_transform: ViewTransformConfig = ViewTransformConfig()
+    ego_bev: GridConfig = GridConfig(front=30, rear=30, left=15, right=15, resolution=0.3)
+    rsu_bev: GridConfig = GridConfig(front=50, rear=50, left=50, right=50, resolution=0.5)
+    max_rsu_cameras: int = 4
+    bottleneck_channels: int = Field(16, ge=1, description="channels the RSU sends (C -> C')")
+    decoder: DecoderConfig = DecoderConfig()
+    loss: LossConfig = LossConfig()
+    train: TrainConfig = TrainConfig()
+
+
+PRESETS: dict[str, dict] = {
+    "paper-r18": {},
+    "paper-r50": {"backbone": {"name": "resnet50"}, "image_size": (1080, 1920)},
+    "tiny": {
+        "image_size": (144, 256),
+        "backbone": {"channels": 64, "stages": ("layer2", "layer3")},
+        "view_transform": {"kernel": (3, 1)},
+        "ego_bev": {"front": 30, "rear": 30, "left": 15, "right": 15, "resolution": 0.5},
+        "rsu_bev": {"front": 45, "rear": 45, "left": 45, "right": 45, "resolution": 1.5},
+        "bottleneck_channels": 16,
+        "decoder": {"instances": 30, "points": 10, "layers": 3, "ffn": 128},
+        "train": {"epochs": 4, "batch_size": 4, "lr": 5e-4},
+    },
+}
+
+
+def merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for key, value in update.items():
+        out[key] = (
+            merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+        )
+    return out
+
+
+def load_model_config(
+    preset: str = "tiny", path: str | Path | None = None, overrides: dict | None = None
+) -> ModelConfig:
+    """A preset, updated by a YAML file (nested keys), then by ``overrides``."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown model preset '{preset}', expected one of {sorted(PRESETS)}")
+    values = dict(PRESETS[preset])
+    if path is not None:
+        loaded = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"{path}: expected a mapping of model settings, got {type(loaded).__name__}")
+        values = merge(values, loaded)
+    return ModelConfig(**merge(values, overrides or {}))

@@ -1,0 +1,58 @@
+"""Vehicle-side fusion: warp the RSU BEV into the ego BEV, then weigh both per cell.
+
+The warp uses the relative pose grid_from_ego (RSU grid frame <- ego frame) and marks the
+ego cells the RSU grid does not cover. The uncertainty-aware fusion predicts a confidence
+logit per cell for each side and takes the softmax-weighted sum; where the RSU has
+nothing (outside its grid, or no RSU message at all) the ego BEV passes through unchanged.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from shared.geometry import BevGrid
+from shared.model.blocks import conv_bn_relu
+
+
+class RsuWarp(nn.Module):
+    def __init__(self, ego: BevGrid, rsu: BevGrid) -> None:
+        super().__init__()
+        self.rsu = rsu
+        centers = torch.as_tensor(ego.cell_centers(), dtype=torch.float32)  # (He, We, 2)
+        self.register_buffer(
+            "ego_cells", torch.cat([centers, torch.ones_like(centers[..., :1])], -1), persistent=False
+        )
+        self.ego_shape = ego.shape
+
+    def forward(self, rsu_bev: Tensor, grid_from_ego: Tensor) -> tuple[Tensor, Tensor]:
+        """rsu_bev (B, C, Hr, Wr), grid_from_ego (B, 4, 4) -> warped (B, C, He, We), valid (B, 1, He, We)."""
+        planar = grid_from_ego[:, [0, 1]][:, :, [0, 1, 3]]  # (B, 2, 3): x, y rows; x, y, t columns
+        xy = torch.einsum("bij,hwj->bhwi", planar, self.ego_cells)  # (B, He, We, 2) in the RSU grid
+        g = self.rsu
+        u = (g.left - xy[..., 1]) / (g.left + g.right) * 2 - 1  # columns run from left (y max)
+        v = (g.front - xy[..., 0]) / (g.front + g.rear) * 2 - 1  # rows run from front (x max)
+        coords = torch.stack([u, v], dim=-1)
+        valid = ((coords.abs() <= 1).all(dim=-1))[:, None].to(rsu_bev.dtype)
+        warped = F.grid_sample(rsu_bev, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return warped, valid
+
+
+class UncertaintyFusion(nn.Module):
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.ego_conf = nn.Conv2d(channels, 1, 3, padding=1)
+        self.rsu_conf = nn.Conv2d(channels + 1, 1, 3, padding=1)
+        self.refine = conv_bn_relu(channels, channels)
+
+    def forward(
+        self, ego: Tensor, rsu: Tensor | None, rsu_conf: Tensor | None, valid: Tensor | None
+    ) -> Tensor:
+        """ego, rsu (B, C, H, W); rsu_conf (B, 1, H, W) the RSU's own confidence logit;
+        valid (B, 1, H, W) 1 where the RSU covers the cell. rsu None: vehicle-only."""
+        if rsu is None:
+            return self.refine(ego)
+        rsu_logit = self.rsu_conf(torch.cat([rsu, rsu_conf], dim=1)).masked_fill(valid < 0.5, float("-inf"))
+        weights = torch.softmax(torch.cat([self.ego_conf(ego), rsu_logit], dim=1), dim=1)  # (B, 2, H, W)
+        return self.refine(weights[:, :1] * ego + weights[:, 1:] * rsu)

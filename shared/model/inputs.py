@@ -1,0 +1,127 @@
+"""Samples -> the tensors the network takes, and GT -> the targets the criterion takes.
+
+Images are resized to the model's input size (intrinsics scaled to match) and normalized
+with the ImageNet statistics torchvision's ResNets expect. RSU cameras are padded to
+``max_rsu_cameras`` with a mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from shared.data.sample import CameraView, Sample
+from shared.geometry import BevGrid
+from shared.map_elements import MapElement, clip_elements
+from shared.model.config import ModelConfig
+
+MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255
+STD = np.array([0.229, 0.224, 0.225], np.float32) * 255
+
+
+def image_tensor(image_bgr: np.ndarray, size_hw: tuple[int, int]) -> Tensor:
+    """(H0, W0, 3) uint8 BGR -> (3, H, W) float normalized RGB."""
+    h, w = size_hw
+    rgb = cv2.cvtColor(cv2.resize(image_bgr, (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+    return torch.from_numpy(((rgb.astype(np.float32) - MEAN) / STD).transpose(2, 0, 1).copy())
+
+
+def scaled_intrinsics(view: CameraView, size_hw: tuple[int, int]) -> np.ndarray:
+    h, w = size_hw
+    k = view.camera.intrinsics.copy()
+    k[0] *= w / view.camera.width
+    k[1] *= h / view.camera.height
+    return k
+
+
+def targets_of(gt: list[MapElement], grid: BevGrid, num_points: int) -> dict[str, Tensor]:
+    """GT elements (ego frame) -> labels (G,), points (G, Nv, 2) normalized to [0, 1], closed (G,)."""
+    gt = clip_elements(gt, grid.x_range, grid.y_range)  # the model's range may be smaller than the data's
+    pts = [np.clip(grid.normalize(e.resampled(num_points)), 0.0, 1.0) for e in gt]
+    return {
+        "labels": torch.tensor([e.cls.index for e in gt], dtype=torch.long),
+        "points": torch.tensor(np.array(pts), dtype=torch.float32).reshape(len(gt), num_points, 2),
+        "closed": torch.tensor([e.closed for e in gt], dtype=torch.bool),
+    }
+
+
+@dataclass
+class Encoded:
+    """One sample as tensors; ``collate`` stacks a list of them into a batch dict."""
+
+    front: Tensor  # (3, H, W)
+    front_intrinsics: Tensor  # (3, 3)
+    cam_from_ego: Tensor  # (4, 4)
+    rsu_images: Tensor  # (Nr, 3, H, W), padded
+    rsu_intrinsics: Tensor  # (Nr, 3, 3)
+    rsu_cam_from_grid: Tensor  # (Nr, 4, 4)
+    rsu_mask: Tensor  # (Nr,) bool
+    grid_from_ego: Tensor  # (4, 4)
+    rsu_present: bool
+    target: dict[str, Tensor]
+    token: str
+
+
+def encode(
+    sample: Sample,
+    front_image: np.ndarray,
+    rsu_images: list[np.ndarray],
+    cfg: ModelConfig,
+    rsu_views: list[CameraView] | None = None,
+) -> Encoded:
+    """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones)."""
+    size = cfg.image_size
+    views = [r.view for r in sample.roadside] if rsu_views is None else rsu_views
+    n_max = cfg.max_rsu_cameras
+    h, w = size
+    rsu_t = torch.zeros(n_max, 3, h, w)
+    rsu_k = torch.eye(3).repeat(n_max, 1, 1)
+    rsu_e = torch.eye(4).repeat(n_max, 1, 1)
+    mask = torch.zeros(n_max, dtype=torch.bool)
+    world_from_grid = sample.rsu_grids[0].world_from_grid if sample.rsu_grids else None
+    for i, (view, image) in enumerate(list(zip(views, rsu_images, strict=True))[:n_max]):
+        rsu_t[i] = image_tensor(image, size)
+        rsu_k[i] = torch.from_numpy(scaled_intrinsics(view, size)).float()
+        rsu_e[i] = torch.from_numpy((view.camera.camera_from_world @ world_from_grid).as_matrix()).float()
+        mask[i] = True
+    grid_from_ego = (
+        (world_from_grid.inverse() @ sample.ego_pose).as_matrix() if world_from_grid else np.eye(4)
+    )
+    return Encoded(
+        front=image_tensor(front_image, size),
+        front_intrinsics=torch.from_numpy(scaled_intrinsics(sample.front, size)).float(),
+        cam_from_ego=torch.from_numpy(sample.camera_from_ego.as_matrix()).float(),
+        rsu_images=rsu_t,
+        rsu_intrinsics=rsu_k,
+        rsu_cam_from_grid=rsu_e,
+        rsu_mask=mask,
+        grid_from_ego=torch.from_numpy(grid_from_ego).float(),
+        rsu_present=bool(mask.any()),
+        target=targets_of(sample.gt, cfg.ego_bev.to_grid(), cfg.decoder.points),
+        token=sample.token,
+    )
+
+
+def collate(items: list[Encoded]) -> dict:
+    """Stack encoded samples; targets stay a list (each has its own number of elements)."""
+    stack = {
+        name: torch.stack([getattr(it, name) for it in items])
+        for name in (
+            "front",
+            "front_intrinsics",
+            "cam_from_ego",
+            "rsu_images",
+            "rsu_intrinsics",
+            "rsu_cam_from_grid",
+            "rsu_mask",
+            "grid_from_ego",
+        )
+    }
+    stack["rsu_present"] = torch.tensor([it.rsu_present for it in items])
+    stack["targets"] = [it.target for it in items]
+    stack["tokens"] = [it.token for it in items]
+    return stack

@@ -1,0 +1,53 @@
+"""Projecting grid-frame points into cameras: what every perspective-view -> BEV transform needs."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+MIN_DEPTH_M = 0.1
+
+
+def sanitize_cameras(intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Replace the calibration of padding cameras with identities.
+
+    intrinsics (B, N, 3, 3), cam_from_grid (B, N, 4, 4), cam_mask (B, N) bool. Padding cameras
+    may carry zeros or NaN; identities keep the arithmetic (and matrix inverses) finite. Their
+    contribution is masked out afterwards anyway.
+    """
+    keep = cam_mask[..., None, None].to(torch.bool)
+    eye3 = torch.eye(3, dtype=intrinsics.dtype, device=intrinsics.device)
+    eye4 = torch.eye(4, dtype=cam_from_grid.dtype, device=cam_from_grid.device)
+    return torch.where(keep, intrinsics, eye3), torch.where(keep, cam_from_grid, eye4)
+
+
+def project_points(
+    points: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, image_size: tuple[int, int]
+) -> tuple[Tensor, Tensor]:
+    """Grid-frame points -> input-image pixels in every camera.
+
+    points (P, 3) metric (x, y, z) in the grid frame; intrinsics (B, N, 3, 3) for the input image;
+    cam_from_grid (B, N, 4, 4); image_size (H, W). Returns (uv (B, N, P, 2) pixels, valid (B, N, P)
+    bool: depth > MIN_DEPTH_M and the pixel inside [0, W) x [0, H)). Invalid pixels are finite.
+    """
+    h, w = image_size
+    rot, trans = cam_from_grid[..., :3, :3], cam_from_grid[..., :3, 3]
+    cam = torch.einsum("bnij,pj->bnpi", rot, points) + trans[:, :, None, :]  # (B, N, P, 3)
+    pix = torch.einsum("bnij,bnpj->bnpi", intrinsics, cam)  # (B, N, P, 3)
+    depth = cam[..., 2]
+    in_front = depth > MIN_DEPTH_M
+    uv = pix[..., :2] / depth.clamp(min=MIN_DEPTH_M)[..., None]
+    u, v = uv[..., 0], uv[..., 1]
+    valid = in_front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    uv = torch.where(valid[..., None], uv, torch.full_like(uv, -1.0e4))  # far outside: samples zeros
+    return uv, valid
+
+
+def to_sample_grid(uv: Tensor, image_size: tuple[int, int]) -> Tensor:
+    """(..., 2) input-image pixels -> grid_sample coordinates (align_corners=False).
+
+    The feature map covers the same extent as the image, so this serves every stride.
+    """
+    h, w = image_size
+    scale = torch.tensor([2.0 / w, 2.0 / h], dtype=uv.dtype, device=uv.device)
+    return uv * scale - 1.0

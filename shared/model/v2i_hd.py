@@ -1,0 +1,93 @@
+"""The V2I-HD network, assembled. ``build_model(cfg)`` is the one place that picks classes.
+
+Data path (shapes for batch B, RSU cameras Nr):
+    RSU:     images (B, Nr, 3, H, W) -> backbone -> view transform on the RSU grid (B, C, Hr, Wr)
+             -> compressor -> message (B, C' + 1, Hr, Wr)            [encode_rsu: runs on the RSU]
+    vehicle: front image (B, 3, H, W) -> backbone -> view transform on the ego grid (B, C, He, We)
+             message -> decompressor -> warp into the ego grid -> uncertainty fusion
+             -> map decoder -> class logits (B, N, K), points (B, N, Nv, 2)   [forward: on the vehicle]
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from shared.geometry import BevGrid
+from shared.model.backbone import Backbone
+from shared.model.bottleneck import Compressor, Decompressor
+from shared.model.config import ModelConfig
+from shared.model.decoder import MapDecoder
+from shared.model.fusion import RsuWarp, UncertaintyFusion
+from shared.model.gkt import GKTTransform
+from shared.model.ipm import IPMTransform
+from shared.model.lss import LSSTransform
+
+
+def build_view_transform(cfg: ModelConfig, grid: BevGrid) -> nn.Module:
+    vt, c = cfg.view_transform, cfg.backbone.channels
+    if vt.kind == "gkt":
+        return GKTTransform(c, grid, cfg.image_size, Backbone.stride, kernel=vt.kernel, heads=vt.heads)
+    if vt.kind == "ipm":
+        return IPMTransform(c, grid, cfg.image_size, Backbone.stride)
+    return LSSTransform(c, grid, cfg.image_size, Backbone.stride)
+
+
+class V2IHD(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.backbone.channels
+        self.backbone = Backbone(
+            cfg.backbone.name, c, cfg.backbone.pretrained, cfg.backbone.stages
+        )  # one CNN for both sides
+        self.rsu_view = build_view_transform(cfg, cfg.rsu_bev.to_grid())
+        self.compressor = Compressor(c, cfg.bottleneck_channels)
+        self.ego_view = build_view_transform(cfg, cfg.ego_bev.to_grid())
+        self.decompressor = Decompressor(cfg.bottleneck_channels, c)
+        self.warp = RsuWarp(cfg.ego_bev.to_grid(), cfg.rsu_bev.to_grid())
+        self.fusion = UncertaintyFusion(c)
+        self.decoder = MapDecoder(cfg.decoder, c)
+
+    def features(self, images: Tensor) -> Tensor:
+        """(B, N, 3, H, W) -> (B, N, C, H/8, W/8)."""
+        return self.backbone(images.flatten(0, 1)).unflatten(0, images.shape[:2])
+
+    def encode_rsu(
+        self, images: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor
+    ) -> Tensor:
+        """The roadside half: RSU cameras -> message (B, C' + 1, Hr, Wr); the last channel is confidence."""
+        bev = self.rsu_view(self.features(images), intrinsics, cam_from_grid, cam_mask)
+        return self.compressor(bev)
+
+    def forward(
+        self,
+        front: Tensor,
+        front_intrinsics: Tensor,
+        cam_from_ego: Tensor,
+        rsu_message: Tensor | None = None,
+        grid_from_ego: Tensor | None = None,
+        rsu_present: Tensor | None = None,
+    ) -> list[dict[str, Tensor]]:
+        """The vehicle half.
+
+        front (B, 3, H, W), front_intrinsics (B, 3, 3), cam_from_ego (B, 4, 4);
+        rsu_message (B, C' + 1, Hr, Wr) or None (vehicle-only / link down), grid_from_ego (B, 4, 4),
+        rsu_present (B,) bool: which batch items really have a message.
+        Returns one dict per decoder layer: pred_logits (B, N, K), pred_points (B, N, Nv, 2).
+        """
+        ones = front.new_ones(front.shape[0], 1, dtype=bool)
+        ego = self.ego_view(
+            self.features(front[:, None]), front_intrinsics[:, None], cam_from_ego[:, None], ones
+        )
+        if rsu_message is None:
+            return self.decoder(self.fusion(ego, None, None, None))
+        features, confidence = rsu_message[:, :-1], rsu_message[:, -1:]
+        warped, valid = self.warp(self.decompressor(features), grid_from_ego)
+        conf, _ = self.warp(confidence, grid_from_ego)
+        if rsu_present is not None:
+            valid = valid * rsu_present.to(valid.dtype)[:, None, None, None]
+        return self.decoder(self.fusion(ego, warped, conf, valid))
+
+
+def build_model(cfg: ModelConfig) -> V2IHD:
+    return V2IHD(cfg)

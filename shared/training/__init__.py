@@ -1,0 +1,1 @@
+"""Offline work on the model: training, checkpoints and evaluation."""

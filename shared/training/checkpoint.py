@@ -1,0 +1,74 @@
+"""Checkpoints: written atomically, loaded with a clear error, carrying their own config.
+
+A checkpoint holds the model config, so ``load_model(path)`` rebuilds the exact network.
+Training checkpoints also hold the optimizer, scheduler and position for ``--resume``;
+shipped ones (``export``) hold weights and metadata only.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from shared.model.config import ModelConfig
+from shared.model.v2i_hd import V2IHD, build_model
+
+FORMAT = "v2i-hd-checkpoint"
+
+
+class CheckpointError(Exception):
+    """A checkpoint file is missing or not one of ours; the message names the file."""
+
+
+def save_atomic(payload: dict, path: Path) -> None:
+    """torch.save via a temporary file + rename: a run killed mid-write keeps the old checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def read(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file is missing")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a V2I-HD checkpoint (expected format '{FORMAT}')")
+    return payload
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[V2IHD, dict]:
+    """Rebuild the network from a checkpoint's own config; returns (model in eval mode, metadata)."""
+    payload = read(path)
+    cfg = ModelConfig(**payload["config"])
+    # never reach for pretrained backbone files at load time: the weights are in the checkpoint
+    cfg = cfg.model_copy(update={"backbone": cfg.backbone.model_copy(update={"pretrained": None})})
+    model = build_model(cfg)
+    model.load_state_dict(payload["model"])
+    return model.to(device).eval(), payload.get("meta", {})
+
+
+def export(model: V2IHD, path: Path, meta: dict) -> None:
+    """The shipped form: config + weights + metadata (how it was made, its metrics)."""
+    save_atomic(
+        {
+            "format": FORMAT,
+            "version": 1,
+            "config": model.cfg.model_dump(mode="json"),
+            "model": model.state_dict(),
+            "meta": meta,
+        },
+        path,
+    )

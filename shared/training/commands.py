@@ -1,0 +1,107 @@
+"""`v2i train` and `v2i evaluate`."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from shared.data.format import DatasetError
+from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
+from shared.metrics.score import format_table
+from shared.model.config import PRESETS, load_model_config
+from shared.training.checkpoint import CheckpointError
+
+
+def fail(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from shared.training.train import train  # torch-heavy; keep `v2i --help` fast
+
+    overrides: dict = {"train": {}}
+    for key in ("mode", "epochs", "batch_size", "lr", "seed"):
+        if getattr(args, key) is not None:
+            overrides["train"][key] = getattr(args, key)
+    try:
+        cfg = load_model_config(args.preset, args.config, overrides)
+    except (ValueError, OSError, ValidationError) as exc:
+        return fail(str(exc).replace("\n", " "))
+    command = "v2i " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        path = train(
+            cfg,
+            args.data,
+            args.out,
+            resume=args.resume,
+            device=args.device,
+            max_steps=args.max_steps,
+            command=command,
+        )
+    except (DatasetError, CheckpointError, ValueError, FileNotFoundError) as exc:
+        return fail(str(exc))
+    print(f"wrote {path} (resumable state in {args.out / 'last.pt'})")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from shared.training.evaluate import run_evaluation
+
+    out_dir = args.out.parent if args.out.suffix == ".json" else args.out
+    try:
+        metrics = run_evaluation(
+            args.checkpoint,
+            args.data,
+            args.mode,
+            out_dir,
+            split=args.split,
+            thresholds=tuple(args.thresholds),
+            pictures=args.pictures,
+            device=args.device,
+            limit=args.limit,
+        )
+    except (DatasetError, CheckpointError) as exc:
+        return fail(str(exc))
+    if args.out.suffix == ".json":
+        (out_dir / "metrics.json").replace(args.out)
+    print(format_table(metrics))
+    print(f"vehicle-side compute: {metrics['compute_fps']} frames/s; outputs in {out_dir}")
+    return 0
+
+
+def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
+    tr = subparsers.add_parser("train", help="train the V2I-HD network on a dataset's train split")
+    tr.add_argument("--data", type=Path, required=True, help="dataset folder")
+    tr.add_argument("--out", type=Path, required=True, help="run folder (model.pt, last.pt)")
+    tr.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    tr.add_argument("--config", type=Path, help="YAML overriding preset keys (nested)")
+    tr.add_argument(
+        "--mode", choices=["v", "vi", "vi-dropout"], help="vehicle-only, V&I, V&I with RSU drop/delay"
+    )
+    tr.add_argument("--epochs", type=int)
+    tr.add_argument("--batch-size", type=int)
+    tr.add_argument("--lr", type=float)
+    tr.add_argument("--seed", type=int)
+    tr.add_argument("--max-steps", type=int, help="stop early (smoke runs)")
+    tr.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA when present)")
+    tr.add_argument("--resume", action="store_true", help="continue from OUT/last.pt where it stopped")
+    tr.set_defaults(func=cmd_train)
+
+    ev = subparsers.add_parser(
+        "evaluate", help="chamfer AP of a checkpoint on a dataset split, with pictures"
+    )
+    ev.add_argument("--checkpoint", type=Path, required=True)
+    ev.add_argument("--data", type=Path, required=True)
+    ev.add_argument("--mode", choices=["v", "vi"], default="vi")
+    ev.add_argument("--split", default="val")
+    ev.add_argument("--out", type=Path, default=Path("eval"), help="folder, or a metrics .json path")
+    ev.add_argument("--thresholds", type=float, nargs="+", default=list(DEFAULT_THRESHOLDS))
+    ev.add_argument("--pictures", type=int, default=4)
+    ev.add_argument("--limit", type=int, help="only the first N samples")
+    ev.add_argument("--device")
+    ev.set_defaults(func=cmd_evaluate)

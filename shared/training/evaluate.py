@@ -1,0 +1,88 @@
+"""`v2i evaluate`: run a checkpoint over a dataset split, write predictions, metrics and pictures."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from shared.data.loader import V2IDataset
+from shared.io import write_json_atomic
+from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
+from shared.model.inputs import collate
+from shared.model.predict import decode_predictions
+from shared.training.checkpoint import load_model
+from shared.training.data import MapDataset
+from shared.training.train import forward_batch, pick_device, to_device
+from shared.viz import sample_figure
+
+SHOW_SCORE = 0.3  # pictures draw predictions above this confidence; metrics use all top-k
+
+
+def frames_json(frames: list[FrameVectors]) -> dict:
+    out = []
+    for f in frames:
+        vectors = [{"cls": e.cls.value, "pts": np.round(e.points, 3).tolist()} for e in f.elements]
+        if f.scores is not None:
+            for v, s in zip(vectors, f.scores, strict=True):
+                v["score"] = round(float(s), 4)
+        out.append({"token": f.token, "vectors": vectors})
+    return {"frames": out}
+
+
+def run_evaluation(
+    checkpoint: Path,
+    data_dir: Path,
+    mode: str,
+    out_dir: Path,
+    split: str = "val",
+    thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS,
+    pictures: int = 4,
+    device: str | None = None,
+    limit: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
+    and a few PNGs into out_dir; returns the metrics (with timing)."""
+    dev = pick_device(device)
+    model, meta = load_model(checkpoint, dev)
+    cfg = model.cfg
+    ds = V2IDataset(data_dir, split=split)
+    view = MapDataset(ds, cfg, "v" if mode == "v" else "vi", augment=False)
+    indices = list(range(len(view)))[:limit]
+    loader = DataLoader(torch.utils.data.Subset(view, indices), batch_size=4, collate_fn=collate)
+    preds, gts, compute_s = [], [], 0.0
+    grid = cfg.ego_bev.to_grid()
+    with torch.no_grad():
+        for batch in tqdm(loader, disable=not progress, desc=f"evaluate {mode}", unit="batch"):
+            batch = to_device(batch, dev)
+            start = time.perf_counter()
+            out = forward_batch(model, batch)[-1]
+            compute_s += time.perf_counter() - start
+            for token, items in zip(
+                batch["tokens"], decode_predictions(out["pred_logits"], out["pred_points"], grid), strict=True
+            ):
+                preds.append(FrameVectors(token, [e for e, _ in items], np.array([s for _, s in items])))
+    for i in indices:
+        sample = ds[i]
+        gts.append(FrameVectors(sample.token, sample.gt))
+    metrics = evaluate(preds, gts, thresholds)
+    metrics["mode"] = mode
+    metrics["checkpoint"] = str(checkpoint)
+    metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out_dir / "predictions.json", frames_json(preds))
+    write_json_atomic(out_dir / "gt.json", frames_json(gts))
+    write_json_atomic(out_dir / "metrics.json", metrics, indent=2)
+    for i in indices[:: max(1, len(indices) // max(pictures, 1))][:pictures]:
+        sample = ds[i]
+        shown = [e for e, s in zip(preds[i].elements, preds[i].scores, strict=True) if s >= SHOW_SCORE]
+        images = [ds.load_image(r.view) for r in sample.roadside]
+        figure = sample_figure(sample, ds.load_image(sample.front), images, predictions=shown)
+        cv2.imwrite(str(out_dir / f"{sample.token}_{mode}.png"), figure)
+    return metrics

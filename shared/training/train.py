@@ -1,0 +1,201 @@
+"""`v2i train`: Hungarian-matched set training with the paper's optimizer and schedule.
+
+AdamW, lr 2e-4 (backbone x0.1), weight decay 1e-4, multi-step decay by 1/3 at 70% and
+90% of the steps, gradient clipping. A resumable checkpoint (``last.pt``) is written
+atomically every ``save_every`` steps and at each epoch end; ``--resume`` continues from
+the exact batch where a killed run stopped.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from shared.data.loader import V2IDataset
+from shared.model.config import ModelConfig
+from shared.model.inputs import collate
+from shared.model.losses import SetCriterion
+from shared.model.matcher import HungarianMatcher
+from shared.model.v2i_hd import V2IHD, build_model
+from shared.training.checkpoint import FORMAT, export, read, save_atomic
+from shared.training.data import MapDataset
+
+BATCH_TENSORS = (
+    "front",
+    "front_intrinsics",
+    "cam_from_ego",
+    "rsu_images",
+    "rsu_intrinsics",
+    "rsu_cam_from_grid",
+    "rsu_mask",
+    "grid_from_ego",
+    "rsu_present",
+)
+
+
+def pick_device(name: str | None = None) -> torch.device:
+    if name:
+        return torch.device(name)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    out = dict(batch)
+    for k in BATCH_TENSORS:
+        out[k] = batch[k].to(device, non_blocking=True)
+    out["targets"] = [{k: v.to(device) for k, v in t.items()} for t in batch["targets"]]
+    return out
+
+
+def forward_batch(model: V2IHD, batch: dict) -> list[dict[str, Tensor]]:
+    """Both halves on one machine: the RSU half only for the items that have roadside images."""
+    present = batch["rsu_present"]
+    args = (batch["front"], batch["front_intrinsics"], batch["cam_from_ego"])
+    if not bool(present.any()):
+        return model(*args)
+    idx = present.nonzero()[:, 0]
+    part = model.encode_rsu(
+        batch["rsu_images"][idx],
+        batch["rsu_intrinsics"][idx],
+        batch["rsu_cam_from_grid"][idx],
+        batch["rsu_mask"][idx],
+    )
+    message = part.new_zeros((len(present), *part.shape[1:]))
+    message[idx] = part
+    return model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
+
+
+def build_criterion(cfg: ModelConfig) -> SetCriterion:
+    w = cfg.loss
+    matcher = HungarianMatcher(cls_weight=w.cls, pts_weight=w.pts)
+    return SetCriterion(num_classes=3, matcher=matcher, cls_weight=w.cls, pts_weight=w.pts, dir_weight=w.dir)
+
+
+def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
+    t = cfg.train
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    ids = {id(p) for p in backbone}
+    rest = [p for p in model.parameters() if id(p) not in ids and p.requires_grad]
+    opt = torch.optim.AdamW(
+        [{"params": rest, "lr": t.lr}, {"params": backbone, "lr": t.lr * t.backbone_lr_mult}],
+        lr=t.lr,
+        weight_decay=t.weight_decay,
+    )
+    milestones = [int(m * total_steps) for m in t.milestones]
+
+    def factor(step: int) -> float:
+        warm = min(1.0, 1e-3 + step / t.warmup_steps) if t.warmup_steps else 1.0
+        return warm * t.gamma ** sum(step >= m for m in milestones)
+
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
+    return np.random.default_rng([seed, epoch, 7]).permutation(n).tolist()
+
+
+def train(
+    cfg: ModelConfig,
+    data_dir: Path,
+    out_dir: Path,
+    resume: bool = False,
+    device: str | None = None,
+    max_steps: int | None = None,
+    save_every: int = 200,
+    progress: bool = True,
+    command: str = "",
+) -> Path:
+    """Train and return the path of the exported model (``out_dir/model.pt``)."""
+    t = cfg.train
+    torch.manual_seed(t.seed)
+    dev = pick_device(device)
+    dataset = MapDataset(V2IDataset(data_dir, split="train"), cfg, t.mode, augment=True, seed=t.seed)
+    steps_per_epoch = len(dataset) // t.batch_size
+    if steps_per_epoch == 0:
+        raise ValueError(
+            f"{data_dir}: {len(dataset)} train samples is fewer than one batch of {t.batch_size}"
+        )
+    total = t.epochs * steps_per_epoch if max_steps is None else min(max_steps, t.epochs * steps_per_epoch)
+    model = build_model(cfg).to(dev)
+    criterion = build_criterion(cfg)
+    optimizer, scheduler = build_optimizer(model, cfg, total)
+    epoch, step_in_epoch, step = 0, 0, 0
+    last = out_dir / "last.pt"
+    if resume and last.is_file():
+        state = read(last)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        epoch, step_in_epoch, step = state["epoch"], state["step_in_epoch"], state["step"]
+        torch.set_rng_state(state["torch_rng"])
+    history: list[dict] = []
+
+    def checkpoint() -> None:
+        save_atomic(
+            {
+                "format": FORMAT,
+                "version": 1,
+                "config": cfg.model_dump(mode="json"),
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "epoch": epoch,
+                "step_in_epoch": step_in_epoch,
+                "step": step,
+                "torch_rng": torch.get_rng_state(),
+            },
+            last,
+        )
+
+    bar = tqdm(total=total, initial=step, disable=not progress, unit="step", desc="train")
+    start = time.perf_counter()
+    model.train()
+    while step < total:
+        dataset.epoch = epoch
+        order = epoch_order(len(dataset), t.seed, epoch)[
+            step_in_epoch * t.batch_size : steps_per_epoch * t.batch_size
+        ]
+        batches = [order[i : i + t.batch_size] for i in range(0, len(order), t.batch_size)]
+        loader = DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=t.workers)
+        for batch in loader:
+            batch = to_device(batch, dev)
+            outputs = forward_batch(model, batch)
+            losses = criterion({**outputs[-1], "aux_outputs": outputs[:-1]}, batch["targets"])
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            step, step_in_epoch = step + 1, step_in_epoch + 1
+            shown = {
+                k: round(float(losses[k].detach()), 3) for k in ("loss", "loss_cls", "loss_pts", "loss_dir")
+            }
+            bar.set_postfix(shown)
+            bar.update(1)
+            if step % 20 == 0:
+                history.append({"step": step, **shown})
+            if step % save_every == 0:
+                checkpoint()
+            if step >= total:
+                break
+        if step_in_epoch >= steps_per_epoch:
+            epoch, step_in_epoch = epoch + 1, 0
+        checkpoint()
+    bar.close()
+    meta = {
+        "command": command,
+        "steps": step,
+        "epochs": round(step / steps_per_epoch, 2),
+        "train_samples": len(dataset),
+        "seconds_this_run": round(time.perf_counter() - start, 1),
+        "device": str(dev),
+        "loss_history": history,
+    }
+    export(model, out_dir / "model.pt", meta)
+    return out_dir / "model.pt"

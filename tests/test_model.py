@@ -1,0 +1,144 @@
+"""The network: shapes, the vehicle-only path, the RSU warp, projection, prediction decoding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from shared.geometry import BevGrid, PinholeCamera, Pose
+from shared.geometry.pose import camera_from_body_mount
+from shared.model.backbone import Backbone
+from shared.model.config import load_model_config
+from shared.model.fusion import RsuWarp
+from shared.model.predict import decode_predictions
+from shared.model.projection import project_points
+from shared.model.v2i_hd import build_model
+
+SMALL = {
+    "image_size": (64, 96),
+    "ego_bev": {"front": 30, "rear": 30, "left": 15, "right": 15, "resolution": 2.0},
+    "rsu_bev": {"front": 40, "rear": 40, "left": 40, "right": 40, "resolution": 4.0},
+    "backbone": {"channels": 32},
+    "decoder": {"instances": 6, "points": 5, "layers": 2, "ffn": 64},
+}
+
+
+def small_cfg(**extra: object):
+    return load_model_config("tiny", overrides={**SMALL, **extra})
+
+
+def inputs(b: int = 2, n: int = 3):
+    front_cam = camera_from_body_mount(Pose.from_xyz_ypr(1.6, 0.0, 1.5, 0.0, 0.03))
+    rsu_cam = camera_from_body_mount(Pose.from_xyz_ypr(-15.0, 5.0, 8.0, -0.3, 0.5))
+    k = torch.tensor([[60.0, 0, 48], [0, 60.0, 32], [0, 0, 1]])
+    return {
+        "front": torch.randn(b, 3, 64, 96),
+        "front_intrinsics": k.expand(b, 3, 3).clone(),
+        "cam_from_ego": torch.tensor(front_cam.as_matrix(), dtype=torch.float32).expand(b, 4, 4).clone(),
+        "rsu_images": torch.randn(b, n, 3, 64, 96),
+        "rsu_intrinsics": k.expand(b, n, 3, 3).clone(),
+        "rsu_cam_from_grid": torch.tensor(rsu_cam.as_matrix(), dtype=torch.float32)
+        .expand(b, n, 4, 4)
+        .clone(),
+        "rsu_mask": torch.tensor([[True] * n, [True] + [False] * (n - 1)])[:b],
+        "grid_from_ego": torch.tensor(Pose.planar(-10.0, 3.0, 0.2).as_matrix(), dtype=torch.float32).expand(
+            b, 4, 4
+        ),
+    }
+
+
+@pytest.mark.parametrize("kind", ["gkt", "ipm", "lss"])
+@pytest.mark.parametrize("attn", ["decoupled", "vanilla"])
+def test_forward_shapes_and_gradients(kind: str, attn: str) -> None:
+    cfg = small_cfg(view_transform={"kind": kind}, decoder={**SMALL["decoder"], "self_attn": attn})
+    model = build_model(cfg)
+    x = inputs()
+    message = model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
+    assert message.shape == (2, cfg.bottleneck_channels + 1, 20, 20)
+    outs = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], message, x["grid_from_ego"])
+    assert len(outs) == 2
+    assert outs[-1]["pred_logits"].shape == (2, 6, 3)
+    pts = outs[-1]["pred_points"]
+    assert pts.shape == (2, 6, 5, 2) and bool(((pts >= 0) & (pts <= 1)).all())
+    (outs[-1]["pred_logits"].sum() + pts.sum()).backward()
+    assert model.backbone.mix[0].weight.grad is not None and model.compressor.squeeze.weight.grad is not None
+
+
+def test_absent_rsu_equals_vehicle_only() -> None:
+    """The same model serves both: a message marked absent changes nothing."""
+    torch.manual_seed(0)
+    model = build_model(small_cfg()).eval()
+    x = inputs()
+    with torch.no_grad():
+        alone = model(x["front"], x["front_intrinsics"], x["cam_from_ego"])
+        message = torch.randn(2, model.cfg.bottleneck_channels + 1, 20, 20)
+        absent = model(
+            x["front"],
+            x["front_intrinsics"],
+            x["cam_from_ego"],
+            message,
+            x["grid_from_ego"],
+            rsu_present=torch.tensor([False, False]),
+        )
+        present = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], message, x["grid_from_ego"])
+    for key in ("pred_points", "pred_logits"):
+        torch.testing.assert_close(alone[-1][key], absent[-1][key])
+    # (points start at the reference points by construction; class logits already read the BEV)
+    assert not torch.allclose(alone[-1]["pred_logits"], present[-1]["pred_logits"])
+
+
+def test_rsu_warp_puts_world_features_where_the_ego_sees_them() -> None:
+    ego, rsu = BevGrid(resolution=1.0), BevGrid(20, 20, 20, 20, 1.0)
+    world_from_grid = Pose.planar(100.0, 50.0, 0.0)
+    world_from_ego = Pose.planar(90.0, 45.0, np.pi / 2)  # heading +y
+    target_world = world_from_ego.transform_points(np.array([10.5, 2.5]))  # ego (10.5, 2.5): a cell centre
+    rc = np.round(rsu.metric_to_grid(world_from_grid.inverse().transform_points(target_world))).astype(int)
+    feats = torch.zeros(1, 1, *rsu.shape)
+    feats[0, 0, rc[0], rc[1]] = 1.0
+    grid_from_ego = torch.tensor(
+        (world_from_grid.inverse() @ world_from_ego).as_matrix(), dtype=torch.float32
+    )
+    warped, valid = RsuWarp(ego, rsu)(feats, grid_from_ego[None])
+    peak = np.unravel_index(int(warped[0, 0].argmax()), ego.shape)
+    np.testing.assert_allclose(ego.grid_to_metric(np.array(peak)), [10.5, 2.5], atol=1.0)
+    assert valid[0, 0].float().mean() < 1.0, "cells beyond the RSU grid are marked invalid"
+
+
+def test_projection_matches_the_camera_model() -> None:
+    cam = PinholeCamera.from_fov(
+        96, 64, 70.0, camera_from_body_mount(Pose.from_xyz_ypr(0.0, 0.0, 6.0, 0.4, 0.5))
+    )
+    cells = np.random.default_rng(0).uniform(-20, 40, (200, 3)) * [1, 1, 0]
+    uv, valid = project_points(
+        torch.tensor(cells, dtype=torch.float32),
+        torch.tensor(cam.intrinsics, dtype=torch.float32)[None, None],
+        torch.tensor(cam.camera_from_world.as_matrix(), dtype=torch.float32)[None, None],
+        (64, 96),
+    )
+    ref_uv, ref_valid = cam.project(cells)
+    assert np.array_equal(valid[0, 0].numpy(), ref_valid)
+    np.testing.assert_allclose(uv[0, 0].numpy()[ref_valid], ref_uv[ref_valid], atol=1e-3)
+
+
+def test_backbone_pretrained_must_be_a_local_file(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        Backbone(pretrained=str(tmp_path / "missing.pth"))
+    torch.save(torch.nn.Linear(2, 2).state_dict(), tmp_path / "wrong.pth")
+    with pytest.raises(ValueError, match="does not look like torchvision ResNet"):
+        Backbone(pretrained=str(tmp_path / "wrong.pth"))
+    light = Backbone(stages=("layer2", "layer3"))
+    assert not any(name.startswith("body.layer4") for name, _ in light.named_parameters())
+
+
+def test_decode_predictions_top_k_in_metres() -> None:
+    grid = BevGrid()
+    logits = torch.full((1, 4, 3), -5.0)
+    logits[0, 2, 1] = 3.0  # instance 2 is a confident divider
+    points = torch.full((1, 4, 5, 2), 0.5)
+    points[0, 2, :, 0] = torch.linspace(0.5, 1.0, 5)  # from the ego origin to the front edge
+    out = decode_predictions(logits, points, grid, top_k=3)[0]
+    assert len(out) == 3
+    best, score = out[0]
+    assert best.cls.value == "divider" and score == pytest.approx(torch.sigmoid(torch.tensor(3.0)).item())
+    np.testing.assert_allclose(best.points[[0, -1]], [[0.0, 0.0], [30.0, 0.0]], atol=1e-5)
