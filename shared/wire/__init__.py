@@ -1,0 +1,51 @@
+"""The V2I wire format (docs/PROTOCOL.md): message envelopes and the BEV tensor codec.
+
+    data = encode_message("bev", BevHeader(..., codec=spec, shape=[C, H, W]), payload)
+    msg = decode_message(data)                       # raises only WireError
+    bev = decode_tensor(msg.payload, msg.header.codec, msg.header.shape)
+
+Pure bytes in, bytes out: no Zenoh here. ``key_expr`` spells the key expressions; sessions,
+publishers, queryables and liveliness belong to the RSU and vehicle code.
+"""
+
+from shared.wire.codec import DROPPED_LOGIT, CodecSpec, WireError, decode_tensor, encode_tensor
+from shared.wire.messages import (
+    KINDS,
+    MAX_MESSAGE_SIZE,
+    VERSION,
+    Auth,
+    BevHeader,
+    CameraSpec,
+    Decoded,
+    GridSpec,
+    HeartbeatHeader,
+    MetaHeader,
+    PoseSpec,
+    decode_message,
+    encode_header,
+    encode_message,
+    key_expr,
+)
+
+__all__ = [
+    "DROPPED_LOGIT",
+    "KINDS",
+    "MAX_MESSAGE_SIZE",
+    "VERSION",
+    "Auth",
+    "BevHeader",
+    "CameraSpec",
+    "CodecSpec",
+    "Decoded",
+    "GridSpec",
+    "HeartbeatHeader",
+    "MetaHeader",
+    "PoseSpec",
+    "WireError",
+    "decode_message",
+    "decode_tensor",
+    "encode_header",
+    "encode_message",
+    "encode_tensor",
+    "key_expr",
+]

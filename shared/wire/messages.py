@@ -1,0 +1,274 @@
+"""Versioned V2I messages (docs/PROTOCOL.md): a msgpack envelope around a msgpack header.
+
+Every message on the wire is one msgpack map:
+
+    {"v": 1, "type": "bev" | "meta" | "heartbeat",
+     "header": bin (the msgpack-encoded header map), "payload": bin,
+     "auth": {"key_id": str | nil, "sig": bin | nil}}
+
+The header travels as its own bytes so that a signature can cover exactly what was sent
+(header bytes + payload) without re-encoding anything. Decoding is for untrusted input:
+it raises WireError and nothing else.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Literal, NamedTuple
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.geometry import BevGrid, Pose
+from shared.wire.codec import CodecSpec, WireError
+
+VERSION = 1
+MAX_MESSAGE_SIZE = 8 * 1024 * 1024  # bytes, checked before any parsing
+Kind = Literal["bev", "meta", "heartbeat"]
+KINDS: tuple[str, ...] = ("bev", "meta", "heartbeat")
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+UInt64 = Annotated[int, Field(ge=0, le=2**64 - 1)]
+Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
+# One Zenoh key chunk: no '/', no wildcard or reserved characters, no whitespace, not '@...'.
+KEY_CHUNK = r"^[^/*$?#@\s][^/*$?#\s]{0,127}$"
+Chunk = Annotated[str, Field(pattern=KEY_CHUNK)]
+
+
+class WireModel(BaseModel):
+    """Header schemas: unknown keys are ignored (additive changes keep v = 1), floats finite."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True, allow_inf_nan=False)
+
+
+class PoseSpec(WireModel):
+    """``a_from_b``: p_a = rotation @ p_b + translation (metres); rotation row-major 3x3."""
+
+    rotation: Mat3
+    translation: Vec3
+
+    @model_validator(mode="after")
+    def _is_rigid(self) -> PoseSpec:
+        with np.errstate(all="ignore"):  # hostile values may overflow the orthonormality check
+            rigid = self.to_pose().is_valid()
+        if not rigid:
+            raise ValueError("rotation is not orthonormal with determinant +1")
+        return self
+
+    def to_pose(self) -> Pose:
+        return Pose(self.rotation, self.translation)
+
+    @staticmethod
+    def of(pose: Pose) -> PoseSpec:
+        return PoseSpec(**pose.to_dict())
+
+
+class GridSpec(WireModel):
+    """A BEV grid (shared.geometry.BevGrid): extents in metres, resolution in m per cell."""
+
+    front: float
+    rear: float
+    left: float
+    right: float
+    resolution: float = Field(gt=0)
+
+    @model_validator(mode="after")
+    def _has_area(self) -> GridSpec:
+        if self.front + self.rear <= 0 or self.left + self.right <= 0:
+            raise ValueError("front + rear and left + right must be positive")
+        return self
+
+    def to_grid(self) -> BevGrid:
+        return BevGrid(self.front, self.rear, self.left, self.right, self.resolution)
+
+    @staticmethod
+    def of(grid: BevGrid) -> GridSpec:
+        return GridSpec(
+            front=grid.front, rear=grid.rear, left=grid.left, right=grid.right, resolution=grid.resolution
+        )
+
+
+class CameraSpec(WireModel):
+    name: str = Field(min_length=1, max_length=128)
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    intrinsics: Mat3
+    camera_from_world: PoseSpec
+
+
+class BevHeader(WireModel):
+    """Header of a ``bev`` message; the payload is the tensor encoded as ``codec`` says."""
+
+    rsu_id: Chunk
+    seq: UInt64 = Field(description="per-RSU counter, +1 per BEV message")
+    capture_ts_us: Int64 = Field(description="camera capture time, microseconds since the Unix epoch")
+    send_ts_us: Int64 = Field(description="publish time, microseconds since the Unix epoch")
+    grid: GridSpec
+    world_from_grid: PoseSpec
+    codec: CodecSpec
+    shape: Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=3, max_length=3)]
+
+    @model_validator(mode="after")
+    def _shape_matches_grid(self) -> BevHeader:
+        if tuple(self.shape[1:]) != self.grid.to_grid().shape:
+            raise ValueError(
+                f"shape {self.shape} does not match the grid's (H, W) {self.grid.to_grid().shape}"
+            )
+        return self
+
+
+class MetaHeader(WireModel):
+    """Header of a ``meta`` message (calibration and metadata); the payload is empty."""
+
+    rsu_id: Chunk
+    region: Chunk
+    grid: GridSpec
+    world_from_grid: PoseSpec
+    cameras: Annotated[list[CameraSpec], Field(max_length=64)]
+    model_id: str = Field(max_length=256, description="model / checkpoint identifier")
+    codec: CodecSpec = Field(description="the codec BEV messages use by default")
+    rate_hz: float = Field(gt=0, description="nominal BEV publish rate")
+
+
+class HeartbeatHeader(WireModel):
+    """Header of a ``heartbeat`` message; the payload is empty."""
+
+    rsu_id: Chunk
+    seq: UInt64
+    ts_us: Int64 = Field(description="microseconds since the Unix epoch")
+    status: str = Field(max_length=256)
+    stats: Annotated[dict[str, int | float], Field(max_length=256)] = Field(default_factory=dict)
+
+
+Header = BevHeader | MetaHeader | HeartbeatHeader
+HEADERS: dict[str, type[WireModel]] = {"bev": BevHeader, "meta": MetaHeader, "heartbeat": HeartbeatHeader}
+
+
+class Auth(WireModel):
+    """Envelope authentication; v1 senders leave both None (unsigned).
+
+    A signature, when present, is Ed25519 over header bytes + payload bytes (docs/PROTOCOL.md).
+    """
+
+    key_id: str | None = Field(None, max_length=256)
+    sig: bytes | None = Field(None, max_length=512)
+
+    @model_validator(mode="after")
+    def _both_or_neither(self) -> Auth:
+        if (self.key_id is None) != (self.sig is None):
+            raise ValueError("key_id and sig must both be set or both be nil")
+        return self
+
+
+class Decoded(NamedTuple):
+    type: str
+    header: Header
+    payload: bytes
+    auth: Auth
+    header_bytes: bytes  # the header exactly as received: what a signature covers
+
+
+def encode_header(header: WireModel) -> bytes:
+    """The header's canonical msgpack bytes: a map in schema field order, floats as float64."""
+    return msgpack.packb(header.model_dump(mode="python"), use_bin_type=True)
+
+
+def encode_message(
+    kind: str,
+    header_model: WireModel,
+    payload: bytes = b"",
+    auth: Auth | None = None,
+    max_size: int = MAX_MESSAGE_SIZE,
+) -> bytes:
+    """One envelope. Raises WireError on a kind/header mismatch, bad payload or oversize."""
+    if kind not in HEADERS or not isinstance(header_model, HEADERS[kind]):
+        raise WireError("bad_type", f"kind '{kind}' does not take a {type(header_model).__name__}")
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise WireError("bad_payload", f"payload must be bytes, got {type(payload).__name__}")
+    if kind != "bev" and len(payload):
+        raise WireError("bad_payload", f"'{kind}' messages carry no payload, got {len(payload)} bytes")
+    auth = auth or Auth()
+    envelope = {
+        "v": VERSION,
+        "type": kind,
+        "header": encode_header(header_model),
+        "payload": bytes(payload),
+        "auth": {"key_id": auth.key_id, "sig": auth.sig},
+    }
+    data = msgpack.packb(envelope, use_bin_type=True)
+    if len(data) > max_size:
+        raise WireError("too_large", f"message is {len(data)} bytes, limit {max_size}")
+    return data
+
+
+def _unpack(data: bytes, reason: str, what: str) -> dict:
+    try:
+        obj = msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True, timestamp=0)
+    except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
+        raise WireError(reason, f"{what} is not valid msgpack ({_one_line(exc)})") from None
+    if not isinstance(obj, dict):
+        raise WireError(reason, f"{what} is a msgpack {type(obj).__name__}, expected a map")
+    return obj
+
+
+def _validate(schema: type[WireModel], obj: object, reason: str, what: str) -> WireModel:
+    try:
+        return schema.model_validate(obj, strict=True)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"]) or "<root>"
+        raise WireError(reason, f"{what} field '{where}': {_one_line(err['msg'])}") from None
+    except Exception as exc:  # a validator tripping on hostile input
+        raise WireError(reason, f"{what} is invalid ({_one_line(exc)})") from None
+
+
+def _one_line(text: object) -> str:
+    return re.sub(r"\s+", " ", str(text)).strip()[:200]
+
+
+def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
+    """Untrusted bytes -> Decoded; raises only WireError (reason names the failing stage).
+
+    The BEV payload is returned still encoded: decode it with
+    ``decode_tensor(d.payload, d.header.codec, d.header.shape)``.
+    """
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise WireError("not_msgpack", f"message must be bytes, got {type(data).__name__}")
+    if len(data) > max_size:
+        raise WireError("too_large", f"message is {len(data)} bytes, limit {max_size}")
+    env = _unpack(bytes(data), "not_msgpack", "message")
+    version = env.get("v")
+    if type(version) is not int or version != VERSION:
+        raise WireError(
+            "bad_version", f"version {_one_line(repr(version))[:40]} is not supported (want {VERSION})"
+        )
+    kind = env.get("type")
+    if not isinstance(kind, str) or kind not in HEADERS:
+        raise WireError(
+            "bad_type", f"message type {_one_line(repr(kind))[:40]} is not one of {', '.join(KINDS)}"
+        )
+    header_bytes = env.get("header")
+    if not isinstance(header_bytes, bytes):
+        raise WireError("bad_header", f"'header' must be msgpack bin, got {type(header_bytes).__name__}")
+    header = _validate(
+        HEADERS[kind], _unpack(header_bytes, "bad_header", "header"), "bad_header", f"{kind} header"
+    )
+    auth = _validate(Auth, env.get("auth"), "bad_header", "auth")
+    payload = env.get("payload")
+    if not isinstance(payload, bytes):
+        raise WireError("bad_payload", f"'payload' must be msgpack bin, got {type(payload).__name__}")
+    if kind != "bev" and payload:
+        raise WireError("bad_payload", f"'{kind}' messages carry no payload, got {len(payload)} bytes")
+    return Decoded(kind, header, payload, auth, header_bytes)  # type: ignore[arg-type]
+
+
+def key_expr(region: str, rsu_id: str, leaf: Literal["bev", "meta", "heartbeat", "alive"]) -> str:
+    """The Zenoh key expression ``v2i/<region>/<rsu_id>/<leaf>`` (alive: the liveliness token)."""
+    for name, value in (("region", region), ("rsu_id", rsu_id)):
+        if not re.fullmatch(KEY_CHUNK, value):
+            raise ValueError(f"{name} '{value}' is not a single Zenoh key chunk (no / * $ ? # @ or spaces)")
+    if leaf not in ("bev", "meta", "heartbeat", "alive"):
+        raise ValueError(f"unknown key leaf '{leaf}'")
+    return f"v2i/{region}/{rsu_id}/{leaf}"
