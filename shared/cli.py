@@ -3,39 +3,35 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from shared.data.commands import add_dataset_parser, cmd_generate, cmd_show
+from pydantic import ValidationError
+
+from shared.data.commands import add_dataset_parser
 from shared.metrics.score import add_score_parser
+from shared.services import add_service_parsers
 from shared.training.commands import add_training_parsers
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """Until the streaming system lands: a small fresh dataset and pictures of a few samples."""
-    data = args.out / "data"
-    gen = argparse.Namespace(
-        out=data,
-        preset="demo",
-        config=None,
-        seed=args.seed,
-        intersections=None,
-        val_intersections=None,
-        train_samples=None,
-        val_samples=None,
-        workers=None,
-        overwrite=True,
-        quiet=False,
-    )
-    if cmd_generate(gen):
+def cmd_launch(args: argparse.Namespace) -> int:
+    from shared.launch import format_summary, launch, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario, port=args.port, data=args.data, checkpoint=args.checkpoint)
+    except (ValueError, ValidationError) as exc:
+        print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
-    for split, index in (("train", 0), ("train", 13), ("val", 3)):
-        show = argparse.Namespace(
-            dir=data, index=index, split=split, out=args.out / f"{split}_{index:03d}.png"
-        )
-        if cmd_show(show):
-            return 2
-    return 0
+    summary = launch(scenario, args.out or Path("runs") / "launch" / scenario.name)
+    print(format_summary(summary))
+    return 0 if all(c == 0 for c in summary["exit_codes"]) else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from shared.demo import run_demo
+
+    return run_demo(args.out, args.checkpoint, args.seed, args.port)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,9 +42,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_dataset_parser(sub)
     add_score_parser(sub)
     add_training_parsers(sub)
-    demo = sub.add_parser("demo", help="the end-to-end demo (make demo)")
+    add_service_parsers(sub)
+    launch = sub.add_parser("launch", help="run a scenario: router, RSUs and vehicles as separate processes")
+    launch.add_argument("scenario", type=Path, help="deploy/scenarios/NAME.yaml")
+    launch.add_argument("--out", type=Path, help="default runs/launch/<name>")
+    launch.add_argument("--port", type=int, help="router port on 127.0.0.1 (overrides the scenario)")
+    launch.add_argument("--data", type=Path, help="dataset (overrides the scenario)")
+    launch.add_argument("--checkpoint", type=Path, help="checkpoint (overrides the scenario)")
+    launch.set_defaults(func=cmd_launch)
+
+    demo = sub.add_parser("demo", help="the end-to-end demo (make demo): fresh data, one RSU, V&I vs V-only")
     demo.add_argument("--out", type=Path, default=Path("demo_out"))
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--checkpoint", type=Path, default=Path("checkpoints/tiny-vi.pt"))
+    demo.add_argument("--seed", type=int, default=101, help="dataset seed (intersections unseen in training)")
+    demo.add_argument("--port", type=int, default=7447)
     demo.set_defaults(func=cmd_demo)
     return parser
 

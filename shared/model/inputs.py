@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from shared.data.sample import CameraView, Sample
-from shared.geometry import BevGrid
+from shared.geometry import BevGrid, Pose
 from shared.map_elements import MapElement, clip_elements
 from shared.model.config import ModelConfig
 
@@ -66,6 +66,38 @@ class Encoded:
     token: str
 
 
+def front_inputs(sample: Sample, image: np.ndarray, cfg: ModelConfig) -> dict[str, Tensor]:
+    """The vehicle's own camera: front (3, H, W), front_intrinsics (3, 3), cam_from_ego (4, 4)."""
+    return {
+        "front": image_tensor(image, cfg.image_size),
+        "front_intrinsics": torch.from_numpy(scaled_intrinsics(sample.front, cfg.image_size)).float(),
+        "cam_from_ego": torch.from_numpy(sample.camera_from_ego.as_matrix()).float(),
+    }
+
+
+def rsu_inputs(
+    views: list[CameraView], images: list[np.ndarray], world_from_grid: Pose | None, cfg: ModelConfig
+) -> dict[str, Tensor]:
+    """Roadside cameras, padded to max_rsu_cameras: rsu_images (Nr, 3, H, W), rsu_intrinsics (Nr, 3, 3),
+    rsu_cam_from_grid (Nr, 4, 4), rsu_mask (Nr,) bool."""
+    n_max, (h, w) = cfg.max_rsu_cameras, cfg.image_size
+    out = {
+        "rsu_images": torch.zeros(n_max, 3, h, w),
+        "rsu_intrinsics": torch.eye(3).repeat(n_max, 1, 1),
+        "rsu_cam_from_grid": torch.eye(4).repeat(n_max, 1, 1),
+        "rsu_mask": torch.zeros(n_max, dtype=torch.bool),
+    }
+    if world_from_grid is None:
+        return out
+    for i, (view, image) in enumerate(list(zip(views, images, strict=True))[:n_max]):
+        out["rsu_images"][i] = image_tensor(image, cfg.image_size)
+        out["rsu_intrinsics"][i] = torch.from_numpy(scaled_intrinsics(view, cfg.image_size)).float()
+        cam_from_grid = view.camera.camera_from_world @ world_from_grid
+        out["rsu_cam_from_grid"][i] = torch.from_numpy(cam_from_grid.as_matrix()).float()
+        out["rsu_mask"][i] = True
+    return out
+
+
 def encode(
     sample: Sample,
     front_image: np.ndarray,
@@ -74,33 +106,17 @@ def encode(
     rsu_views: list[CameraView] | None = None,
 ) -> Encoded:
     """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones)."""
-    size = cfg.image_size
     views = [r.view for r in sample.roadside] if rsu_views is None else rsu_views
-    n_max = cfg.max_rsu_cameras
-    h, w = size
-    rsu_t = torch.zeros(n_max, 3, h, w)
-    rsu_k = torch.eye(3).repeat(n_max, 1, 1)
-    rsu_e = torch.eye(4).repeat(n_max, 1, 1)
-    mask = torch.zeros(n_max, dtype=torch.bool)
     world_from_grid = sample.rsu_grids[0].world_from_grid if sample.rsu_grids else None
-    for i, (view, image) in enumerate(list(zip(views, rsu_images, strict=True))[:n_max]):
-        rsu_t[i] = image_tensor(image, size)
-        rsu_k[i] = torch.from_numpy(scaled_intrinsics(view, size)).float()
-        rsu_e[i] = torch.from_numpy((view.camera.camera_from_world @ world_from_grid).as_matrix()).float()
-        mask[i] = True
+    rsu = rsu_inputs(views, rsu_images, world_from_grid, cfg)
     grid_from_ego = (
         (world_from_grid.inverse() @ sample.ego_pose).as_matrix() if world_from_grid else np.eye(4)
     )
     return Encoded(
-        front=image_tensor(front_image, size),
-        front_intrinsics=torch.from_numpy(scaled_intrinsics(sample.front, size)).float(),
-        cam_from_ego=torch.from_numpy(sample.camera_from_ego.as_matrix()).float(),
-        rsu_images=rsu_t,
-        rsu_intrinsics=rsu_k,
-        rsu_cam_from_grid=rsu_e,
-        rsu_mask=mask,
+        **front_inputs(sample, front_image, cfg),
+        **rsu,
         grid_from_ego=torch.from_numpy(grid_from_ego).float(),
-        rsu_present=bool(mask.any()),
+        rsu_present=bool(rsu["rsu_mask"].any()),
         target=targets_of(sample.gt, cfg.ego_bev.to_grid(), cfg.decoder.points),
         token=sample.token,
     )

@@ -20,6 +20,7 @@ from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
 from shared.training.train import forward_batch, pick_device, to_device
 from shared.viz import sample_figure
+from shared.wire import CodecSpec, decode_tensor, encode_tensor
 
 SHOW_SCORE = 0.3  # pictures draw predictions above this confidence; metrics use all top-k
 
@@ -46,9 +47,14 @@ def run_evaluation(
     device: str | None = None,
     limit: int | None = None,
     progress: bool = True,
+    codec: CodecSpec | None = None,
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
-    and a few PNGs into out_dir; returns the metrics (with timing)."""
+    and a few PNGs into out_dir; returns the metrics (with timing).
+
+    codec: send every RSU message through this wire codec (encode -> bytes -> decode), as the
+    deployed system does; the metrics then carry the measured bytes per message.
+    """
     dev = pick_device(device)
     model, meta = load_model(checkpoint, dev)
     cfg = model.cfg
@@ -57,12 +63,22 @@ def run_evaluation(
     indices = list(range(len(view)))[:limit]
     loader = DataLoader(torch.utils.data.Subset(view, indices), batch_size=4, collate_fn=collate)
     preds, gts, compute_s = [], [], 0.0
+    wire_bytes: list[int] = []
+
+    def through_codec(message: torch.Tensor) -> torch.Tensor:
+        out = []
+        for item in message.cpu().numpy():
+            data, spec = encode_tensor(item, codec)
+            wire_bytes.append(len(data))
+            out.append(decode_tensor(data, spec, item.shape))
+        return torch.from_numpy(np.stack(out)).to(message.device)
+
     grid = cfg.ego_bev.to_grid()
     with torch.no_grad():
         for batch in tqdm(loader, disable=not progress, desc=f"evaluate {mode}", unit="batch"):
             batch = to_device(batch, dev)
             start = time.perf_counter()
-            out = forward_batch(model, batch)[-1]
+            out = forward_batch(model, batch, through_codec if codec is not None else None)[-1]
             compute_s += time.perf_counter() - start
             for token, items in zip(
                 batch["tokens"], decode_predictions(out["pred_logits"], out["pred_points"], grid), strict=True
@@ -75,6 +91,9 @@ def run_evaluation(
     metrics["mode"] = mode
     metrics["checkpoint"] = str(checkpoint)
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
+    if codec is not None:
+        metrics["codec"] = codec.model_dump(mode="json")
+        metrics["payload_bytes_per_message"] = round(float(np.mean(wire_bytes)), 1) if wire_bytes else 0.0
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out_dir / "predictions.json", frames_json(preds))
     write_json_atomic(out_dir / "gt.json", frames_json(gts))

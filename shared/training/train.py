@@ -9,6 +9,7 @@ the exact batch where a killed run stopped.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -53,8 +54,13 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return out
 
 
-def forward_batch(model: V2IHD, batch: dict) -> list[dict[str, Tensor]]:
-    """Both halves on one machine: the RSU half only for the items that have roadside images."""
+def forward_batch(
+    model: V2IHD, batch: dict, link: Callable[[Tensor], Tensor] | None = None
+) -> list[dict[str, Tensor]]:
+    """Both halves on one machine: the RSU half only for the items that have roadside images.
+
+    link: what happens to the RSU message on its way (e.g. a codec round trip), (B, C'+1, H, W) in and out.
+    """
     present = batch["rsu_present"]
     args = (batch["front"], batch["front_intrinsics"], batch["cam_from_ego"])
     if not bool(present.any()):
@@ -66,6 +72,8 @@ def forward_batch(model: V2IHD, batch: dict) -> list[dict[str, Tensor]]:
         batch["rsu_cam_from_grid"][idx],
         batch["rsu_mask"][idx],
     )
+    if link is not None:
+        part = link(part)
     message = part.new_zeros((len(present), *part.shape[1:]))
     message[idx] = part
     return model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
@@ -110,8 +118,13 @@ def train(
     save_every: int = 200,
     progress: bool = True,
     command: str = "",
-) -> Path:
-    """Train and return the path of the exported model (``out_dir/model.pt``)."""
+    stop_after: int | None = None,
+) -> Path | None:
+    """Train and return the path of the exported model (``out_dir/model.pt``).
+
+    max_steps shortens the whole schedule; stop_after interrupts it (as a kill would, after a
+    checkpoint) without changing it, and returns None.
+    """
     t = cfg.train
     torch.manual_seed(t.seed)
     dev = pick_device(device)
@@ -182,11 +195,14 @@ def train(
                 history.append({"step": step, **shown})
             if step % save_every == 0:
                 checkpoint()
-            if step >= total:
+            if step >= total or (stop_after is not None and step >= stop_after):
                 break
         if step_in_epoch >= steps_per_epoch:
             epoch, step_in_epoch = epoch + 1, 0
         checkpoint()
+        if stop_after is not None and step >= stop_after:
+            bar.close()
+            return None
     bar.close()
     meta = {
         "command": command,

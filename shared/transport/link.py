@@ -23,6 +23,7 @@ Model (:meth:`EmulatedLink.schedule`), one FIFO serializer per link:
 from __future__ import annotations
 
 import asyncio
+import inspect
 import math
 import random
 from collections.abc import Awaitable, Callable
@@ -220,7 +221,7 @@ class LinkSender:
                     await asyncio.sleep(delay)
                 self.late_s_max = max(self.late_s_max, loop.time() - deliver_at)
                 result = publish_fn(payload)
-                if asyncio.iscoroutine(result):
+                if inspect.isawaitable(result):
                     await result
                 self.published += 1
             except asyncio.CancelledError:

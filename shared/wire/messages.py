@@ -109,6 +109,9 @@ class BevHeader(WireModel):
     world_from_grid: PoseSpec
     codec: CodecSpec
     shape: Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=3, max_length=3)]
+    stages_ms: Annotated[dict[str, float], Field(max_length=32)] = Field(
+        default_factory=dict, description="optional RSU-side stage durations (load, encode, codec) in ms"
+    )
 
     @model_validator(mode="after")
     def _shape_matches_grid(self) -> BevHeader:

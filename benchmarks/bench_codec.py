@@ -1,0 +1,78 @@
+"""What the codec costs in accuracy and saves in bytes (goal: <= 40 KB a frame, mAP within 1.0
+of uncompressed features).
+
+Evaluates a V&I checkpoint on a val split with every RSU message sent through each codec
+setting (encode -> bytes -> decode, exactly as on the wire), side by side in one run.
+
+    python -m benchmarks.bench_codec --checkpoint checkpoints/tiny-vi.pt --data data/tiny [--limit 120]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from benchmarks.common import record
+from shared.training.evaluate import run_evaluation
+from shared.wire import CodecSpec
+
+SETTINGS = {
+    "fp32": CodecSpec(quant="fp32", compression="none"),
+    "fp16+zstd": CodecSpec(quant="fp16", compression="zstd"),
+    "int8+zstd": CodecSpec(quant="int8", compression="zstd"),
+    "int8+sparse0.3+zstd": CodecSpec(quant="int8", sparse_threshold=0.3, compression="zstd"),
+    "int8+sparse0.5+zstd": CodecSpec(quant="int8", sparse_threshold=0.5, compression="zstd"),
+    "fp16+sparse0.5+lz4": CodecSpec(quant="fp16", sparse_threshold=0.5, compression="lz4"),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=Path("checkpoints/tiny-vi.pt"))
+    parser.add_argument("--data", type=Path, default=Path("data/tiny"))
+    parser.add_argument(
+        "--limit", type=int, default=120, help="val samples (the same ones for every setting)"
+    )
+    args = parser.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, spec in SETTINGS.items():
+            m = run_evaluation(
+                args.checkpoint,
+                args.data,
+                "vi",
+                Path(tmp) / name,
+                pictures=0,
+                limit=args.limit,
+                progress=False,
+                codec=spec,
+            )
+            rows.append(
+                {
+                    "setting": name,
+                    "codec": spec.model_dump(mode="json"),
+                    "mAP": round(m["mAP"], 2),
+                    "payload_bytes": m["payload_bytes_per_message"],
+                }
+            )
+            print(f"{name:<22} {m['payload_bytes_per_message'] / 1e3:8.1f} KB/message   mAP {m['mAP']:6.2f}")
+    base = rows[0]["mAP"]
+    for r in rows:
+        r["mAP_drop"] = round(base - r["mAP"], 2)
+        r["meets_goal"] = r["payload_bytes"] <= 40_000 and r["mAP_drop"] <= 1.0
+    path = record(
+        "codec",
+        {
+            "checkpoint": str(args.checkpoint),
+            "data": str(args.data),
+            "samples": args.limit,
+            "goal": "<= 40 KB per message and mAP within 1.0 of fp32",
+            "rows": rows,
+        },
+    )
+    print(f"recorded {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,111 @@
+"""The running system per link profile and codec: bytes/frame, Mbps, FPS (compute and end to end),
+latency and online mAP, measured by real RSU and vehicle processes over Zenoh on loopback.
+
+Each row is one `launch` of a router, one RSU and one V&I vehicle (sync mode) on the same drive.
+The measured link stage is checked against its physical limit: bytes / bandwidth + latency.
+
+    python -m benchmarks.bench_system --checkpoint checkpoints/tiny-vi.pt [--frames 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import tempfile
+from pathlib import Path
+
+from benchmarks.common import record
+from shared.data.synthetic.config import load_config
+from shared.data.synthetic.generate import generate
+from shared.launch import RsuSpec, Scenario, VehicleSpec, launch
+from shared.transport.link import get_profile
+from shared.wire import CodecSpec
+
+PROFILES = ["ideal", "dsrc-6mbps", "dsrc-27mbps", "cv2x", "lte", "5g"]
+CODECS = {
+    "fp16+zstd": CodecSpec(quant="fp16", compression="zstd"),
+    "int8+zstd": CodecSpec(quant="int8", compression="zstd"),
+    "int8+sparse0.5+zstd": CodecSpec(quant="int8", sparse_threshold=0.5, compression="zstd"),
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def row(profile: str, codec: str, report: dict) -> dict:
+    link = report["latency_ms"]["stages"].get("link", {})
+    prof = get_profile(profile)
+    nbytes = report["bandwidth"]["bytes_per_message"]
+    limit_ms = (
+        nbytes * 8 / (prof.bandwidth_mbps * 1e6) * 1e3 if prof.bandwidth_mbps else 0.0
+    ) + prof.latency_ms
+    return {
+        "profile": profile,
+        "codec": codec,
+        "frames": report["frames"],
+        "frames_with_rsu": report["frames_with_rsu"],
+        "bytes_per_message": nbytes,
+        "mbps": report["bandwidth"]["mbps"],
+        "fps_compute": report["fps"]["compute"],
+        "fps_end_to_end": report["fps"]["end_to_end"],
+        "latency_p50_ms": report["latency_ms"]["p50"],
+        "latency_p99_ms": report["latency_ms"]["p99"],
+        "link_p50_ms": link.get("p50"),
+        "link_physical_limit_ms": round(limit_ms, 2),
+        "received": report["rsu_messages"]["received"],
+        "used": report["rsu_messages"]["used"],
+        "mAP": round(report["accuracy"]["mAP"], 2),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=Path("checkpoints/tiny-vi.pt"))
+    parser.add_argument("--frames", type=int, default=16, help="frames in the replayed drive")
+    parser.add_argument("--profiles", nargs="+", default=PROFILES)
+    args = parser.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data"
+        cfg = load_config(
+            "demo",
+            seed=303,
+            frames_per_sequence=args.frames,
+            train_samples=3 * args.frames,
+            val_samples=args.frames,
+        )
+        generate(cfg, data, progress=False)
+        for profile in args.profiles:
+            for name, spec in CODECS.items():
+                sc = Scenario(
+                    name=f"{profile}-{name}",
+                    data=data,
+                    checkpoint=args.checkpoint,
+                    port=free_port(),
+                    start_delay_s=10,
+                    rsus=[RsuSpec(sequence="int000_d000", link=profile, codec=spec)],
+                    vehicles=[VehicleSpec(sequence="int000_d000", sync="sync", deadline_ms=400)],
+                )
+                summary = launch(sc, Path(tmp) / sc.name)
+                report = summary["vehicles"][0]
+                if "error" in report:
+                    print(f"{sc.name}: {report['error']}")
+                    continue
+                r = row(profile, name, report)
+                rows.append(r)
+                print(
+                    f"{profile:<12}{name:<22}{r['bytes_per_message'] / 1e3:7.1f} KB {r['mbps']:7.3f} Mbps "
+                    f"FPS {r['fps_compute']:5.1f}/{r['fps_end_to_end']:5.1f}  lat {r['latency_p50_ms']:6.0f}/"
+                    f"{r['latency_p99_ms']:6.0f} ms  link {r['link_p50_ms']} "
+                    f"(limit {r['link_physical_limit_ms']})"
+                    f"  used {r['used']}/{r['frames']}  mAP {r['mAP']:.1f}"
+                )
+    path = record("system", {"checkpoint": str(args.checkpoint), "frames": args.frames, "rows": rows})
+    print(f"recorded {path}")
+
+
+if __name__ == "__main__":
+    main()

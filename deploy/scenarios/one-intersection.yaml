@@ -1,0 +1,14 @@
+# One RSU and one vehicle on the same drive, through one router on loopback.
+name: one-intersection
+data: demo_out/data
+checkpoint: checkpoints/tiny-vi.pt
+region: demo
+port: 7447
+start_delay_s: 10
+rsus:
+  - sequence: int000_d000
+    link: dsrc-6mbps
+    codec: {quant: int8, compression: zstd, sparse_threshold: null}
+vehicles:
+  - sequence: int000_d000
+    sync: sync

@@ -1,0 +1,184 @@
+"""`v2i rsu`: replay one intersection's roadside cameras, run the roadside half of the model,
+encode and publish BEV messages over Zenoh through an emulated radio link.
+
+The loop runs on asyncio (uvloop); the network and the codec run off the loop in one worker
+thread, so the Zenoh callbacks (meta queries) are never blocked by inference.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import torch
+import uvloop
+import zenoh
+
+from roadside_unit.config import RsuConfig
+from shared.data.loader import V2IDataset
+from shared.data.replay import ReplayClock, default_sequence, now_us, sequence_samples
+from shared.data.sample import Sample
+from shared.io import write_json_atomic
+from shared.model.inputs import rsu_inputs
+from shared.training.checkpoint import load_model
+from shared.transport.bridge import declare_alive, serve_queryable
+from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key
+from shared.transport.link import LinkSender, get_profile
+from shared.transport.session import open_session
+from shared.wire import (
+    BevHeader,
+    CameraSpec,
+    GridSpec,
+    HeartbeatHeader,
+    MetaHeader,
+    PoseSpec,
+    encode_message,
+    encode_tensor,
+)
+
+
+class Rsu:
+    def __init__(self, cfg: RsuConfig) -> None:
+        self.cfg = cfg
+        torch.set_num_threads(cfg.threads)
+        self.ds = V2IDataset(cfg.data, split=cfg.split)
+        self.sequence = cfg.sequence or default_sequence(self.ds)
+        self.samples = sequence_samples(self.ds, self.sequence)
+        first = self.samples[0]
+        if not first.roadside or not first.rsu_grids:
+            raise ValueError(f"{cfg.data}: sequence '{self.sequence}' has no roadside cameras")
+        self.grid_info = first.rsu_grids[0]
+        self.rsu_id = cfg.rsu_id or self.grid_info.rsu_id
+        self.model, _ = load_model(cfg.checkpoint)
+        self.grid = GridSpec.of(self.model.cfg.rsu_bev.to_grid())
+        self.world_from_grid = PoseSpec.of(self.grid_info.world_from_grid)
+        self.stats: dict[str, list[float] | int] = {
+            "load_ms": [],
+            "encode_ms": [],
+            "codec_ms": [],
+            "bytes": [],
+        }
+        self.counts = {"published": 0, "lost_on_link": 0, "dropped_backlog": 0}
+
+    def meta_bytes(self, parameters: str = "") -> bytes:
+        cams = [
+            CameraSpec(
+                name=r.view.name,
+                width=r.view.camera.width,
+                height=r.view.camera.height,
+                intrinsics=r.view.camera.intrinsics.tolist(),
+                camera_from_world=PoseSpec.of(r.view.camera.camera_from_world),
+            )
+            for r in self.samples[0].roadside
+        ]
+        header = MetaHeader(
+            rsu_id=self.rsu_id,
+            region=self.cfg.region,
+            grid=self.grid,
+            world_from_grid=self.world_from_grid,
+            cameras=cams,
+            model_id=str(self.cfg.checkpoint.name),
+            codec=self.cfg.codec,
+            rate_hz=10.0,
+        )
+        return encode_message("meta", header)
+
+    def encode_frame(self, sample: Sample, seq: int) -> bytes:
+        """Cameras -> model -> codec -> message bytes (runs in the worker thread)."""
+        t0 = time.perf_counter()
+        views = [r.view for r in sample.roadside]
+        images = [self.ds.load_image(v) for v in views]
+        x = rsu_inputs(views, images, self.grid_info.world_from_grid, self.model.cfg)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            message = self.model.encode_rsu(
+                *(x[k][None] for k in ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask"))
+            )
+        tensor = message[0].numpy().astype(np.float32)
+        t2 = time.perf_counter()
+        payload, spec = encode_tensor(tensor, self.cfg.codec)
+        t3 = time.perf_counter()
+        stages = {"load": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3, "codec": (t3 - t2) * 1e3}
+        for name, ms in stages.items():
+            self.stats[f"{name}_ms"].append(round(ms, 3))
+        header = BevHeader(
+            rsu_id=self.rsu_id,
+            seq=seq,
+            capture_ts_us=sample.roadside[0].view.timestamp_us,
+            send_ts_us=now_us(),
+            grid=self.grid,
+            world_from_grid=self.world_from_grid,
+            codec=spec,
+            shape=list(tensor.shape),
+            stages_ms=stages,
+        )
+        data = encode_message("bev", header, payload)
+        self.stats["bytes"].append(len(data))
+        return data
+
+    async def run(self) -> None:
+        cfg = self.cfg
+        loop = asyncio.get_running_loop()
+        worker = ThreadPoolExecutor(1)
+        clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
+        session = open_session(cfg.zenoh_config, connect=cfg.connect)
+        try:
+            pub = session.declare_publisher(bev_key(cfg.region, self.rsu_id), **block_qos())
+            beat = session.declare_publisher(heartbeat_key(cfg.region, self.rsu_id))
+            queryable = serve_queryable(session, meta_key(cfg.region, self.rsu_id), self.meta_bytes)
+            token = declare_alive(session, alive_key(cfg.region, self.rsu_id))
+            sender = LinkSender.for_profile(get_profile(cfg.link), seed=cfg.seed)
+            period_s = 0.1
+            for seq, sample in enumerate(self.samples):
+                capture = sample.roadside[0].view.timestamp_us
+                await clock.sleep_until(capture)
+                if sender.backlog_s() > period_s:  # rate control at the source: the link is behind
+                    self.counts["dropped_backlog"] += 1
+                    continue
+                data = await loop.run_in_executor(worker, self.encode_frame, sample, seq)
+                delivered = await sender.send(data, pub.put)
+                self.counts["published" if delivered is not None else "lost_on_link"] += 1
+                status = HeartbeatHeader(
+                    rsu_id=self.rsu_id,
+                    seq=seq,
+                    ts_us=now_us(),
+                    status="ok",
+                    stats={k: float(v) for k, v in self.counts.items()},
+                )
+                beat.put(encode_message("heartbeat", status))
+            await sender.drain()
+            await sender.aclose()
+            token.undeclare()
+            queryable.undeclare()
+        finally:
+            session.close()
+            worker.shutdown(wait=False)
+        self.write_stats()
+
+    def write_stats(self) -> None:
+        if self.cfg.stats is None:
+            return
+        summary = {
+            "rsu_id": self.rsu_id,
+            "sequence": self.sequence,
+            "frames": len(self.samples),
+            **self.counts,
+        }
+        for key in ("load_ms", "encode_ms", "codec_ms", "bytes"):
+            values = np.array(self.stats[key], dtype=float)
+            summary[key] = {
+                "mean": float(values.mean()) if len(values) else 0.0,
+                "p50": float(np.percentile(values, 50)) if len(values) else 0.0,
+            }
+        write_json_atomic(self.cfg.stats, summary, indent=2)
+
+
+def block_qos() -> dict:
+    """Large frames: BLOCK congestion control (DROP loses whole frames under any pressure)."""
+    return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.DATA_HIGH}
+
+
+def run_rsu(cfg: RsuConfig) -> None:
+    uvloop.run(Rsu(cfg).run())

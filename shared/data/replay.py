@@ -1,0 +1,58 @@
+"""Replaying a recorded drive in real time: which samples, and when each one "happens".
+
+Both the RSU and the vehicle replay the same sequence (one drive through one
+intersection). A shared wall-clock start (``start_wall_us``) maps sensor time to wall time:
+wall(t) = start_wall_us + (t - t0) / speed, with t0 the first ego capture of the sequence.
+Roadside clocks in the data may be a few ms off the ego clock, as in real V2X.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+
+from shared.data.format import DatasetError
+from shared.data.loader import V2IDataset
+from shared.data.sample import Sample
+
+
+def now_us() -> int:
+    return time.time_ns() // 1000
+
+
+def sequence_samples(ds: V2IDataset, sequence: str) -> list[Sample]:
+    """The samples of one drive, in capture order."""
+    picked = sorted((s for s in ds if s.sequence == sequence), key=lambda s: s.timestamp_us)
+    if not picked:
+        sequences = sorted({ds[i].sequence for i in range(min(len(ds), 200))})[:8]
+        raise DatasetError(f"{ds.root}: no samples in sequence '{sequence}' (e.g. {sequences})")
+    return picked
+
+
+def default_sequence(ds: V2IDataset, intersection: str | None = None) -> str:
+    """The first sequence (of an intersection, if given) in the dataset's index order."""
+    for i in range(len(ds)):
+        sample = ds[i]
+        if intersection is None or sample.intersection == intersection:
+            return sample.sequence
+    raise DatasetError(f"{ds.root}: no samples of intersection '{intersection}'")
+
+
+@dataclass(frozen=True)
+class ReplayClock:
+    """Maps sensor time to wall time for a replay; speed 0 means as fast as possible."""
+
+    start_wall_us: int
+    t0_sensor_us: int
+    speed: float = 1.0
+
+    def wall_us(self, sensor_us: int) -> int:
+        if self.speed <= 0:
+            return self.start_wall_us
+        return self.start_wall_us + int((sensor_us - self.t0_sensor_us) / self.speed)
+
+    async def sleep_until(self, sensor_us: int) -> None:
+        delay = (self.wall_us(sensor_us) - now_us()) / 1e6
+        if delay > 0:
+            await asyncio.sleep(delay)

@@ -1,0 +1,177 @@
+"""`v2i launch SCENARIO.yaml`: a router, RSUs and vehicles as separate OS processes, one summary.
+
+Every process is started with ``subprocess`` (never forked after a Zenoh session is open),
+given the same replay start time, and its report collected when it finishes.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.data.replay import now_us
+from shared.io import write_json_atomic
+from shared.wire import CodecSpec
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class RsuSpec(Strict):
+    sequence: str
+    link: str = "ideal"
+    codec: CodecSpec = CodecSpec()
+
+
+class VehicleSpec(Strict):
+    sequence: str
+    sync: Literal["sync", "async"] = "sync"
+    use_rsu: bool = True
+    deadline_ms: float = 300.0
+    staleness_ms: float = 600.0
+
+
+class Scenario(Strict):
+    name: str
+    data: Path
+    checkpoint: Path
+    region: str = "demo"
+    port: int = Field(7447, ge=1024, le=65535, description="router port on 127.0.0.1")
+    start_delay_s: float = Field(10.0, ge=0, description="time for every process to load its model")
+    speed: float = 1.0
+    timeout_s: float = 300.0
+    rsus: list[RsuSpec] = Field(default_factory=list)
+    vehicles: list[VehicleSpec] = Field(min_length=1)
+
+
+def load_scenario(path: Path, **overrides: object) -> Scenario:
+    try:
+        raw = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: cannot read scenario ({exc})") from None
+    raw.update({k: v for k, v in overrides.items() if v is not None})
+    return Scenario(**raw)
+
+
+def cli(*args: object) -> list[str]:
+    return [sys.executable, "-m", "shared.cli", *map(str, args)]
+
+
+def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
+    """Run the scenario; returns the summary (also written to out/summary.json)."""
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{sc.port}"
+    logs: list = []
+
+    def start(name: str, argv: list[str]) -> subprocess.Popen:
+        log = (out / f"{name}.log").open("w")
+        logs.append(log)
+        return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
+
+    router = start("router", cli("router", "--listen", endpoint))
+    time.sleep(1.5)
+    start_us = now_us() + int(sc.start_delay_s * 1e6)
+    common = [
+        "--data",
+        sc.data,
+        "--checkpoint",
+        sc.checkpoint,
+        "--region",
+        sc.region,
+        "--connect",
+        endpoint,
+        "--start-wall-us",
+        start_us,
+        "--speed",
+        sc.speed,
+    ]
+    rsus = []
+    for i, r in enumerate(sc.rsus):
+        codec = ["--quant", r.codec.quant, "--compression", r.codec.compression]
+        if r.codec.sparse_threshold is not None:
+            codec += ["--sparse", r.codec.sparse_threshold]
+        rsus.append(
+            start(
+                f"rsu{i}",
+                cli(
+                    "rsu",
+                    *common,
+                    "--sequence",
+                    r.sequence,
+                    "--link",
+                    r.link,
+                    *codec,
+                    "--stats",
+                    out / f"rsu{i}.json",
+                ),
+            )
+        )
+    vehicles = []
+    for i, v in enumerate(sc.vehicles):
+        flags = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
+        if not v.use_rsu:
+            flags.append("--no-rsu")
+        vehicles.append(
+            start(
+                f"vehicle{i}",
+                cli("vehicle", *common, "--sequence", v.sequence, *flags, "--out", out / f"vehicle{i}"),
+            )
+        )
+    deadline = time.time() + sc.timeout_s + sc.start_delay_s
+    codes = []
+    try:
+        for p in vehicles:
+            codes.append(p.wait(timeout=max(1.0, deadline - time.time())))
+        for p in rsus:
+            p.wait(timeout=max(1.0, deadline - time.time()))
+    except subprocess.TimeoutExpired:
+        codes.append("timeout")
+    finally:
+        for p in [*vehicles, *rsus, router]:
+            if p.poll() is None:
+                p.terminate()
+        for p in [*vehicles, *rsus, router]:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for log in logs:
+            log.close()
+    summary = {"scenario": sc.name, "exit_codes": codes, "vehicles": [], "rsus": []}
+    for i in range(len(sc.vehicles)):
+        path = out / f"vehicle{i}" / "report.json"
+        summary["vehicles"].append(
+            json.loads(path.read_text()) if path.is_file() else {"error": f"no {path}"}
+        )
+    for i in range(len(sc.rsus)):
+        path = out / f"rsu{i}.json"
+        summary["rsus"].append(json.loads(path.read_text()) if path.is_file() else {"error": f"no {path}"})
+    write_json_atomic(out / "summary.json", summary, indent=2)
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    head = (
+        f"{'vehicle':<10}{'frames':>7}{'w/ RSU':>8}{'FPS cmp':>9}{'FPS e2e':>9}{'lat p50':>9}{'lat p99':>9}"
+    )
+    head += f"{'KB/msg':>8}{'Mbps':>8}{'mAP':>7}"
+    lines = [f"scenario {summary['scenario']}", head, "-" * len(head)]
+    for i, r in enumerate(summary["vehicles"]):
+        if "error" in r:
+            lines.append(f"vehicle{i:<3} {r['error']}")
+            continue
+        lines.append(
+            f"{'vehicle' + str(i):<10}{r['frames']:>7}{r['frames_with_rsu']:>8}{r['fps']['compute']:>9.2f}"
+            f"{r['fps']['end_to_end']:>9.2f}{r['latency_ms']['p50']:>9.1f}{r['latency_ms']['p99']:>9.1f}"
+            f"{r['bandwidth']['bytes_per_message'] / 1e3:>8.1f}{r['bandwidth']['mbps']:>8.3f}"
+            f"{r['accuracy']['mAP']:>7.1f}"
+        )
+    return "\n".join(lines)

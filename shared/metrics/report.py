@@ -1,0 +1,88 @@
+"""The vehicle's run report: frames, FPS, latency by stage, bandwidth, RSU message fate, accuracy.
+
+fps.compute counts only the vehicle's own work (front camera -> BEV -> fusion -> map);
+fps.end_to_end is communication-aware: frames / the time they took including waiting for
+and decoding RSU messages (the rate a back-to-back replay would reach).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from shared.metrics.score import format_table
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": 0.0, "p99": 0.0, "mean": 0.0}
+    arr = np.asarray(values, dtype=float)
+    return {
+        "p50": round(float(np.percentile(arr, 50)), 3),
+        "p99": round(float(np.percentile(arr, 99)), 3),
+        "mean": round(float(arr.mean()), 3),
+    }
+
+
+def build_report(
+    frames: list[dict],
+    received: int,
+    rejected: Counter,
+    dropped_stale: int,
+    message_bytes: list[int],
+    duration_s: float,
+    accuracy: dict,
+) -> dict:
+    n = len(frames)
+    used = sum(f["used_rsu"] for f in frames)
+    stale_frames = sum(f["stale"] and not f["used_rsu"] for f in frames)
+    stage_names = sorted({k for f in frames for k in f.get("stages", {})})
+    return {
+        "frames": n,
+        "fps": {
+            "compute": round(n / max(sum(f["compute_ms"] for f in frames) / 1e3, 1e-9), 2),
+            "end_to_end": round(n / max(sum(f["frame_ms"] for f in frames) / 1e3, 1e-9), 2),
+        },
+        "latency_ms": {
+            **percentiles([f["e2e_ms"] for f in frames]),
+            "stages": {
+                k: percentiles([f["stages"][k] for f in frames if k in f.get("stages", {})])
+                for k in stage_names
+            },
+        },
+        "bandwidth": {
+            "bytes_per_message": round(float(np.mean(message_bytes)), 1) if message_bytes else 0.0,
+            "mbps": round(sum(message_bytes) * 8 / max(duration_s, 1e-9) / 1e6, 4),
+        },
+        "rsu_messages": {
+            "received": received + dropped_stale,
+            "used": used,
+            "stale": stale_frames + dropped_stale,
+            "rejected": dict(rejected),
+        },
+        "feature_age_ms": percentiles([f["feature_age_ms"] for f in frames if "feature_age_ms" in f]),
+        "frames_with_rsu": used,
+        "duration_s": round(duration_s, 2),
+        "accuracy": accuracy,
+    }
+
+
+def format_report(report: dict) -> str:
+    lat, bw, msgs = report["latency_ms"], report["bandwidth"], report["rsu_messages"]
+    lines = [
+        f"frames {report['frames']}  (with RSU features: {report['frames_with_rsu']})",
+        f"FPS  compute {report['fps']['compute']:.2f}   end-to-end {report['fps']['end_to_end']:.2f}",
+        f"latency ms  p50 {lat['p50']:.1f}   p99 {lat['p99']:.1f}",
+    ]
+    for name, s in lat["stages"].items():
+        lines.append(f"   {name:<14} p50 {s['p50']:8.2f}   p99 {s['p99']:8.2f}")
+    lines += [
+        f"bandwidth  {bw['bytes_per_message']:.0f} B/message   {bw['mbps']:.3f} Mbps",
+        f"RSU messages  received {msgs['received']}  used {msgs['used']}  stale {msgs['stale']}  "
+        f"rejected {sum(msgs['rejected'].values())} {msgs['rejected'] or ''}",
+        f"feature age ms  p50 {report['feature_age_ms']['p50']:.1f}   "
+        f"p99 {report['feature_age_ms']['p99']:.1f}",
+        format_table(report["accuracy"]),
+    ]
+    return "\n".join(lines)

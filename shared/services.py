@@ -1,0 +1,140 @@
+"""`v2i router`, `v2i rsu`, `v2i vehicle`: the processes of a deployment, one per command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from shared.wire import CodecSpec
+
+
+def fail(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """A zenoh-python session in router mode (there is no zenohd on PyPI); runs until signalled."""
+    from shared.transport.session import TransportConfigError, open_session
+
+    try:
+        session = open_session(args.config, mode="router", listen=args.listen)
+    except TransportConfigError as exc:
+        return fail(str(exc))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"router up, listening on {args.listen or 'the config endpoints'}", flush=True)
+    stop.wait()
+    session.close()
+    return 0
+
+
+def codec_from(args: argparse.Namespace) -> CodecSpec:
+    return CodecSpec(quant=args.quant, sparse_threshold=args.sparse, compression=args.compression)
+
+
+def cmd_rsu(args: argparse.Namespace) -> int:
+    from roadside_unit.config import RsuConfig
+    from roadside_unit.service import run_rsu
+
+    try:
+        cfg = RsuConfig(
+            data=args.data,
+            checkpoint=args.checkpoint,
+            sequence=args.sequence,
+            region=args.region,
+            rsu_id=args.rsu_id,
+            zenoh_config=args.zenoh_config,
+            connect=args.connect,
+            codec=codec_from(args),
+            link=args.link,
+            speed=args.speed,
+            start_wall_us=args.start_wall_us,
+            stats=args.stats,
+            threads=args.threads,
+        )
+        run_rsu(cfg)
+    except (ValidationError, ValueError, OSError) as exc:
+        return fail(str(exc).splitlines()[0])
+    return 0
+
+
+def cmd_vehicle(args: argparse.Namespace) -> int:
+    from vehicle_client.config import VehicleConfig
+    from vehicle_client.service import run_vehicle
+
+    try:
+        cfg = VehicleConfig(
+            data=args.data,
+            checkpoint=args.checkpoint,
+            sequence=args.sequence,
+            region=args.region,
+            zenoh_config=args.zenoh_config,
+            connect=args.connect,
+            sync=args.sync,
+            deadline_ms=args.deadline_ms,
+            staleness_ms=args.staleness_ms,
+            use_rsu=not args.no_rsu,
+            speed=args.speed,
+            start_wall_us=args.start_wall_us,
+            out=args.out,
+            report=args.report,
+            threads=args.threads,
+        )
+        report = run_vehicle(cfg)
+    except (ValidationError, ValueError, OSError) as exc:
+        return fail(str(exc).splitlines()[0])
+    if args.print_json:
+        print(json.dumps(report))
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="dataset folder to replay")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--sequence", help="drive to replay (default: the first)")
+    p.add_argument("--region", default="demo")
+    p.add_argument("--zenoh-config", type=Path, help="json5 session config (deploy/zenoh/*.json5)")
+    p.add_argument("--connect", nargs="+", help="router endpoints, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--speed", type=float, default=1.0, help="1 = recorded rate, 0 = as fast as possible")
+    p.add_argument("--start-wall-us", type=int, help="shared replay start (the launcher sets it)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+
+
+def add_service_parsers(sub: argparse._SubParsersAction) -> None:
+    router = sub.add_parser("router", help="run a Zenoh router (a zenoh-python session in router mode)")
+    router.add_argument("--config", type=Path, help="json5 config (default deploy/zenoh/router.json5 values)")
+    router.add_argument("--listen", nargs="+", help="endpoints, e.g. tcp/127.0.0.1:7447")
+    router.set_defaults(func=cmd_router)
+
+    rsu = sub.add_parser("rsu", help="roadside unit: replay RSU cameras, encode BEV, publish")
+    _common(rsu)
+    rsu.add_argument("--rsu-id")
+    rsu.add_argument("--quant", choices=["fp32", "fp16", "int8"], default="fp16")
+    rsu.add_argument("--sparse", type=float, help="send only cells with confidence >= this (0-1)")
+    rsu.add_argument("--compression", choices=["none", "zstd", "lz4"], default="zstd")
+    rsu.add_argument(
+        "--link", default="ideal", help="link profile: ideal, dsrc-6mbps, dsrc-27mbps, cv2x, lte, 5g"
+    )
+    rsu.add_argument("--stats", type=Path, help="write stage timings here at exit")
+    rsu.set_defaults(func=cmd_rsu)
+
+    veh = sub.add_parser(
+        "vehicle", help="vehicle: replay the front camera, fuse RSU features, decode the map"
+    )
+    _common(veh)
+    veh.add_argument("--sync", choices=["sync", "async"], default="sync")
+    veh.add_argument("--deadline-ms", type=float, default=300.0)
+    veh.add_argument("--staleness-ms", type=float, default=600.0)
+    veh.add_argument("--no-rsu", action="store_true", help="vehicle-only")
+    veh.add_argument("--out", type=Path, default=Path("vehicle_out"))
+    veh.add_argument("--report", type=Path, help="report JSON (default OUT/report.json)")
+    veh.add_argument("--print-json", action="store_true")
+    veh.set_defaults(func=cmd_vehicle)

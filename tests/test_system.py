@@ -1,0 +1,113 @@
+"""The system end to end: router, RSU and vehicles as real processes over Zenoh on loopback,
+with the shipped tiny checkpoint on intersections it never saw."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from shared.data.replay import now_us
+from shared.data.synthetic.config import load_config
+from shared.data.synthetic.generate import generate
+from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch
+from shared.wire import CodecSpec
+
+CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
+SEQUENCE = "int000_d000"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def unseen(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Fresh intersections (another seed than training), one 12-frame drive each."""
+    out = tmp_path_factory.mktemp("unseen")
+    cfg = load_config("demo", seed=202, frames_per_sequence=12, train_samples=36, val_samples=12)
+    generate(cfg, out, workers=1, progress=False)
+    return out
+
+
+def frames(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
+    scenario = Scenario(
+        name="vi-vs-v",
+        data=unseen,
+        checkpoint=CHECKPOINT,
+        port=free_port(),
+        start_delay_s=12,
+        timeout_s=120,
+        rsus=[
+            RsuSpec(sequence=SEQUENCE, link="dsrc-27mbps", codec=CodecSpec(quant="fp16", compression="zstd"))
+        ],
+        vehicles=[
+            VehicleSpec(sequence=SEQUENCE, sync="async"),
+            VehicleSpec(sequence=SEQUENCE, use_rsu=False),
+        ],
+    )
+    summary = launch(scenario, tmp_path)
+    assert summary["exit_codes"] == [0, 0], (tmp_path / "vehicle0.log").read_text()[-2000:]
+    vi, v = summary["vehicles"]
+    assert vi["frames"] == v["frames"] == 12
+    assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0
+    assert vi["bandwidth"]["bytes_per_message"] > 1000
+    assert vi["accuracy"]["mAP"] > v["accuracy"]["mAP"], (vi["accuracy"]["mAP"], v["accuracy"]["mAP"])
+    for key in ("fps", "latency_ms", "bandwidth", "rsu_messages", "feature_age_ms", "accuracy"):
+        assert key in vi
+
+
+def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    start = now_us() + 12_000_000
+    common = [
+        "--data",
+        unseen,
+        "--checkpoint",
+        CHECKPOINT,
+        "--connect",
+        endpoint,
+        "--start-wall-us",
+        start,
+        "--sequence",
+        SEQUENCE,
+    ]
+    procs = [subprocess.Popen(cli("router", "--listen", endpoint), stdout=subprocess.DEVNULL)]
+    try:
+        time.sleep(1.0)
+        rsu = subprocess.Popen(cli("rsu", *common), stdout=subprocess.DEVNULL)
+        vehicle = subprocess.Popen(
+            cli("vehicle", *common, "--sync", "async", "--staleness-ms", "600", "--out", tmp_path),
+            stdout=subprocess.DEVNULL,
+        )
+        procs += [rsu, vehicle]
+        out = tmp_path / "frames.jsonl"
+        deadline = time.time() + 60
+        while time.time() < deadline and (not out.is_file() or len(out.read_text().splitlines()) < 5):
+            time.sleep(0.05)
+        rsu.kill()
+        killed_at = now_us()
+        assert vehicle.wait(timeout=60) == 0, "the vehicle keeps producing frames and exits cleanly"
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=10)
+    got = frames(tmp_path / "frames.jsonl")
+    assert len(got) == 12, "one map per frame, RSU or not"
+    assert any(f["rsu"] is not None for f in got[:5]), "fused while the RSU was up"
+    # frames captured (wall time) more than the staleness budget after the kill are vehicle-only
+    first_ts = got[0]["ts_us"]
+    late = [f for f in got if start + (f["ts_us"] - first_ts) > killed_at + 600_000]
+    assert late and all(f["rsu"] is None for f in late)
+    assert all(len(f["vectors"]) > 0 for f in got)

@@ -1,0 +1,70 @@
+"""Training, exact resume, checkpoints and evaluation, on a tiny model and the small dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from shared.metrics.score import score_files
+from shared.model.config import load_model_config
+from shared.training.checkpoint import CheckpointError, load_model, read
+from shared.training.evaluate import run_evaluation
+from shared.training.train import train
+
+TINY = {
+    "image_size": (64, 96),
+    "ego_bev": {"front": 30, "rear": 30, "left": 15, "right": 15, "resolution": 2.0},
+    "rsu_bev": {"front": 40, "rear": 40, "left": 40, "right": 40, "resolution": 4.0},
+    "backbone": {"channels": 16},
+    "decoder": {"instances": 4, "points": 4, "layers": 2, "ffn": 32, "heads": 2},
+    "train": {"epochs": 2, "batch_size": 2, "warmup_steps": 2},
+}
+
+
+def tiny_cfg():
+    return load_model_config("tiny", overrides=TINY)
+
+
+def weights(path: Path) -> dict[str, torch.Tensor]:
+    return read(path)["model"]
+
+
+def test_resume_continues_exactly(small_dataset: Path, tmp_path: Path) -> None:
+    cfg = tiny_cfg()
+    straight = train(cfg, small_dataset, tmp_path / "a", max_steps=4, save_every=1, progress=False)
+    assert (
+        train(cfg, small_dataset, tmp_path / "b", max_steps=4, stop_after=2, progress=False) is None
+    )  # killed
+    resumed = train(
+        cfg, small_dataset, tmp_path / "b", max_steps=4, resume=True, save_every=1, progress=False
+    )
+    assert read(tmp_path / "b" / "last.pt")["step"] == 4
+    a, b = weights(straight), weights(resumed)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], msg=f"{key} differs after resume")
+
+
+def test_evaluate_writes_scoreable_predictions(small_dataset: Path, tmp_path: Path) -> None:
+    ckpt = train(tiny_cfg(), small_dataset, tmp_path / "run", max_steps=2, progress=False)
+    model, meta = load_model(ckpt)
+    assert meta["steps"] == 2 and model.cfg.decoder.instances == 4
+    metrics = run_evaluation(ckpt, small_dataset, "vi", tmp_path / "eval", pictures=1, progress=False)
+    assert set(metrics["classes"]) == {"ped_crossing", "divider", "stop_line"} and metrics["frames"] == 3
+    assert list(tmp_path.joinpath("eval").glob("*.png")), "comparison pictures are written"
+    rescored = score_files(tmp_path / "eval" / "predictions.json", tmp_path / "eval" / "gt.json")
+    assert rescored["mAP"] == pytest.approx(metrics["mAP"])
+    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["mode"] == "vi"
+
+
+def test_bad_checkpoints_are_named(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="missing"):
+        load_model(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        load_model(tmp_path / "junk.pt")
+    torch.save({"hello": 1}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a V2I-HD checkpoint"):
+        load_model(tmp_path / "other.pt")
