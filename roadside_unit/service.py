@@ -17,12 +17,11 @@ import uvloop
 import zenoh
 
 from roadside_unit.config import RsuConfig
-from shared.data.loader import V2IDataset
-from shared.data.replay import ReplayClock, default_sequence, now_us, sequence_samples
+from shared.data.replay import ReplayClock, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.model.inputs import rsu_inputs
-from shared.training.checkpoint import load_model
+from shared.node import load_node
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key
 from shared.transport.link import LinkSender, get_profile
@@ -42,16 +41,12 @@ from shared.wire import (
 class Rsu:
     def __init__(self, cfg: RsuConfig) -> None:
         self.cfg = cfg
-        torch.set_num_threads(cfg.threads)
-        self.ds = V2IDataset(cfg.data, split=cfg.split)
-        self.sequence = cfg.sequence or default_sequence(self.ds)
-        self.samples = sequence_samples(self.ds, self.sequence)
+        self.ds, self.sequence, self.samples, self.model = load_node(cfg)
         first = self.samples[0]
         if not first.roadside or not first.rsu_grids:
             raise ValueError(f"{cfg.data}: sequence '{self.sequence}' has no roadside cameras")
         self.grid_info = first.rsu_grids[0]
         self.rsu_id = cfg.rsu_id or self.grid_info.rsu_id
-        self.model, _ = load_model(cfg.checkpoint)
         self.grid = GridSpec.of(self.model.cfg.rsu_bev.to_grid())
         self.world_from_grid = PoseSpec.of(self.grid_info.world_from_grid)
         self.stats: dict[str, list[float] | int] = {

@@ -9,7 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from shared.wire import CodecSpec
 
@@ -36,31 +36,19 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
-def codec_from(args: argparse.Namespace) -> CodecSpec:
-    return CodecSpec(quant=args.quant, sparse_threshold=args.sparse, compression=args.compression)
+def config_from(schema: type[BaseModel], args: argparse.Namespace, **extra: object) -> BaseModel:
+    """The process config from the command line: every option named like a config field."""
+    values = {k: getattr(args, k) for k in schema.model_fields if getattr(args, k, None) is not None}
+    return schema(**values, **extra)
 
 
 def cmd_rsu(args: argparse.Namespace) -> int:
     from roadside_unit.config import RsuConfig
     from roadside_unit.service import run_rsu
 
+    codec = CodecSpec(quant=args.quant, sparse_threshold=args.sparse, compression=args.compression)
     try:
-        cfg = RsuConfig(
-            data=args.data,
-            checkpoint=args.checkpoint,
-            sequence=args.sequence,
-            region=args.region,
-            rsu_id=args.rsu_id,
-            zenoh_config=args.zenoh_config,
-            connect=args.connect,
-            codec=codec_from(args),
-            link=args.link,
-            speed=args.speed,
-            start_wall_us=args.start_wall_us,
-            stats=args.stats,
-            threads=args.threads,
-        )
-        run_rsu(cfg)
+        run_rsu(config_from(RsuConfig, args, codec=codec))
     except (ValidationError, ValueError, OSError) as exc:
         return fail(str(exc).splitlines()[0])
     return 0
@@ -71,24 +59,7 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     from vehicle_client.service import run_vehicle
 
     try:
-        cfg = VehicleConfig(
-            data=args.data,
-            checkpoint=args.checkpoint,
-            sequence=args.sequence,
-            region=args.region,
-            zenoh_config=args.zenoh_config,
-            connect=args.connect,
-            sync=args.sync,
-            deadline_ms=args.deadline_ms,
-            staleness_ms=args.staleness_ms,
-            use_rsu=not args.no_rsu,
-            speed=args.speed,
-            start_wall_us=args.start_wall_us,
-            out=args.out,
-            report=args.report,
-            threads=args.threads,
-        )
-        report = run_vehicle(cfg)
+        report = run_vehicle(config_from(VehicleConfig, args, use_rsu=not args.no_rsu))
     except (ValidationError, ValueError, OSError) as exc:
         return fail(str(exc).splitlines()[0])
     if args.print_json:

@@ -15,15 +15,14 @@ import numpy as np
 import torch
 import uvloop
 
-from shared.data.loader import V2IDataset
-from shared.data.replay import ReplayClock, default_sequence, now_us, sequence_samples
+from shared.data.replay import ReplayClock, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.report import build_report, format_report
 from shared.model.inputs import front_inputs
 from shared.model.predict import decode_predictions
-from shared.training.checkpoint import load_model
+from shared.node import load_node
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
 from shared.transport.keys import region_wildcard, rsu_of_key
 from shared.transport.session import open_session
@@ -35,11 +34,7 @@ from vehicle_client.rsu_feed import RsuFeed, RsuFrame
 class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
-        torch.set_num_threads(cfg.threads)
-        self.ds = V2IDataset(cfg.data, split=cfg.split)
-        self.sequence = cfg.sequence or default_sequence(self.ds)
-        self.samples = sequence_samples(self.ds, self.sequence)
-        self.model, _ = load_model(cfg.checkpoint)
+        self.ds, self.sequence, self.samples, self.model = load_node(cfg)
         self.grid = self.model.cfg.ego_bev.to_grid()
         self.frames: list[dict] = []  # per-frame measurements for the report
         self.preds: list[FrameVectors] = []

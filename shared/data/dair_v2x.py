@@ -51,6 +51,7 @@ Vec3 = Annotated[list[Num], Field(min_length=3, max_length=3)]
 
 class Loose(BaseModel):
     """DAIR files carry many keys we do not use: extra keys are allowed and ignored."""
+
     model_config = ConfigDict(extra="ignore")
 
 
@@ -98,6 +99,7 @@ class CameraExtrinsicCalib(RigidCalib):
 
 class Offset(Loose):
     """A world-frame (delta_x, delta_y) correction in metres; DAIR writes "" for none."""
+
     delta_x: Num | Literal[""] = 0.0
     delta_y: Num | Literal[""] = 0.0
 
@@ -217,8 +219,10 @@ def find_hdmap(map_dir: Path, intersection: str) -> Path:
     n = int((re.findall(r"\d+", intersection) or ["-1"])[-1])
     hits = sorted(p for p in map_dir.glob("*hdmap*.json") if re.fullmatch(rf".*hdmap0*{n}\.json", p.name))
     if len(hits) != 1:
-        raise DatasetError(f"{map_dir}: no single HD map for intersection '{intersection}' (looked for "
-                           f"{intersection}.json, *hdmap{n}.json; found {[p.name for p in hits]})")
+        raise DatasetError(
+            f"{map_dir}: no single HD map for intersection '{intersection}' (looked for "
+            f"{intersection}.json, *hdmap{n}.json; found {[p.name for p in hits]})"
+        )
     return hits[0]
 
 
@@ -245,15 +249,17 @@ class _Side:
         by_path = fields[0].endswith("_path")
         hit = self.by_path.get(posixpath.normpath(value)) if by_path else self.by_key.get(value)
         if hit is None:
-            raise DatasetError(f"{coop}: pair {i} field '{fields[0]}': no {side} frame {value!r} in "
-                               f"{self.info}")
+            raise DatasetError(
+                f"{coop}: pair {i} field '{fields[0]}': no {side} frame {value!r} in {self.info}"
+            )
         return hit
 
     def calib(self, frame: SideFrame, field: str, schema: type[Any]) -> Any:
         path = self.dir / getattr(frame, field)
         if not path.is_file():
-            raise DatasetError(f"{path}: calibration file is missing (field '{field}' of frame '{frame.key}' "
-                               f"in {self.info})")
+            raise DatasetError(
+                f"{path}: calibration file is missing (field '{field}' of frame '{frame.key}' in {self.info})"
+            )
         return read_model(path, schema)
 
     def view(self, frame: SideFrame, name: str, extrinsic: str, world_from: Pose) -> tuple[CameraView, Pose]:
@@ -261,8 +267,9 @@ class _Side:
         intr: IntrinsicCalib = self.calib(frame, "calib_camera_intrinsic_path", IntrinsicCalib)
         image = self.dir / frame.image_path
         if not image.is_file():
-            raise DatasetError(f"{image}: image file is missing (field 'image_path' of frame '{frame.key}' "
-                               f"in {self.info})")
+            raise DatasetError(
+                f"{image}: image file is missing (field 'image_path' of frame '{frame.key}' in {self.info})"
+            )
         width, height = intr.width, intr.height
         if not (width and height):
             pixels = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
@@ -310,20 +317,31 @@ def _read(root: Path, bev: BevGrid, map_dir: Path | None, split: str) -> tuple[l
         t = world_from_vl.translation
         grid = grids.setdefault(loc, RsuGrid(loc, RSU_GRID, Pose.planar(t[0], t[1], world_from_vl.yaw)))
         ego_elements = [MapElement(e.cls, world_to_ego_plane(e.points, ego_pose)) for e in world_maps[loc]]
-        samples.append(Sample(
-            token=re.sub(r"[^A-Za-z0-9_.-]", "_", f"{veh.key}_{inf.key}"), intersection=loc,
-            sequence=pair.vehicle_sequence or veh.sequence_id or veh.batch_id or "",
-            frame=int(veh.key) if veh.key.isdigit() else i, split=split, ego_pose=ego_pose,
-            camera_from_ego=camera_from_ego, front=front, roadside=[RoadsideView(loc, roadside)],
-            rsu_grids=[grid], bev=bev, gt=clip_elements(ego_elements, bev.x_range, bev.y_range)))
+        samples.append(
+            Sample(
+                token=re.sub(r"[^A-Za-z0-9_.-]", "_", f"{veh.key}_{inf.key}"),
+                intersection=loc,
+                sequence=pair.vehicle_sequence or veh.sequence_id or veh.batch_id or "",
+                frame=int(veh.key) if veh.key.isdigit() else i,
+                split=split,
+                ego_pose=ego_pose,
+                camera_from_ego=camera_from_ego,
+                front=front,
+                roadside=[RoadsideView(loc, roadside)],
+                rsu_grids=[grid],
+                bev=bev,
+                gt=clip_elements(ego_elements, bev.x_range, bev.y_range),
+            )
+        )
     tokens = [s.token for s in samples]
     if len(set(tokens)) != len(tokens):
         raise DatasetError(f"{coop}: frame pair '{max(tokens, key=tokens.count)}' is listed more than once")
     return samples, world_maps
 
 
-def read_dair_v2x(root: Path, bev: BevGrid | None = None, map_dir: Path | None = None,
-                  split: str = "val") -> list[Sample]:
+def read_dair_v2x(
+    root: Path, bev: BevGrid | None = None, map_dir: Path | None = None, split: str = "val"
+) -> list[Sample]:
     """Each cooperative pair as a Sample in ``split``; map_dir defaults to root/maps, bev to BevGrid()."""
     return _read(root, bev or BevGrid(), map_dir, split)[0]
 
@@ -338,12 +356,19 @@ def _camera_fields(view: CameraView, out_dir: Path, token: str) -> dict:
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     shutil.copyfile(view.image_path, out_dir / image)
     cam = view.camera
-    return dict(name=view.name, image=image, timestamp_us=view.timestamp_us, width=cam.width,
-                height=cam.height, intrinsics=cam.intrinsics.tolist())
+    return dict(
+        name=view.name,
+        image=image,
+        timestamp_us=view.timestamp_us,
+        width=cam.width,
+        height=cam.height,
+        intrinsics=cam.intrinsics.tolist(),
+    )
 
 
-def convert_dair_v2x(root: Path, out_dir: Path, bev: BevGrid | None = None, map_dir: Path | None = None,
-                     split: str = "val") -> int:
+def convert_dair_v2x(
+    root: Path, out_dir: Path, bev: BevGrid | None = None, map_dir: Path | None = None, split: str = "val"
+) -> int:
     """Write a DAIR-V2X folder in our on-disk format (index.json last); returns the number of samples."""
     bev = bev or BevGrid()
     samples, world_maps = _read(root, bev, map_dir, split)
@@ -351,28 +376,64 @@ def convert_dair_v2x(root: Path, out_dir: Path, bev: BevGrid | None = None, map_
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise DatasetError(f"{out_dir}: output folder is not empty")
     for s in samples:
-        front = fmt.FrontCameraModel(**_camera_fields(s.front, out_dir, s.token),
-                                     camera_from_ego=fmt.PoseModel.of(s.camera_from_ego))
-        roadside = [fmt.RoadsideCameraModel(**_camera_fields(r.view, out_dir, s.token), rsu_id=r.rsu_id,
-                                            camera_from_world=fmt.PoseModel.of(r.view.camera.camera_from_world))
-                    for r in s.roadside]
-        write_json_atomic(out_dir / "samples" / f"{s.token}.json", fmt.SampleFile(
-            token=s.token, intersection=s.intersection, sequence=s.sequence, frame=s.frame, split=s.split,
-            ego_pose=fmt.PoseModel.of(s.ego_pose), front=front, roadside=roadside, gt=_elements(s.gt)))
+        front = fmt.FrontCameraModel(
+            **_camera_fields(s.front, out_dir, s.token), camera_from_ego=fmt.PoseModel.of(s.camera_from_ego)
+        )
+        roadside = [
+            fmt.RoadsideCameraModel(
+                **_camera_fields(r.view, out_dir, s.token),
+                rsu_id=r.rsu_id,
+                camera_from_world=fmt.PoseModel.of(r.view.camera.camera_from_world),
+            )
+            for r in s.roadside
+        ]
+        write_json_atomic(
+            out_dir / "samples" / f"{s.token}.json",
+            fmt.SampleFile(
+                token=s.token,
+                intersection=s.intersection,
+                sequence=s.sequence,
+                frame=s.frame,
+                split=s.split,
+                ego_pose=fmt.PoseModel.of(s.ego_pose),
+                front=front,
+                roadside=roadside,
+                gt=_elements(s.gt),
+            ),
+        )
     for loc, elements in world_maps.items():
-        write_json_atomic(out_dir / "maps" / f"{loc}.json", fmt.MapFile(intersection=loc,
-                                                                       elements=_elements(elements)))
+        write_json_atomic(
+            out_dir / "maps" / f"{loc}.json", fmt.MapFile(intersection=loc, elements=_elements(elements))
+        )
     rsus = {s.intersection: s.rsu_grids for s in samples}  # the same grid list for all its samples
-    intersections = [fmt.IntersectionModel(id=loc, split=split, map=f"maps/{loc}.json", rsus=[fmt.RsuModel(
-        rsu_id=g.rsu_id, grid=fmt.GridModel.of(g.grid), world_from_grid=fmt.PoseModel.of(g.world_from_grid))
-        for g in rsus.get(loc, [])]) for loc in world_maps]
-    write_json_atomic(out_dir / "index.json", fmt.IndexFile(
-        source="dair-v2x",
-        generator={"reader": __name__, "root": str(root), "map_dir": str(map_dir or Path(root) / "maps")},
-        bev=fmt.GridModel.of(bev),
-        intersections=intersections,
-        samples=[fmt.SampleRef(token=s.token, split=s.split, path=f"samples/{s.token}.json")
-                 for s in samples]))
+    intersections = [
+        fmt.IntersectionModel(
+            id=loc,
+            split=split,
+            map=f"maps/{loc}.json",
+            rsus=[
+                fmt.RsuModel(
+                    rsu_id=g.rsu_id,
+                    grid=fmt.GridModel.of(g.grid),
+                    world_from_grid=fmt.PoseModel.of(g.world_from_grid),
+                )
+                for g in rsus.get(loc, [])
+            ],
+        )
+        for loc in world_maps
+    ]
+    write_json_atomic(
+        out_dir / "index.json",
+        fmt.IndexFile(
+            source="dair-v2x",
+            generator={"reader": __name__, "root": str(root), "map_dir": str(map_dir or Path(root) / "maps")},
+            bev=fmt.GridModel.of(bev),
+            intersections=intersections,
+            samples=[
+                fmt.SampleRef(token=s.token, split=s.split, path=f"samples/{s.token}.json") for s in samples
+            ],
+        ),
+    )
     return len(samples)
 
 

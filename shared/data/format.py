@@ -14,7 +14,8 @@ from typing import Annotated, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from shared.geometry import BevGrid, PinholeCamera, Pose
+from shared.geometry import PinholeCamera, Pose
+from shared.geometry.bev import BevGridModel
 from shared.io import read_text
 from shared.map_elements import MapClass, MapElement
 
@@ -47,21 +48,7 @@ class PoseModel(Strict):
         return PoseModel(**pose.to_dict())
 
 
-class GridModel(Strict):
-    front: float
-    rear: float
-    left: float
-    right: float
-    resolution: float = Field(gt=0)
-
-    def to_grid(self) -> BevGrid:
-        return BevGrid(**self.model_dump())
-
-    @staticmethod
-    def of(grid: BevGrid) -> GridModel:
-        return GridModel(
-            front=grid.front, rear=grid.rear, left=grid.left, right=grid.right, resolution=grid.resolution
-        )
+GridModel = BevGridModel
 
 
 class CameraModel(Strict):

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from shared.geometry.pose import Pose
 
@@ -114,6 +115,26 @@ class BevGrid:
                 [-self.rear, -self.right],
                 [self.front, -self.right],
             ]
+        )
+
+
+class BevGridModel(BaseModel):
+    """A BevGrid as configs and files spell it (metres, metres per cell)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    front: float
+    rear: float
+    left: float
+    right: float
+    resolution: float = Field(gt=0)
+
+    def to_grid(self) -> BevGrid:
+        return BevGrid(self.front, self.rear, self.left, self.right, self.resolution)
+
+    @staticmethod
+    def of(grid: BevGrid) -> BevGridModel:
+        return BevGridModel(
+            front=grid.front, rear=grid.rear, left=grid.left, right=grid.right, resolution=grid.resolution
         )
 
 

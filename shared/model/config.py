@@ -12,22 +12,14 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.geometry import BevGrid
+from shared.geometry.bev import BevGridModel
 
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class GridConfig(Strict):
-    front: float
-    rear: float
-    left: float
-    right: float
-    resolution: float = Field(gt=0)
-
-    def to_grid(self) -> BevGrid:
-        return BevGrid(self.front, self.rear, self.left, self.right, self.resolution)
+GridConfig = BevGridModel
 
 
 class BackboneConfig(Strict):

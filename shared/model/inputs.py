@@ -122,21 +122,21 @@ def encode(
     )
 
 
+BATCH_TENSORS = (
+    "front",
+    "front_intrinsics",
+    "cam_from_ego",
+    "rsu_images",
+    "rsu_intrinsics",
+    "rsu_cam_from_grid",
+    "rsu_mask",
+    "grid_from_ego",
+)
+
+
 def collate(items: list[Encoded]) -> dict:
     """Stack encoded samples; targets stay a list (each has its own number of elements)."""
-    stack = {
-        name: torch.stack([getattr(it, name) for it in items])
-        for name in (
-            "front",
-            "front_intrinsics",
-            "cam_from_ego",
-            "rsu_images",
-            "rsu_intrinsics",
-            "rsu_cam_from_grid",
-            "rsu_mask",
-            "grid_from_ego",
-        )
-    }
+    stack = {name: torch.stack([getattr(it, name) for it in items]) for name in BATCH_TENSORS}
     stack["rsu_present"] = torch.tensor([it.rsu_present for it in items])
     stack["targets"] = [it.target for it in items]
     stack["tokens"] = [it.token for it in items]

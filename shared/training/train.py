@@ -20,24 +20,12 @@ from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
 from shared.model.config import ModelConfig
-from shared.model.inputs import collate
+from shared.model.inputs import BATCH_TENSORS, collate
 from shared.model.losses import SetCriterion
 from shared.model.matcher import HungarianMatcher
 from shared.model.v2i_hd import V2IHD, build_model
 from shared.training.checkpoint import FORMAT, export, read, save_atomic
 from shared.training.data import MapDataset
-
-BATCH_TENSORS = (
-    "front",
-    "front_intrinsics",
-    "cam_from_ego",
-    "rsu_images",
-    "rsu_intrinsics",
-    "rsu_cam_from_grid",
-    "rsu_mask",
-    "grid_from_ego",
-    "rsu_present",
-)
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -48,7 +36,7 @@ def pick_device(name: str | None = None) -> torch.device:
 
 def to_device(batch: dict, device: torch.device) -> dict:
     out = dict(batch)
-    for k in BATCH_TENSORS:
+    for k in (*BATCH_TENSORS, "rsu_present"):
         out[k] = batch[k].to(device, non_blocking=True)
     out["targets"] = [{k: v.to(device) for k, v in t.items()} for t in batch["targets"]]
     return out

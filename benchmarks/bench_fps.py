@@ -1,0 +1,113 @@
+"""Vehicle-side compute FPS: front camera -> ego BEV -> fusion with an RSU message -> map decoder
+-> vector map, batch 1, and the RSU side (cameras -> message) next to it.
+
+    python -m benchmarks.bench_fps [--presets tiny paper-r18] [--device cuda] [--iters 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from benchmarks.common import record
+from shared.geometry import Pose
+from shared.geometry.pose import camera_from_body_mount
+from shared.model.config import ModelConfig, load_model_config
+from shared.model.predict import decode_predictions
+from shared.model.v2i_hd import build_model
+
+
+def inputs(cfg: ModelConfig, device: torch.device, rsu_cams: int = 2) -> dict:
+    h, w = cfg.image_size
+    f = 0.5 * w / 0.7  # ~70 deg horizontal field of view
+    k = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]], device=device)
+    front = camera_from_body_mount(Pose.from_xyz_ypr(1.6, 0.0, 1.5, 0.0, 0.03))
+    pole = camera_from_body_mount(Pose.from_xyz_ypr(-15.0, 5.0, 8.0, -0.3, 0.5))
+    n = cfg.max_rsu_cameras
+    mask = torch.zeros(1, n, dtype=torch.bool, device=device)
+    mask[0, :rsu_cams] = True
+
+    def mat(p: Pose) -> torch.Tensor:
+        return torch.tensor(p.as_matrix(), dtype=torch.float32, device=device)
+
+    return {
+        "front": torch.randn(1, 3, h, w, device=device),
+        "front_intrinsics": k[None],
+        "cam_from_ego": mat(front)[None],
+        "rsu_images": torch.randn(1, n, 3, h, w, device=device),
+        "rsu_intrinsics": k.expand(1, n, 3, 3),
+        "rsu_cam_from_grid": mat(pole).expand(1, n, 4, 4),
+        "rsu_mask": mask,
+        "grid_from_ego": mat(Pose.planar(-20.0, 5.0, 0.3))[None],
+    }
+
+
+def timed(fn: Callable[[], None], device: torch.device, iters: int) -> list[float]:
+    times = []
+    for i in range(iters + 3):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= 3:  # warm-up
+            times.append(time.perf_counter() - start)
+    return times
+
+
+def bench(preset: str, device: torch.device, iters: int) -> dict:
+    cfg = load_model_config(preset)
+    model = build_model(cfg).to(device).eval()
+    x = inputs(cfg, device)
+    grid = cfg.ego_bev.to_grid()
+    with torch.no_grad():
+        msg = model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
+
+        def vehicle() -> None:
+            out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], msg, x["grid_from_ego"])[-1]
+            decode_predictions(out["pred_logits"], out["pred_points"], grid)
+
+        def vehicle_only() -> None:
+            out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"])[-1]
+            decode_predictions(out["pred_logits"], out["pred_points"], grid)
+
+        def rsu() -> None:
+            model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
+
+        result = {
+            "preset": preset,
+            "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
+            "threads": torch.get_num_threads(),
+            "image_size": list(cfg.image_size),
+        }
+        for name, fn in (("vehicle_vi", vehicle), ("vehicle_only", vehicle_only), ("rsu_2cams", rsu)):
+            t = statistics.median(timed(fn, device, iters))
+            result[name] = {"ms": round(t * 1e3, 2), "fps": round(1 / t, 2)}
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["tiny"])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--iters", type=int, default=30)
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    rows = [bench(p, device, args.iters) for p in args.presets]
+    for r in rows:
+        print(
+            f"{r['preset']:<10} {r['device']:<12} vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
+            f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
+            f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"
+        )
+    name = "fps" if device.type == "cpu" else "fps_gpu"
+    print(f"recorded {record(name, {'rows': rows, 'paper': 'V&I R18 18.8 FPS on an RTX 3090'})}")
+
+
+if __name__ == "__main__":
+    main()

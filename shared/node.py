@@ -1,0 +1,38 @@
+"""What every replaying process (RSU or vehicle) is told and loads: its drive, model and router."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.data.loader import V2IDataset
+from shared.data.replay import default_sequence, sequence_samples
+from shared.data.sample import Sample
+from shared.model.v2i_hd import V2IHD
+from shared.training.checkpoint import load_model
+
+
+class NodeConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    data: Path = Field(description="dataset folder to replay")
+    checkpoint: Path
+    sequence: str | None = Field(None, description="drive to replay (default: the first one)")
+    split: str | None = None
+    region: str = "demo"
+    zenoh_config: Path | None = Field(None, description="json5 session config (deploy/zenoh/*.json5)")
+    connect: list[str] | None = Field(None, description="router endpoints, overriding the config's")
+    speed: float = Field(1.0, ge=0, description="1 = recorded rate, 0 = as fast as possible")
+    start_wall_us: int | None = Field(None, description="shared replay start; default: now")
+    threads: int = Field(1, ge=1, description="torch threads")
+
+
+def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], V2IHD]:
+    """(dataset, sequence, its samples in capture order, model in eval mode)."""
+    torch.set_num_threads(cfg.threads)
+    ds = V2IDataset(cfg.data, split=cfg.split)
+    sequence = cfg.sequence or default_sequence(ds)
+    model, _ = load_model(cfg.checkpoint)
+    return ds, sequence, sequence_samples(ds, sequence), model
