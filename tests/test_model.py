@@ -8,9 +8,11 @@ import torch
 
 from shared.geometry import BevGrid, PinholeCamera, Pose
 from shared.geometry.pose import camera_from_body_mount
+from shared.map_elements import MapClass, MapElement
 from shared.model.backbone import Backbone
 from shared.model.config import load_model_config
 from shared.model.fusion import RsuWarp
+from shared.model.inputs import rasterize
 from shared.model.predict import decode_predictions
 from shared.model.projection import project_points
 from shared.model.v2i_hd import build_model
@@ -61,6 +63,7 @@ def test_forward_shapes_and_gradients(kind: str, attn: str) -> None:
     assert outs[-1]["pred_logits"].shape == (2, 6, 3)
     pts = outs[-1]["pred_points"]
     assert pts.shape == (2, 6, 5, 2) and bool(((pts >= 0) & (pts <= 1)).all())
+    assert outs[-1]["bev_seg"].shape == (2, 3, 30, 15)
     (outs[-1]["pred_logits"].sum() + pts.sum()).backward()
     assert model.backbone.mix[0].weight.grad is not None and model.compressor.squeeze.weight.grad is not None
 
@@ -142,3 +145,14 @@ def test_decode_predictions_top_k_in_metres() -> None:
     best, score = out[0]
     assert best.cls.value == "divider" and score == pytest.approx(torch.sigmoid(torch.tensor(3.0)).item())
     np.testing.assert_allclose(best.points[[0, -1]], [[0.0, 0.0], [30.0, 0.0]], atol=1e-5)
+
+
+def test_rasterized_lines_land_on_their_cells() -> None:
+    grid = BevGrid(resolution=1.0)
+    divider = MapElement(MapClass.DIVIDER, np.array([[-10.0, 2.5], [20.0, 2.5]]))  # along x at y = 2.5
+    mask = rasterize([divider], grid)
+    assert mask.shape == (3, 60, 30) and mask[MapClass.PED_CROSSING.index].sum() == 0
+    rows, cols = np.nonzero(mask[MapClass.DIVIDER.index])
+    centers = grid.grid_to_metric(np.stack([rows, cols], axis=1))
+    assert np.all(np.abs(centers[:, 1] - 2.5) <= 1.0)
+    assert centers[:, 0].min() <= -9 and centers[:, 0].max() >= 19

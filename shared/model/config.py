@@ -50,6 +50,8 @@ class LossConfig(Strict):
     cls: float = 2.0
     pts: float = 5.0
     dir: float = 0.005
+    seg: float = Field(1.0, ge=0, description="auxiliary BEV line segmentation (0: off)")
+    seg_pos_weight: float = 4.0
 
 
 class TrainConfig(Strict):
@@ -93,7 +95,8 @@ PRESETS: dict[str, dict] = {
         "rsu_bev": {"front": 45, "rear": 45, "left": 45, "right": 45, "resolution": 1.5},
         "bottleneck_channels": 16,
         "decoder": {"instances": 30, "points": 10, "layers": 3, "ffn": 128},
-        "train": {"epochs": 4, "batch_size": 4, "lr": 5e-4},
+        # trained from scratch here (no ImageNet weights offline), so the backbone learns at full rate
+        "train": {"epochs": 5, "batch_size": 4, "lr": 5e-4, "backbone_lr_mult": 1.0},
     },
 }
 

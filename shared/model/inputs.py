@@ -16,7 +16,7 @@ from torch import Tensor
 
 from shared.data.sample import CameraView, Sample
 from shared.geometry import BevGrid, Pose
-from shared.map_elements import MapElement, clip_elements
+from shared.map_elements import CLASSES, MapElement, clip_elements
 from shared.model.config import ModelConfig
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255
@@ -43,10 +43,22 @@ def targets_of(gt: list[MapElement], grid: BevGrid, num_points: int) -> dict[str
     gt = clip_elements(gt, grid.x_range, grid.y_range)  # the model's range may be smaller than the data's
     pts = [np.clip(grid.normalize(e.resampled(num_points)), 0.0, 1.0) for e in gt]
     return {
+        "bev_mask": torch.from_numpy(rasterize(gt, grid)),
         "labels": torch.tensor([e.cls.index for e in gt], dtype=torch.long),
         "points": torch.tensor(np.array(pts), dtype=torch.float32).reshape(len(gt), num_points, 2),
         "closed": torch.tensor([e.closed for e in gt], dtype=torch.bool),
     }
+
+
+def rasterize(elements: list[MapElement], grid: BevGrid) -> np.ndarray:
+    """(K, H, W) float32: 1 on the cells each class's lines cross (crossings by their outline)."""
+    h, w = grid.shape
+    mask = np.zeros((len(CLASSES), h, w), np.uint8)
+    for e in elements:
+        rc = grid.metric_to_grid(e.points[:, :2]) + 0.5  # continuous (row, col), cell edges at integers
+        px = np.round(rc[:, ::-1] * 4).astype(np.int32)  # (col, row) with 2 bits of sub-cell precision
+        cv2.polylines(mask[e.cls.index], [px], e.closed, 1, 1, cv2.LINE_8, shift=2)
+    return mask.astype(np.float32)
 
 
 @dataclass

@@ -47,6 +47,8 @@ class V2IHD(nn.Module):
         self.warp = RsuWarp(cfg.ego_bev.to_grid(), cfg.rsu_bev.to_grid())
         self.fusion = UncertaintyFusion(c)
         self.decoder = MapDecoder(cfg.decoder, c)
+        # dense auxiliary supervision of the fused BEV (as MapTRv2): where each class's lines are
+        self.seg_head = nn.Conv2d(c, 3, 1)
 
     def features(self, images: Tensor) -> Tensor:
         """(B, N, 3, H, W) -> (B, N, C, H/8, W/8)."""
@@ -73,20 +75,25 @@ class V2IHD(nn.Module):
         front (B, 3, H, W), front_intrinsics (B, 3, 3), cam_from_ego (B, 4, 4);
         rsu_message (B, C' + 1, Hr, Wr) or None (vehicle-only / link down), grid_from_ego (B, 4, 4),
         rsu_present (B,) bool: which batch items really have a message.
-        Returns one dict per decoder layer: pred_logits (B, N, K), pred_points (B, N, Nv, 2).
+        Returns one dict per decoder layer: pred_logits (B, N, K), pred_points (B, N, Nv, 2); the last
+        also carries bev_seg (B, K, He, We), the fused BEV's per-class line logits (auxiliary loss).
         """
         ones = front.new_ones(front.shape[0], 1, dtype=bool)
         ego = self.ego_view(
             self.features(front[:, None]), front_intrinsics[:, None], cam_from_ego[:, None], ones
         )
         if rsu_message is None:
-            return self.decoder(self.fusion(ego, None, None, None))
-        features, confidence = rsu_message[:, :-1], rsu_message[:, -1:]
-        warped, valid = self.warp(self.decompressor(features), grid_from_ego)
-        conf, _ = self.warp(confidence, grid_from_ego)
-        if rsu_present is not None:
-            valid = valid * rsu_present.to(valid.dtype)[:, None, None, None]
-        return self.decoder(self.fusion(ego, warped, conf, valid))
+            fused = self.fusion(ego, None, None, None)
+        else:
+            features, confidence = rsu_message[:, :-1], rsu_message[:, -1:]
+            warped, valid = self.warp(self.decompressor(features), grid_from_ego)
+            conf, _ = self.warp(confidence, grid_from_ego)
+            if rsu_present is not None:
+                valid = valid * rsu_present.to(valid.dtype)[:, None, None, None]
+            fused = self.fusion(ego, warped, conf, valid)
+        outputs = self.decoder(fused)
+        outputs[-1]["bev_seg"] = self.seg_head(fused)
+        return outputs
 
 
 def build_model(cfg: ModelConfig) -> V2IHD:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import DataLoader
 from tqdm import tqdm
@@ -65,6 +66,23 @@ def forward_batch(
     message = part.new_zeros((len(present), *part.shape[1:]))
     message[idx] = part
     return model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
+
+
+def bev_seg_loss(logits: Tensor, targets: list[dict], pos_weight: float) -> Tensor:
+    """Auxiliary BCE on the fused BEV's per-class line masks; logits (B, K, He, We)."""
+    mask = torch.stack([t["bev_mask"] for t in targets])
+    weight = torch.tensor(pos_weight, device=logits.device)
+    return F.binary_cross_entropy_with_logits(logits, mask, pos_weight=weight)
+
+
+def total_loss(cfg: ModelConfig, criterion: SetCriterion, outputs: list[dict], targets: list[dict]) -> dict:
+    losses = criterion({**outputs[-1], "aux_outputs": outputs[:-1]}, targets)
+    if cfg.loss.seg > 0:
+        losses["loss_seg"] = cfg.loss.seg * bev_seg_loss(
+            outputs[-1]["bev_seg"], targets, cfg.loss.seg_pos_weight
+        )
+        losses["loss"] = losses["loss"] + losses["loss_seg"]
+    return losses
 
 
 def build_criterion(cfg: ModelConfig) -> SetCriterion:
@@ -167,7 +185,7 @@ def train(
         for batch in loader:
             batch = to_device(batch, dev)
             outputs = forward_batch(model, batch)
-            losses = criterion({**outputs[-1], "aux_outputs": outputs[:-1]}, batch["targets"])
+            losses = total_loss(cfg, criterion, outputs, batch["targets"])
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
@@ -175,7 +193,9 @@ def train(
             scheduler.step()
             step, step_in_epoch = step + 1, step_in_epoch + 1
             shown = {
-                k: round(float(losses[k].detach()), 3) for k in ("loss", "loss_cls", "loss_pts", "loss_dir")
+                k: round(float(losses[k].detach()), 3)
+                for k in ("loss", "loss_cls", "loss_pts", "loss_dir", "loss_seg")
+                if k in losses
             }
             bar.set_postfix(shown)
             bar.update(1)
