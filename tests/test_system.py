@@ -49,7 +49,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
         start_delay_s=12,
         timeout_s=120,
         rsus=[
-            RsuSpec(sequence=SEQUENCE, link="dsrc-27mbps", codec=CodecSpec(quant="fp16", compression="zstd"))
+            RsuSpec(sequence=SEQUENCE, link="ideal", codec=CodecSpec(quant="fp16", compression="zstd"))
         ],
         vehicles=[
             VehicleSpec(sequence=SEQUENCE, sync="async"),

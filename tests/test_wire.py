@@ -28,7 +28,6 @@ from shared.wire import (
     encode_header,
     encode_message,
     encode_tensor,
-    key_expr,
 )
 from shared.wire.codec import keep_mask
 
@@ -239,14 +238,6 @@ def test_header_bytes_are_stable() -> None:
     # Frozen: changing this breaks every signature made over v1 headers.
     golden = "85a67273755f6964a27231a373657101a574735f757302a6737461747573a26f6ba5737461747381a16e03"
     assert encode_header(beat).hex() == golden
-
-
-def test_key_expressions() -> None:
-    assert key_expr("town01", "rsu-int000", "bev") == "v2i/town01/rsu-int000/bev"
-    assert key_expr("town01", "rsu-int000", "alive") == "v2i/town01/rsu-int000/alive"
-    for region in ("a/b", "a*", "", "@admin", "a b"):
-        with pytest.raises(ValueError):
-            key_expr(region, "rsu", "bev")
 
 
 def test_encode_message_errors() -> None:

@@ -4,8 +4,8 @@
     msg = decode_message(data)                       # raises only WireError
     bev = decode_tensor(msg.payload, msg.header.codec, msg.header.shape)
 
-Pure bytes in, bytes out: no Zenoh here. ``key_expr`` spells the key expressions; sessions,
-publishers, queryables and liveliness belong to the RSU and vehicle code.
+Pure bytes in, bytes out: no Zenoh here. Key expressions, sessions, queryables and liveliness
+are in ``shared.transport``.
 """
 
 from shared.wire.codec import DROPPED_LOGIT, CodecSpec, WireError, decode_tensor, encode_tensor
@@ -24,7 +24,6 @@ from shared.wire.messages import (
     decode_message,
     encode_header,
     encode_message,
-    key_expr,
 )
 
 __all__ = [
@@ -47,5 +46,4 @@ __all__ = [
     "encode_header",
     "encode_message",
     "encode_tensor",
-    "key_expr",
 ]

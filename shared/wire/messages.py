@@ -265,13 +265,3 @@ def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
     if kind != "bev" and payload:
         raise WireError("bad_payload", f"'{kind}' messages carry no payload, got {len(payload)} bytes")
     return Decoded(kind, header, payload, auth, header_bytes)  # type: ignore[arg-type]
-
-
-def key_expr(region: str, rsu_id: str, leaf: Literal["bev", "meta", "heartbeat", "alive"]) -> str:
-    """The Zenoh key expression ``v2i/<region>/<rsu_id>/<leaf>`` (alive: the liveliness token)."""
-    for name, value in (("region", region), ("rsu_id", rsu_id)):
-        if not re.fullmatch(KEY_CHUNK, value):
-            raise ValueError(f"{name} '{value}' is not a single Zenoh key chunk (no / * $ ? # @ or spaces)")
-    if leaf not in ("bev", "meta", "heartbeat", "alive"):
-        raise ValueError(f"unknown key leaf '{leaf}'")
-    return f"v2i/{region}/{rsu_id}/{leaf}"
