@@ -6,6 +6,9 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup demo test test-all lint bench clean
 
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q -e '.[dev]'
@@ -23,8 +26,13 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
 
+# Every benchmark; each prints its numbers and records them in benchmarks/results/ (tens of minutes on 2 cores).
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_generator.py
+	$(BIN)/python -m benchmarks.bench_generator
+	$(BIN)/python -m benchmarks.bench_fps
+	$(BIN)/python -m benchmarks.bench_codec
+	$(BIN)/python -m benchmarks.bench_system
+	$(BIN)/python -m benchmarks.bench_attention --repeats 3
 
 clean:
 	rm -rf demo_out .pytest_cache

@@ -3,7 +3,7 @@
 Runs the real `generate` end to end (layout, texture painting, rendering, JPEG, JSON) into a
 temporary folder and times it, for 1 worker and for all cores, side by side.
 
-    python benchmarks/bench_generator.py [--preset tiny] [--train-samples N] [--val-samples N]
+    python -m benchmarks.bench_generator [--preset tiny] [--train-samples N] [--val-samples N]
 """
 
 from __future__ import annotations

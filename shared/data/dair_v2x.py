@@ -1,20 +1,14 @@
-"""Reader for the DAIR-V2X cooperative / V2X-Seq-SPD folder format, and its converter to our format.
+"""Reader turning DAIR-V2X cooperative / V2X-Seq-SPD pairs into Samples, its converter, and ``import-dair``.
 
-Layout: cooperative/data_info.json (pairs: vehicle_frame / infrastructure_frame, else the root-relative
-vehicle_image_path / infrastructure_image_path; system_error_offset); vehicle-side/, infrastructure-side/
-data_info.json (frames: image_path, image_timestamp, calib_*_path, relative to the side's folder); maps/
-hdmap{N}.json (LANE / STOPLINE / CROSSWALK in world coordinates, points as "(x, y)" strings).
-A DAIR ``x_to_y`` file holds p_y = R p_x + t, i.e. the pose y_from_x. The ego frame is the vehicle LiDAR:
+The file schemas live in shared.data.dair_v2x_files. The ego frame is the vehicle LiDAR:
 ego_pose = world_from_lidar = world_from_novatel (novatel_to_world) @ novatel_from_lidar (lidar_to_novatel,
 under "transform"); camera_from_ego = camera_from_lidar (lidar_to_camera); roadside camera_from_world =
 camera_from_virtuallidar @ inverse(world_from_virtuallidar), whose translation gets (delta_x, delta_y, 0)
-added: the pair's system_error_offset, else the virtuallidar_to_world file's relative_error. A *_to_camera
-"rotation" need not be orthonormal (DAIR-V2X-I's are not): K [M | t] is RQ-decomposed into K' [R | t'].
-GT: lane left/right_boundary (else its centerline; is_intersection lanes skipped) -> divider, STOPLINE
-centerline -> stop_line, CROSSWALK polygon -> ped_crossing; projected vertically onto the ego plane, clipped
-to the BEV. RSU grid: one per infrastructure side (rsu_id = intersection_loc), RSU_GRID (50 m each way, 0.5 m
-cells) on the ground under the corrected virtual LiDAR of the first pair using it, x along its heading.
-cam_D is ignored (pinhole); the image size comes from the intrinsics, else from the image.
+added: the pair's system_error_offset, else the virtuallidar_to_world file's relative_error.
+GT: the intersection's HD map elements projected vertically onto the ego plane, clipped to the BEV.
+RSU grid: one per infrastructure side (rsu_id = intersection_loc), RSU_GRID (50 m each way, 0.5 m cells)
+on the ground under the corrected virtual LiDAR of the first pair using it, x along its heading.
+The image size comes from the intrinsics, else from the image.
 """
 
 from __future__ import annotations
@@ -25,205 +19,36 @@ import re
 import shutil
 import sys
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Any
 
 import cv2
 import numpy as np
-import scipy.linalg
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, RootModel, field_validator
+from pydantic import RootModel
 
 from shared.data import format as fmt
+from shared.data.dair_v2x_files import (
+    CameraExtrinsicCalib,
+    CooperativePair,
+    HdMapFile,
+    InfraFrame,
+    IntrinsicCalib,
+    LidarToNovatelCalib,
+    Offset,
+    RigidCalib,
+    SideFrame,
+    VehicleFrame,
+    VirtualLidarToWorldCalib,
+    find_hdmap,
+    hdmap_elements,
+)
 from shared.data.format import DatasetError, read_model
 from shared.data.sample import CameraView, RoadsideView, RsuGrid, Sample
 from shared.geometry import BevGrid, PinholeCamera, Pose
 from shared.io import write_json_atomic
-from shared.map_elements import MapClass, MapElement, clip_elements, drop_closing_vertex
+from shared.map_elements import MapElement, clip_elements
 
 RSU_GRID = BevGrid(front=50.0, rear=50.0, left=50.0, right=50.0, resolution=0.5)
-ROTATION_TOL = 1e-2  # max |R R^T - I| accepted; accepted rotations are snapped to the nearest rotation
 FRONT_CAMERA, ROADSIDE_CAMERA = "front", "roadside"
-_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-
-Num = Annotated[float, Field(allow_inf_nan=False)]
-Ident = Annotated[str, BeforeValidator(lambda v: str(v) if isinstance(v, int) else v)]
-Vec3 = Annotated[list[Num], Field(min_length=3, max_length=3)]
-
-
-class Loose(BaseModel):
-    """DAIR files carry many keys we do not use: extra keys are allowed and ignored."""
-
-    model_config = ConfigDict(extra="ignore")
-
-
-def _flatten_column(v: Any) -> Any:
-    """DAIR writes translations 3x1 ([[x], [y], [z]]); a flat [x, y, z] is accepted too."""
-    column = isinstance(v, list) and all(isinstance(e, list) and len(e) == 1 for e in v)
-    return [e[0] for e in v] if column else v
-
-
-class RigidCalib(Loose):
-    """An ``x_to_y`` extrinsic file: p_y = rotation @ p_x + translation (the pose y_from_x)."""
-
-    rigid: ClassVar[bool] = True
-    rotation: Annotated[list[Vec3], Field(min_length=3, max_length=3)]
-    translation: Annotated[Vec3, BeforeValidator(_flatten_column)]
-
-    @field_validator("rotation")
-    @classmethod
-    def _check_rotation(cls, v: list[list[float]]) -> list[list[float]]:
-        r = np.asarray(v)
-        if cls.rigid and (np.abs(r @ r.T - np.eye(3)).max() > ROTATION_TOL or np.linalg.det(r) <= 0):
-            raise ValueError("not an orthonormal right-handed rotation")
-        if np.linalg.det(r) <= 1e-6 * max(np.abs(r).max(), 1e-12) ** 3:
-            raise ValueError("not an invertible right-handed 3x3 matrix")
-        return v
-
-    def pose(self) -> Pose:
-        """The pose, its rotation snapped to the nearest proper rotation (SVD) so small noise stays valid."""
-        u, _, vt = np.linalg.svd(np.asarray(self.rotation, dtype=np.float64))
-        return Pose(u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt, self.translation)
-
-
-class CameraExtrinsicCalib(RigidCalib):
-    """A ``*_to_camera`` file: its 3x3 need only be invertible, right-handed (DAIR-V2X-I's are not rigid)."""
-
-    rigid: ClassVar[bool] = False
-
-    def pinhole(self, k: np.ndarray) -> tuple[np.ndarray, Pose]:
-        """The projection K [M | t] as K' [R | t'], K' upper triangular (K'[2, 2] = 1), R a rotation."""
-        upper, q = scipy.linalg.rq(k @ np.asarray(self.rotation))
-        d = np.diag(np.sign(np.diag(upper)))
-        k2 = upper @ d
-        return k2 / k2[2, 2], Pose(d @ q, np.linalg.solve(k2, k @ np.asarray(self.translation)))
-
-
-class Offset(Loose):
-    """A world-frame (delta_x, delta_y) correction in metres; DAIR writes "" for none."""
-
-    delta_x: Num | Literal[""] = 0.0
-    delta_y: Num | Literal[""] = 0.0
-
-    def xyz(self) -> np.ndarray:
-        return np.array([float(self.delta_x or 0.0), float(self.delta_y or 0.0), 0.0])
-
-
-class LidarToNovatelCalib(Loose):
-    transform: RigidCalib
-
-
-class VirtualLidarToWorldCalib(RigidCalib):
-    relative_error: Offset | Literal[""] | None = None
-
-
-class IntrinsicCalib(Loose):
-    cam_K: Annotated[list[Num], Field(min_length=9, max_length=9, description="3x3 K, row-major")]
-    cam_D: list[Num] | None = None
-    width: int | None = Field(default=None, gt=0)
-    height: int | None = Field(default=None, gt=0)
-
-
-def _timestamp_us(v: Any) -> Any:
-    if not re.fullmatch(r"\d{16}", str(v).strip()):
-        raise ValueError(f"expected a 16-digit microsecond timestamp, got {v!r}")
-    return int(str(v).strip())
-
-
-class SideFrame(Loose):
-    image_path: str
-    image_timestamp: Annotated[int, BeforeValidator(_timestamp_us)]
-    calib_camera_intrinsic_path: str
-    intersection_loc: str = ""
-    frame_id: Ident | None = None
-    batch_id: Ident | None = None
-    sequence_id: Ident | None = None
-
-    @property
-    def key(self) -> str:
-        """frame_id (V2X-Seq) or the image file stem (DAIR-V2X-C)."""
-        return self.frame_id or Path(self.image_path).stem
-
-
-class VehicleFrame(SideFrame):
-    calib_lidar_to_camera_path: str
-    calib_lidar_to_novatel_path: str
-    calib_novatel_to_world_path: str
-
-
-class InfraFrame(SideFrame):
-    calib_virtuallidar_to_camera_path: str
-    calib_virtuallidar_to_world_path: str
-
-
-class CooperativePair(Loose):
-    vehicle_image_path: str | None = None
-    infrastructure_image_path: str | None = None
-    vehicle_frame: Ident | None = None
-    infrastructure_frame: Ident | None = None
-    vehicle_sequence: Ident | None = None
-    system_error_offset: Offset | Literal[""] | None = None
-
-
-def _to_xy(points: Any) -> Any:
-    """HD map points: "(x, y)" strings as published; [x, y(, z)] lists are accepted too."""
-    if not isinstance(points, list):
-        return points
-    out = []
-    for p in points:
-        nums = _NUMBER.findall(p) if isinstance(p, str) else None
-        if nums is not None and len(nums) < 2:
-            raise ValueError(f"point {p!r} is not '(x, y)'")
-        out.append([float(n) for n in nums[:2]] if nums is not None else p[:2] if isinstance(p, list) else p)
-    return out
-
-
-Polyline = Annotated[list[Annotated[list[Num], Field(min_length=2, max_length=2)]], BeforeValidator(_to_xy)]
-
-
-class HdLane(Loose):
-    centerline: Polyline = Field(default_factory=list)
-    left_boundary: Polyline | None = None
-    right_boundary: Polyline | None = None
-    is_intersection: bool | str | None = None
-
-
-class HdShape(Loose):
-    centerline: Polyline = Field(default_factory=list)  # STOPLINE
-    polygon: Polyline = Field(default_factory=list)  # CROSSWALK
-
-
-class HdMapFile(Loose):
-    LANE: dict[str, HdLane] = Field(default_factory=dict)
-    STOPLINE: dict[str, HdShape] = Field(default_factory=dict)
-    CROSSWALK: dict[str, HdShape] = Field(default_factory=dict)
-
-
-def hdmap_elements(hdmap: HdMapFile) -> list[MapElement]:
-    """World-frame map elements (x, y), in file order: dividers, stop lines, crossings."""
-    out: list[MapElement] = []
-    for lane in hdmap.LANE.values():
-        if str(lane.is_intersection).lower() not in ("true", "1"):
-            bounds = [b for b in (lane.left_boundary, lane.right_boundary) if b] or [lane.centerline]
-            out += [MapElement(MapClass.DIVIDER, line) for line in bounds if len(line) >= 2]
-    out += [MapElement(MapClass.STOP_LINE, s.centerline) for s in hdmap.STOPLINE.values() if s.centerline[1:]]
-    for cw in hdmap.CROSSWALK.values():
-        ring = drop_closing_vertex(np.asarray(cw.polygon, dtype=np.float64))
-        if len(ring) >= 3:
-            out.append(MapElement(MapClass.PED_CROSSING, ring))
-    return out
-
-
-def find_hdmap(map_dir: Path, intersection: str) -> Path:
-    """<loc>.json, else the one *hdmap<N>.json with N the last number in <loc> ("yizhuang10" -> hdmap10)."""
-    if (map_dir / f"{intersection}.json").is_file():
-        return map_dir / f"{intersection}.json"
-    n = int((re.findall(r"\d+", intersection) or ["-1"])[-1])
-    hits = sorted(p for p in map_dir.glob("*hdmap*.json") if re.fullmatch(rf".*hdmap0*{n}\.json", p.name))
-    if len(hits) != 1:
-        raise DatasetError(
-            f"{map_dir}: no single HD map for intersection '{intersection}' (looked for "
-            f"{intersection}.json, *hdmap{n}.json; found {[p.name for p in hits]})"
-        )
-    return hits[0]
 
 
 def world_to_ego_plane(points_xy: np.ndarray, world_from_ego: Pose) -> np.ndarray:
