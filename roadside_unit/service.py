@@ -17,7 +17,8 @@ import uvloop
 import zenoh
 
 from roadside_unit.config import RsuConfig
-from shared.data.replay import ReplayClock, now_us
+from shared.data.format import DatasetError
+from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.model.inputs import rsu_inputs
@@ -33,6 +34,7 @@ from shared.wire import (
     HeartbeatHeader,
     MetaHeader,
     PoseSpec,
+    WireError,
     encode_message,
     encode_tensor,
 )
@@ -55,9 +57,9 @@ class Rsu:
             "codec_ms": [],
             "bytes": [],
         }
-        self.counts = {"published": 0, "lost_on_link": 0, "dropped_backlog": 0}
+        self.counts = {"published": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
 
-    def meta_bytes(self, parameters: str = "") -> bytes:
+    def meta_bytes(self) -> bytes:
         cams = [
             CameraSpec(
                 name=r.view.name,
@@ -80,7 +82,7 @@ class Rsu:
         )
         return encode_message("meta", header)
 
-    def encode_frame(self, sample: Sample, seq: int) -> bytes:
+    def encode_frame(self, sample: Sample, seq: int, capture_wall_us: int) -> bytes:
         """Cameras -> model -> codec -> message bytes (runs in the worker thread)."""
         t0 = time.perf_counter()
         views = [r.view for r in sample.roadside]
@@ -101,7 +103,7 @@ class Rsu:
         header = BevHeader(
             rsu_id=self.rsu_id,
             seq=seq,
-            capture_ts_us=sample.roadside[0].view.timestamp_us,
+            capture_ts_us=capture_wall_us,
             send_ts_us=now_us(),
             grid=self.grid,
             world_from_grid=self.world_from_grid,
@@ -118,21 +120,29 @@ class Rsu:
         loop = asyncio.get_running_loop()
         worker = ThreadPoolExecutor(1)
         clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
+        meta = self.meta_bytes()  # served as is to every query
         session = open_session(cfg.zenoh_config, connect=cfg.connect)
+        sender = LinkSender.for_profile(get_profile(cfg.link), seed=cfg.seed)
+        handles: list = []
         try:
             pub = session.declare_publisher(bev_key(cfg.region, self.rsu_id), **block_qos())
             beat = session.declare_publisher(heartbeat_key(cfg.region, self.rsu_id))
-            queryable = serve_queryable(session, meta_key(cfg.region, self.rsu_id), self.meta_bytes)
-            token = declare_alive(session, alive_key(cfg.region, self.rsu_id))
-            sender = LinkSender.for_profile(get_profile(cfg.link), seed=cfg.seed)
-            period_s = 0.1
+            handles.append(serve_queryable(session, meta_key(cfg.region, self.rsu_id), lambda _params: meta))
+            handles.append(declare_alive(session, alive_key(cfg.region, self.rsu_id)))
             for seq, sample in enumerate(self.samples):
                 capture = sample.roadside[0].view.timestamp_us
                 await clock.sleep_until(capture)
-                if sender.backlog_s() > period_s:  # rate control at the source: the link is behind
+                if sender.backlog_s() > self.period_s:  # rate control at the source: the link is behind
                     self.counts["dropped_backlog"] += 1
                     continue
-                data = await loop.run_in_executor(worker, self.encode_frame, sample, seq)
+                try:
+                    data = await loop.run_in_executor(
+                        worker, self.encode_frame, sample, seq, clock.wall_us(capture)
+                    )
+                except (DatasetError, ValueError, WireError) as exc:  # a bad frame is skipped, not fatal
+                    self.counts["frame_errors"] += 1
+                    print(f"frame {seq} skipped: {str(exc).splitlines()[0]}", flush=True)
+                    continue
                 delivered = await sender.send(data, pub.put)
                 self.counts["published" if delivered is not None else "lost_on_link"] += 1
                 status = HeartbeatHeader(
@@ -144,13 +154,20 @@ class Rsu:
                 )
                 beat.put(encode_message("heartbeat", status))
             await sender.drain()
-            await sender.aclose()
-            token.undeclare()
-            queryable.undeclare()
         finally:
+            await sender.aclose()
+            for handle in reversed(handles):
+                handle.undeclare()
             session.close()
             worker.shutdown(wait=False)
-        self.write_stats()
+            self.write_stats()
+
+    @property
+    def period_s(self) -> float:
+        """Replayed frame period (seconds of wall time) the link must keep up with."""
+        ts = [s.roadside[0].view.timestamp_us for s in self.samples]
+        period = (ts[-1] - ts[0]) / 1e6 / max(len(ts) - 1, 1) if len(ts) > 1 else 0.1
+        return period / self.cfg.speed if self.cfg.speed > 0 else period
 
     def write_stats(self) -> None:
         if self.cfg.stats is None:
@@ -176,4 +193,8 @@ def block_qos() -> dict:
 
 
 def run_rsu(cfg: RsuConfig) -> None:
-    uvloop.run(Rsu(cfg).run())
+    """Replay the drive (SIGTERM stops it cleanly: token withdrawn, session closed, stats written)."""
+    try:
+        uvloop.run(cancel_on_sigterm(Rsu(cfg).run()))
+    except asyncio.CancelledError:
+        print("stopped", flush=True)

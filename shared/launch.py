@@ -77,72 +77,63 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
 
     router = start("router", cli("router", "--listen", endpoint))
-    time.sleep(1.5)
-    start_us = now_us() + int(sc.start_delay_s * 1e6)
-    common = [
-        "--data",
-        sc.data,
-        "--checkpoint",
-        sc.checkpoint,
-        "--region",
-        sc.region,
-        "--connect",
-        endpoint,
-        "--start-wall-us",
-        start_us,
-        "--speed",
-        sc.speed,
-    ]
-    rsus = []
-    for i, r in enumerate(sc.rsus):
-        codec = ["--quant", r.codec.quant, "--compression", r.codec.compression]
-        if r.codec.sparse_threshold is not None:
-            codec += ["--sparse", r.codec.sparse_threshold]
-        rsus.append(
-            start(
-                f"rsu{i}",
-                cli(
-                    "rsu",
-                    *common,
-                    "--sequence",
-                    r.sequence,
-                    "--link",
-                    r.link,
-                    *codec,
-                    "--stats",
-                    out / f"rsu{i}.json",
-                ),
-            )
-        )
-    vehicles = []
-    for i, v in enumerate(sc.vehicles):
-        flags = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
-        if not v.use_rsu:
-            flags.append("--no-rsu")
-        vehicles.append(
-            start(
-                f"vehicle{i}",
-                cli("vehicle", *common, "--sequence", v.sequence, *flags, "--out", out / f"vehicle{i}"),
-            )
-        )
-    deadline = time.time() + sc.timeout_s + sc.start_delay_s
-    codes = []
+    rsus: list[subprocess.Popen] = []
+    vehicles: list[subprocess.Popen] = []
+    codes: list = []
     try:
-        for p in vehicles:
+        time.sleep(1.5)
+        start_us = now_us() + int(sc.start_delay_s * 1e6)
+        common = [
+            "--data",
+            sc.data,
+            "--checkpoint",
+            sc.checkpoint,
+            "--region",
+            sc.region,
+            "--connect",
+            endpoint,
+            "--start-wall-us",
+            start_us,
+            "--speed",
+            sc.speed,
+        ]
+        for i, r in enumerate(sc.rsus):
+            codec = ["--quant", r.codec.quant, "--compression", r.codec.compression]
+            if r.codec.sparse_threshold is not None:
+                codec += ["--sparse", r.codec.sparse_threshold]
+            rsus.append(
+                start(
+                    f"rsu{i}",
+                    cli(
+                        "rsu",
+                        *common,
+                        "--sequence",
+                        r.sequence,
+                        "--link",
+                        r.link,
+                        *codec,
+                        "--stats",
+                        out / f"rsu{i}.json",
+                    ),
+                )
+            )
+        for i, v in enumerate(sc.vehicles):
+            flags = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
+            if not v.use_rsu:
+                flags.append("--no-rsu")
+            vehicles.append(
+                start(
+                    f"vehicle{i}",
+                    cli("vehicle", *common, "--sequence", v.sequence, *flags, "--out", out / f"vehicle{i}"),
+                )
+            )
+        deadline = time.time() + sc.timeout_s + sc.start_delay_s
+        for p in [*vehicles, *rsus]:  # vehicles first: the RSUs finish their drive about when they do
             codes.append(p.wait(timeout=max(1.0, deadline - time.time())))
-        for p in rsus:
-            p.wait(timeout=max(1.0, deadline - time.time()))
     except subprocess.TimeoutExpired:
         codes.append("timeout")
     finally:
-        for p in [*vehicles, *rsus, router]:
-            if p.poll() is None:
-                p.terminate()
-        for p in [*vehicles, *rsus, router]:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all([*vehicles, *rsus, router])
         for log in logs:
             log.close()
     summary = {"scenario": sc.name, "exit_codes": codes, "vehicles": [], "rsus": []}
@@ -156,6 +147,19 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         summary["rsus"].append(json.loads(path.read_text()) if path.is_file() else {"error": f"no {path}"})
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary
+
+
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM (each process then writes its report and closes its session), SIGKILL if it hangs."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 def format_summary(summary: dict) -> str:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ValidationError
 
+from shared.data.format import DatasetError
 from shared.wire import CodecSpec
 
 
@@ -45,22 +46,24 @@ def config_from(schema: type[BaseModel], args: argparse.Namespace, **extra: obje
 def cmd_rsu(args: argparse.Namespace) -> int:
     from roadside_unit.config import RsuConfig
     from roadside_unit.service import run_rsu
+    from shared.training.checkpoint import CheckpointError
 
     codec = CodecSpec(quant=args.quant, sparse_threshold=args.sparse, compression=args.compression)
     try:
         run_rsu(config_from(RsuConfig, args, codec=codec))
-    except (ValidationError, ValueError, OSError) as exc:
+    except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     return 0
 
 
 def cmd_vehicle(args: argparse.Namespace) -> int:
+    from shared.training.checkpoint import CheckpointError
     from vehicle_client.config import VehicleConfig
     from vehicle_client.service import run_vehicle
 
     try:
         report = run_vehicle(config_from(VehicleConfig, args, use_rsu=not args.no_rsu))
-    except (ValidationError, ValueError, OSError) as exc:
+    except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     if args.print_json:
         print(json.dumps(report))

@@ -57,7 +57,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
         ],
     )
     summary = launch(scenario, tmp_path)
-    assert summary["exit_codes"] == [0, 0], (tmp_path / "vehicle0.log").read_text()[-2000:]
+    assert summary["exit_codes"] == [0, 0, 0], (tmp_path / "vehicle0.log").read_text()[-2000:]
     vi, v = summary["vehicles"]
     assert vi["frames"] == v["frames"] == 12
     assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0

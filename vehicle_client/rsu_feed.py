@@ -1,21 +1,25 @@
 """RSU messages as the vehicle sees them: received, validated, matched to its own frames.
 
 Zenoh callbacks only hand bytes to a newest-frame-wins slot; everything else happens on the
-loop. Each message is decoded once; bad ones are rejected and counted by reason.
+loop. Each message is decoded once and kept in a short per-RSU history, so a vehicle that
+runs late still finds the frame matching its capture time. Bad messages are rejected and
+counted by reason; every time is wall-clock microseconds.
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from shared.transport.bridge import LatestSlot, Received
 from shared.transport.keys import rsu_of_key
-from shared.wire import BevHeader, WireError, decode_message, decode_tensor
+from shared.wire import BevHeader, GridSpec, WireError, decode_message, decode_tensor
+
+HISTORY = 8  # frames kept per RSU
 
 
 @dataclass(frozen=True)
@@ -28,26 +32,38 @@ class RsuFrame:
     recv_us: int
     decode_ms: float
 
+    @property
+    def key(self) -> tuple[str, int]:
+        return self.header.rsu_id, self.header.seq
+
 
 class RsuFeed:
-    def __init__(self, slot: LatestSlot[Received]) -> None:
+    """expected_shape / expected_grid: what this vehicle's model can fuse; others are rejected."""
+
+    def __init__(
+        self, slot: LatestSlot[Received], expected_shape: tuple[int, int, int], expected_grid: GridSpec
+    ) -> None:
         self.slot = slot
-        self.latest: dict[str, RsuFrame] = {}
+        self.expected_shape, self.expected_grid = list(expected_shape), expected_grid
+        self.history: dict[str, deque[RsuFrame]] = {}
         self.rejected: Counter[str] = Counter()
         self.received = 0
-        self.bytes: list[int] = []
+        self.bytes: list[int] = []  # every message that reached the vehicle, accepted or not
+        self.accepted: set[tuple[str, int]] = set()
+        self.used: set[tuple[str, int]] = set()
 
     def drain(self) -> None:
-        """Decode whatever arrived since the last call (only the newest per RSU survives the slot)."""
+        """Decode whatever arrived since the last call."""
         for item in self.slot.take_all().values():
             self.ingest(item)
 
     def ingest(self, item: Received) -> None:
         self.received += 1
+        self.bytes.append(len(item.payload))
         frame = self.decode(item)
         if frame is not None:
-            self.bytes.append(frame.nbytes)
-            self.latest[frame.header.rsu_id] = frame
+            self.accepted.add(frame.key)
+            self.history.setdefault(frame.header.rsu_id, deque(maxlen=HISTORY)).append(frame)
 
     def decode(self, item: Received) -> RsuFrame | None:
         start = time.perf_counter()
@@ -59,6 +75,10 @@ class RsuFeed:
             _, key_rsu, _ = rsu_of_key(item.key)
             if key_rsu != header.rsu_id:
                 raise WireError("bad_header", f"rsu_id {header.rsu_id} published on {item.key}")
+            if header.shape != self.expected_shape or header.grid != self.expected_grid:
+                raise WireError(
+                    "bad_shape", f"tensor {header.shape} on {header.grid} is not what the model fuses"
+                )
             tensor = decode_tensor(msg.payload, header.codec, header.shape)
         except WireError as exc:
             self.rejected[exc.reason] += 1
@@ -68,48 +88,72 @@ class RsuFeed:
             return None
         return RsuFrame(header, tensor, len(item.payload), item.recv_us, (time.perf_counter() - start) * 1e3)
 
+    def candidates(self, ego_xy: np.ndarray | None, alive: set[str] | None) -> list[RsuFrame]:
+        """Frames of live RSUs whose grid holds the ego."""
+        self.drain()
+        out = []
+        for rsu_id, frames in self.history.items():
+            if alive is not None and rsu_id not in alive:
+                continue
+            out += [f for f in frames if ego_xy is None or in_range(f.header, ego_xy)]
+        return out
+
     def best(
         self,
-        ego_ts_us: int,
+        ego_us: int,
         staleness_ms: float,
         window_ms: float | None,
         ego_xy: np.ndarray | None = None,
         alive: set[str] | None = None,
+        mark: bool = True,
     ) -> tuple[RsuFrame | None, bool]:
-        """The freshest usable RSU frame for an ego frame: (frame or None, whether one was too old).
+        """The RSU frame to fuse with an ego frame captured at ego_us: (frame or None, whether the
+        only frames there were too old).
 
-        window_ms (sync mode): the capture must be within that of the ego capture.
-        ego_xy: the ego position in the world; RSUs whose grid does not contain it are out of range.
-        alive: RSU ids whose liveliness token is up; a gone RSU's last frame is not used.
+        sync (window_ms given): the frame captured closest to ego_us within the window;
+        async: the newest frame not older than staleness_ms. mark: count the frame as used.
         """
-        self.drain()
-        best, stale = None, False
-        for frame in self.latest.values():
-            if ego_xy is not None and not in_range(frame.header, ego_xy):
-                continue
-            if alive is not None and frame.header.rsu_id not in alive:
-                continue
-            age_ms = (ego_ts_us - frame.header.capture_ts_us) / 1e3
-            if age_ms > staleness_ms or (window_ms is not None and abs(age_ms) > window_ms):
-                stale = stale or age_ms > 0
-                continue
-            if best is None or frame.header.capture_ts_us > best.header.capture_ts_us:
-                best = frame
-        return best, stale
+        frames = self.candidates(ego_xy, alive)
+        ages = [(ego_us - f.header.capture_ts_us) / 1e3 for f in frames]
+        if window_ms is not None:
+            matching = [(abs(a), f) for a, f in zip(ages, frames, strict=True) if abs(a) <= window_ms]
+            best = min(matching, key=lambda m: m[0])[1] if matching else None
+        else:
+            fresh = [f for a, f in zip(ages, frames, strict=True) if -1e3 <= a <= staleness_ms]
+            best = max(fresh, key=lambda f: f.header.capture_ts_us) if fresh else None
+        if best is not None and mark:
+            self.used.add(best.key)
+        return best, best is None and bool(frames)
 
     async def wait_for_match(
-        self, ego_ts_us: int, window_ms: float, deadline_s: float, ego_xy: np.ndarray | None = None
+        self,
+        ego_us: int,
+        window_ms: float,
+        deadline_s: float,
+        ego_xy: np.ndarray | None,
+        alive: set[str] | None,
     ) -> None:
-        """Sync mode: return once a frame within the window is here, or at the deadline."""
+        """Sync mode: return once a frame within the window is here, at the deadline, or at once
+        when no live RSU covering the ego could still send one."""
         loop = asyncio.get_running_loop()
         end = loop.time() + deadline_s
         while loop.time() < end:
-            if self.best(ego_ts_us, float("inf"), window_ms, ego_xy)[0] is not None:
+            if alive is not None and not alive:
                 return
+            frames = self.candidates(ego_xy, alive)
+            if self.best(ego_us, float("inf"), window_ms, ego_xy, alive, mark=False)[0] is not None:
+                return
+            newest = max((f.header.capture_ts_us for f in frames), default=None)
+            if newest is not None and (newest - ego_us) / 1e3 > window_ms:
+                return  # the RSU is already past this frame: its match was lost
             try:
                 self.ingest(await asyncio.wait_for(self.slot.get(), timeout=max(0.0, end - loop.time())))
             except TimeoutError:
                 return
+
+    def stale_count(self) -> int:
+        """Accepted messages that were never fused (too old or superseded), plus overwritten ones."""
+        return len(self.accepted - self.used) + self.slot.dropped_stale
 
 
 def in_range(header: BevHeader, ego_xy: np.ndarray) -> bool:

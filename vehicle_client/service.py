@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 import uvloop
 
-from shared.data.replay import ReplayClock, now_us
+from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
@@ -26,6 +27,7 @@ from shared.node import load_node
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
 from shared.transport.keys import region_wildcard, rsu_of_key
 from shared.transport.session import open_session
+from shared.wire import GridSpec
 from vehicle_client.config import VehicleConfig
 from vehicle_client.outputs import MapWriter
 from vehicle_client.rsu_feed import RsuFeed, RsuFrame
@@ -65,10 +67,15 @@ class Vehicle:
         clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
         writer = MapWriter(cfg.out, cfg.show_score)
         slot: LatestSlot[Received] = LatestSlot(loop)
-        feed = RsuFeed(slot)
+        mcfg = self.model.cfg
+        rsu_grid = mcfg.rsu_bev.to_grid()
+        feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
         session = open_session(cfg.zenoh_config, connect=cfg.connect)
+        subscriber, alive = None, None
         run_start = time.perf_counter()
         try:
+            await clock.sleep_until(self.samples[0].timestamp_us)
+            run_start = time.perf_counter()  # the wait for the shared start is not part of the run
             if cfg.use_rsu:
                 subscriber = subscribe_latest(
                     session,
@@ -79,97 +86,116 @@ class Vehicle:
                 )
                 alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
             for sample in self.samples:
-                await clock.sleep_until(sample.timestamp_us)
-                captured = now_us()
-                rsu, stale = None, False
-                ego_xy = sample.ego_pose.translation[:2]
-                if cfg.use_rsu:
-                    if cfg.sync == "sync":
-                        await feed.wait_for_match(
-                            sample.timestamp_us, cfg.match_window_ms, cfg.deadline_ms / 1e3, ego_xy
-                        )
-                    window = cfg.match_window_ms if cfg.sync == "sync" else None
-                    alive_ids = {rsu_id for _, rsu_id in alive.alive_rsus()}
-                    rsu, stale = feed.best(sample.timestamp_us, cfg.staleness_ms, window, ego_xy, alive_ids)
-                waited_ms = (now_us() - captured) / 1e3
-                items, compute_ms = await loop.run_in_executor(worker, self.infer, sample, rsu)
-                done = now_us()
-                self.record(sample, rsu, stale, captured, done, waited_ms, compute_ms, clock)
-                writer.write(
-                    sample.token, sample.timestamp_us, sample.ego_pose, items, self.rsu_info(rsu, sample)
-                )
-                self.preds.append(
-                    FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items]))
-                )
-                self.gts.append(FrameVectors(sample.token, sample.gt))
-            if cfg.use_rsu:
-                subscriber.undeclare()
-                alive.close()
+                await self.frame(sample, clock, feed, alive, worker, writer)
         finally:
+            if subscriber is not None:
+                subscriber.undeclare()
+            if alive is not None:
+                alive.close()
             session.close()
             worker.shutdown(wait=False)
             writer.close()
-        accuracy = evaluate(self.preds, self.gts)
-        report = build_report(
-            self.frames,
-            feed.received,
-            feed.rejected,
-            slot.dropped_stale,
-            feed.bytes,
-            time.perf_counter() - run_start,
-            accuracy,
-        )
-        report.update({"sequence": self.sequence, "sync": cfg.sync, "use_rsu": cfg.use_rsu})
-        write_json_atomic(cfg.report or cfg.out / "report.json", report, indent=2)
+            report = self.report(feed, time.perf_counter() - run_start)
         return report
 
-    @staticmethod
-    def rsu_info(rsu: RsuFrame | None, sample: Sample) -> dict | None:
-        if rsu is None:
-            return None
-        age = (sample.timestamp_us - rsu.header.capture_ts_us) / 1e3
-        return {"rsu_id": rsu.header.rsu_id, "seq": rsu.header.seq, "age_ms": round(age, 1)}
+    async def frame(
+        self,
+        sample: Sample,
+        clock: ReplayClock,
+        feed: RsuFeed,
+        alive: LivelinessWatcher | None,
+        worker: ThreadPoolExecutor,
+        writer: MapWriter,
+    ) -> None:
+        """One ego frame: wait for its capture time, pick the RSU frame, infer, write, measure."""
+        cfg = self.cfg
+        await clock.sleep_until(sample.timestamp_us)
+        ego_us = clock.wall_us(sample.timestamp_us)  # when the front camera fired
+        start = now_us()
+        rsu, stale = None, False
+        if alive is not None:
+            ego_xy = sample.ego_pose.translation[:2]
+            live = {rsu_id for _, rsu_id in alive.alive_rsus()}
+            window = cfg.match_window_ms if cfg.sync == "sync" else None
+            if window is not None:
+                await feed.wait_for_match(ego_us, window, cfg.deadline_ms / 1e3, ego_xy, live)
+            rsu, stale = feed.best(ego_us, cfg.staleness_ms, window, ego_xy, live)
+        waited_ms = (now_us() - start) / 1e3
+        items, compute_ms = await asyncio.get_running_loop().run_in_executor(worker, self.infer, sample, rsu)
+        done = now_us()
+        self.record(sample, rsu, stale, ego_us, done, waited_ms, compute_ms)
+        info = (
+            None
+            if rsu is None
+            else {
+                "rsu_id": rsu.header.rsu_id,
+                "seq": rsu.header.seq,
+                "age_ms": round((ego_us - rsu.header.capture_ts_us) / 1e3, 1),
+            }
+        )
+        writer.write(sample.token, sample.timestamp_us, sample.ego_pose, items, info)
+        self.preds.append(FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items])))
+        self.gts.append(FrameVectors(sample.token, sample.gt))
+
+    def report(self, feed: RsuFeed, duration_s: float) -> dict:
+        """Written even when the run is cut short (SIGTERM), over the frames done so far."""
+        rejected = feed.rejected + Counter({"bad_key": feed.slot.rejected} if feed.slot.rejected else {})
+        counts = {
+            "received": feed.received + feed.slot.dropped_stale,
+            "used": len(feed.used),
+            "stale": feed.stale_count(),
+            "rejected": dict(rejected),
+        }
+        accuracy = evaluate(self.preds, self.gts)
+        report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
+        report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
+        write_json_atomic(self.cfg.report or self.cfg.out / "report.json", report, indent=2)
+        return report
 
     def record(
         self,
         sample: Sample,
         rsu: RsuFrame | None,
         stale: bool,
-        captured: int,
+        ego_us: int,
         done: int,
         waited_ms: float,
         compute_ms: float,
-        clock: ReplayClock,
     ) -> None:
+        """Per-frame measurements; every time is wall-clock microseconds."""
         frame = {
             "token": sample.token,
             "compute_ms": compute_ms,
             "wait_ms": waited_ms,
-            "frame_ms": (done - captured) / 1e3,
+            "frame_ms": (done - ego_us) / 1e3,
             "used_rsu": rsu is not None,
             "stale": stale,
+            "e2e_ms": (done - ego_us) / 1e3,
         }
         if rsu is not None:
             h = rsu.header
-            rsu_capture_wall = clock.wall_us(h.capture_ts_us)
             frame.update(
                 {
-                    "e2e_ms": (done - rsu_capture_wall) / 1e3,
-                    "feature_age_ms": (sample.timestamp_us - h.capture_ts_us) / 1e3,
+                    "e2e_ms": (done - h.capture_ts_us) / 1e3,
+                    "feature_age_ms": (ego_us - h.capture_ts_us) / 1e3,
                     "stages": {
                         **{f"rsu_{k}": v for k, v in h.stages_ms.items()},
                         "link": (rsu.recv_us - h.send_ts_us) / 1e3,
                         "decode": rsu.decode_ms,
+                        "wait": waited_ms,
                         "fuse_map": compute_ms,
                     },
                 }
             )
-        else:
-            frame["e2e_ms"] = (done - captured) / 1e3
         self.frames.append(frame)
 
 
 def run_vehicle(cfg: VehicleConfig) -> dict:
-    report = uvloop.run(Vehicle(cfg).run())
+    """Run to the end of the drive (or SIGTERM: the report then covers the frames done)."""
+    try:
+        report = uvloop.run(cancel_on_sigterm(Vehicle(cfg).run()))
+    except asyncio.CancelledError:
+        print("stopped; partial report written", flush=True)
+        return {}
     print(format_report(report))
     return report

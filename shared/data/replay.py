@@ -9,8 +9,11 @@ Roadside clocks in the data may be a few ms off the ego clock, as in real V2X.
 from __future__ import annotations
 
 import asyncio
+import signal
 import time
+from collections.abc import Coroutine
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset
@@ -56,3 +59,15 @@ class ReplayClock:
         delay = (self.wall_us(sensor_us) - now_us()) / 1e6
         if delay > 0:
             await asyncio.sleep(delay)
+
+
+T = TypeVar("T")
+
+
+async def cancel_on_sigterm(main: Coroutine[Any, Any, T]) -> T:
+    """Run ``main``; SIGTERM (how the launcher stops a process) cancels it, so its ``finally``
+    blocks close sessions and write what was measured. Returns main's result, or raises
+    CancelledError after the cleanup if it was stopped."""
+    task = asyncio.ensure_future(main)
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, task.cancel)
+    return await task

@@ -7,8 +7,6 @@ and decoding RSU messages (the rate a back-to-back replay would reach).
 
 from __future__ import annotations
 
-from collections import Counter
-
 import numpy as np
 
 from shared.metrics.score import format_table
@@ -26,17 +24,12 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 
 def build_report(
-    frames: list[dict],
-    received: int,
-    rejected: Counter,
-    dropped_stale: int,
-    message_bytes: list[int],
-    duration_s: float,
-    accuracy: dict,
+    frames: list[dict], rsu_messages: dict, message_bytes: list[int], duration_s: float, accuracy: dict
 ) -> dict:
+    """frames: per-frame measurements; rsu_messages: {received, used, stale, rejected: {reason: n}}
+    counted per message; message_bytes: the size of every message that arrived."""
     n = len(frames)
     used = sum(f["used_rsu"] for f in frames)
-    stale_frames = sum(f["stale"] and not f["used_rsu"] for f in frames)
     stage_names = sorted({k for f in frames for k in f.get("stages", {})})
     return {
         "frames": n,
@@ -55,12 +48,7 @@ def build_report(
             "bytes_per_message": round(float(np.mean(message_bytes)), 1) if message_bytes else 0.0,
             "mbps": round(sum(message_bytes) * 8 / max(duration_s, 1e-9) / 1e6, 4),
         },
-        "rsu_messages": {
-            "received": received + dropped_stale,
-            "used": used,
-            "stale": stale_frames + dropped_stale,
-            "rejected": dict(rejected),
-        },
+        "rsu_messages": rsu_messages,
         "feature_age_ms": percentiles([f["feature_age_ms"] for f in frames if "feature_age_ms" in f]),
         "frames_with_rsu": used,
         "duration_s": round(duration_s, 2),
