@@ -8,7 +8,7 @@ start_delay_s: 10
 rsus:
   - sequence: int000_d000
     link: dsrc-6mbps
-    codec: {quant: int8, compression: zstd, sparse_threshold: null}
+    codec: {quant: int8, compression: zstd}
 vehicles:
   - sequence: int000_d000
     sync: sync
