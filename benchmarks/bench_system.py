@@ -39,9 +39,9 @@ def row(profile: str, codec: str, report: dict) -> dict:
     link = report["latency_ms"]["stages"].get("link", {})
     prof = get_profile(profile)
     nbytes = report["bandwidth"]["bytes_per_message"]
-    limit_ms = (
-        nbytes * 8 / (prof.bandwidth_mbps * 1e6) * 1e3 if prof.bandwidth_mbps else 0.0
-    ) + prof.latency_ms
+    serialization_ms = nbytes * 8 / (prof.bandwidth_mbps * 1e6) * 1e3 if prof.bandwidth_mbps else 0.0
+    # plus the configured latency and the mean of the half-normal jitter, sigma * sqrt(2 / pi)
+    limit_ms = serialization_ms + prof.latency_ms + 0.798 * prof.jitter_ms
     return {
         "profile": profile,
         "codec": codec,
