@@ -181,7 +181,15 @@ def train(
             step_in_epoch * t.batch_size : steps_per_epoch * t.batch_size
         ]
         batches = [order[i : i + t.batch_size] for i in range(0, len(order), t.batch_size)]
-        loader = DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=t.workers)
+        # its own generator: a loader drawing its base seed from the global RNG would shift the
+        # dropout stream of a resumed run
+        loader = DataLoader(
+            dataset,
+            batch_sampler=batches,
+            collate_fn=collate,
+            num_workers=t.workers,
+            generator=torch.Generator().manual_seed(t.seed + epoch),
+        )
         for batch in loader:
             batch = to_device(batch, dev)
             outputs = forward_batch(model, batch)
