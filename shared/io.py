@@ -7,6 +7,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import yaml
 from pydantic import BaseModel
 
 
@@ -43,3 +44,14 @@ def write_json_atomic(path: Path, data: dict | BaseModel, indent: int | None = N
     else:
         text = json.dumps(data, indent=indent)
     write_text_atomic(path, text + ("\n" if indent else ""))
+
+
+def read_yaml_mapping(path: Path, what: str) -> dict:
+    """A YAML file holding one mapping (settings); ValueError naming the file otherwise."""
+    try:
+        loaded = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: cannot read {what} ({str(exc).splitlines()[0]})") from None
+    if not isinstance(loaded, dict):
+        raise ValueError(f"{path}: expected a mapping of {what}, got {type(loaded).__name__}")
+    return loaded

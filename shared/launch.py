@@ -13,11 +13,10 @@ import time
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.data.replay import now_us
-from shared.io import write_json_atomic
+from shared.io import read_yaml_mapping, write_json_atomic
 from shared.wire import CodecSpec
 
 
@@ -53,10 +52,7 @@ class Scenario(Strict):
 
 
 def load_scenario(path: Path, **overrides: object) -> Scenario:
-    try:
-        raw = yaml.safe_load(Path(path).read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f"{path}: cannot read scenario ({exc})") from None
+    raw = read_yaml_mapping(Path(path), "scenario settings")
     raw.update({k: v for k, v in overrides.items() if v is not None})
     return Scenario(**raw)
 

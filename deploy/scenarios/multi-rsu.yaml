@@ -1,4 +1,5 @@
 # Two intersections, each with its RSU and a vehicle driving through it; one router.
+# Needs demo_out/data (made by `make demo`) or --data DIR; override the port with --port.
 # Every vehicle hears every RSU of the region and fuses only the one whose grid it is in.
 name: multi-rsu
 data: demo_out/data

@@ -1,4 +1,5 @@
 # One RSU and one vehicle on the same drive, through one router on loopback.
+# Needs demo_out/data (made by `make demo`) or --data DIR; override the port with --port.
 name: one-intersection
 data: demo_out/data
 checkpoint: checkpoints/tiny-vi.pt

@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.geometry.bev import BevGridModel
+from shared.io import read_yaml_mapping
 
 
 class Strict(BaseModel):
@@ -118,8 +118,5 @@ def load_model_config(
         raise ValueError(f"unknown model preset '{preset}', expected one of {sorted(PRESETS)}")
     values = dict(PRESETS[preset])
     if path is not None:
-        loaded = yaml.safe_load(Path(path).read_text()) or {}
-        if not isinstance(loaded, dict):
-            raise ValueError(f"{path}: expected a mapping of model settings, got {type(loaded).__name__}")
-        values = merge(values, loaded)
+        values = merge(values, read_yaml_mapping(Path(path), "model settings"))
     return ModelConfig(**merge(values, overrides or {}))

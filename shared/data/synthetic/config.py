@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.geometry import BevGrid
+from shared.io import read_yaml_mapping
 
 
 class ImageSize(BaseModel):
@@ -87,9 +87,6 @@ def load_config(preset: str = "tiny", path: Path | None = None, **overrides: obj
         raise ValueError(f"unknown preset '{preset}', expected one of {sorted(PRESETS)}")
     values = dict(PRESETS[preset])
     if path is not None:
-        loaded = yaml.safe_load(Path(path).read_text()) or {}
-        if not isinstance(loaded, dict):
-            raise ValueError(f"{path}: expected a mapping of generator settings, got {type(loaded).__name__}")
-        values.update(loaded)
+        values.update(read_yaml_mapping(Path(path), "generator settings"))
     values.update({k: v for k, v in overrides.items() if v is not None})
     return GeneratorConfig(**values)
