@@ -68,3 +68,21 @@ def test_bad_checkpoints_are_named(tmp_path: Path) -> None:
     torch.save({"hello": 1}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not a V2I-HD checkpoint"):
         load_model(tmp_path / "other.pt")
+
+
+def test_init_starts_from_another_runs_weights(small_dataset: Path, tmp_path: Path) -> None:
+    first = train(tiny_cfg(), small_dataset, tmp_path / "a", max_steps=2, progress=False)
+    # zero steps of the second stage: what it exports is exactly what it started from
+    second = train(tiny_cfg(), small_dataset, tmp_path / "b", max_steps=0, init=first, progress=False)
+    a, b = weights(first), weights(second)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], msg=f"{key} not loaded by --init")
+    lineage = read(second)["meta"]["init_from"]
+    assert [stage["steps"] for stage in lineage] == [2] and lineage[0]["checkpoint"] == str(first)
+
+
+def test_init_rejects_a_different_network(small_dataset: Path, tmp_path: Path) -> None:
+    first = train(tiny_cfg(), small_dataset, tmp_path / "a", max_steps=1, progress=False)
+    other = load_model_config("tiny", overrides={**TINY, "decoder": {**TINY["decoder"], "instances": 6}})
+    with pytest.raises(CheckpointError, match=r"different network.*decoder"):
+        train(other, small_dataset, tmp_path / "b", max_steps=1, init=first, progress=False)

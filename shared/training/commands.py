@@ -42,6 +42,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             device=args.device,
             max_steps=args.max_steps,
             command=command,
+            init=args.init,
         )
     except (DatasetError, CheckpointError, ValueError, FileNotFoundError) as exc:
         return fail(str(exc))
@@ -90,6 +91,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--max-steps", type=int, help="stop early (smoke runs)")
     tr.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA when present)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/last.pt where it stopped")
+    tr.add_argument("--init", type=Path, help="start from this checkpoint's weights, with a fresh schedule")
     tr.set_defaults(func=cmd_train)
 
     ev = subparsers.add_parser(

@@ -3,7 +3,8 @@
 AdamW, lr 2e-4 (backbone x0.1), weight decay 1e-4, multi-step decay by 1/3 at 70% and
 90% of the steps, gradient clipping. A resumable checkpoint (``last.pt``) is written
 atomically every ``save_every`` steps and at each epoch end; ``--resume`` continues from
-the exact batch where a killed run stopped.
+the exact batch where a killed run stopped. ``--init`` starts a new schedule from another
+run's weights (a longer second stage), and the exported metadata records that lineage.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from shared.model.inputs import BATCH_TENSORS, collate
 from shared.model.losses import SetCriterion
 from shared.model.matcher import HungarianMatcher
 from shared.model.v2i_hd import V2IHD, build_model
-from shared.training.checkpoint import FORMAT, export, read, save_atomic
+from shared.training.checkpoint import FORMAT, CheckpointError, export, read, save_atomic
 from shared.training.data import MapDataset
 
 
@@ -110,6 +111,22 @@ def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
+def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
+    """Load another run's weights; returns the lineage to record (that run's metadata first)."""
+    payload = read(path)
+    skip = {"train": True, "loss": True, "backbone": {"pretrained"}}  # how it learns, not what it is
+    theirs = ModelConfig(**payload["config"]).model_dump(exclude=skip)
+    ours = cfg.model_dump(exclude=skip)
+    if theirs != ours:
+        differ = sorted(k for k in ours if ours[k] != theirs.get(k))
+        raise CheckpointError(f"{path}: --init checkpoint is a different network (differs in {differ})")
+    model.load_state_dict(payload["model"])
+    meta = payload.get("meta", {})
+    before = meta.get("init_from", [])
+    this = {"checkpoint": str(path), "command": meta.get("command", ""), "steps": meta.get("steps")}
+    return [*before, this]
+
+
 def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     return np.random.default_rng([seed, epoch, 7]).permutation(n).tolist()
 
@@ -125,11 +142,13 @@ def train(
     progress: bool = True,
     command: str = "",
     stop_after: int | None = None,
+    init: Path | None = None,
 ) -> Path | None:
     """Train and return the path of the exported model (``out_dir/model.pt``).
 
     max_steps shortens the whole schedule; stop_after interrupts it (as a kill would, after a
-    checkpoint) without changing it, and returns None.
+    checkpoint) without changing it, and returns None. init: a checkpoint whose weights
+    (same network) start this run; optimizer and schedule start fresh.
     """
     t = cfg.train
     torch.manual_seed(t.seed)
@@ -142,6 +161,7 @@ def train(
         )
     total = t.epochs * steps_per_epoch if max_steps is None else min(max_steps, t.epochs * steps_per_epoch)
     model = build_model(cfg).to(dev)
+    lineage = warm_start(model, cfg, init) if init is not None else []
     criterion = build_criterion(cfg)
     optimizer, scheduler = build_optimizer(model, cfg, total)
     epoch, step_in_epoch, step = 0, 0, 0
@@ -227,6 +247,7 @@ def train(
         "train_samples": len(dataset),
         "seconds_this_run": round(time.perf_counter() - start, 1),
         "device": str(dev),
+        "init_from": lineage,
         "loss_history": history,
     }
     export(model, out_dir / "model.pt", meta)
