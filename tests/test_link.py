@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import pytest
 
@@ -124,12 +125,12 @@ def test_sender_publishes_at_delivery_time_in_order() -> None:
     profile = LinkProfile(name="slow", bandwidth_mbps=8.0, latency_ms=20.0)
 
     async def main() -> tuple[list[tuple[float, bytes]], list[float | None], float, LinkSender]:
-        loop = asyncio.get_running_loop()
         sender = LinkSender.for_profile(profile)
         got: list[tuple[float, bytes]] = []
-        t0 = loop.time()
+        t0 = time.monotonic()
         due = [
-            await sender.send(bytes([i]) * 10_000, lambda b: got.append((loop.time(), b))) for i in range(3)
+            await sender.send(bytes([i]) * 10_000, lambda b: got.append((time.monotonic(), b)))
+            for i in range(3)
         ]
         backlog = sender.backlog_s()
         await asyncio.wait_for(sender.drain(), 2.0)
@@ -142,7 +143,7 @@ def test_sender_publishes_at_delivery_time_in_order() -> None:
     assert due == pytest.approx([0.03, 0.04, 0.05], abs=0.002)
     assert backlog == pytest.approx(0.03, abs=0.002)
     for (t, _), d in zip(got, due, strict=True):
-        assert t >= d - 1e-3  # never early (1 ms: loop clock resolution)
+        assert t >= d  # never early
         assert t < d + 0.25  # and not much late, even on a loaded machine
     assert sender.published == 3 and sender.publish_errors == 0
 

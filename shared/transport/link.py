@@ -26,12 +26,16 @@ import asyncio
 import inspect
 import math
 import random
+import time
 from collections.abc import Awaitable, Callable
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
 GEONET_MTU_BYTES = 1398  # ETSI GeoNetworking payload per 802.11p frame (1500 - headers)
+# uvloop timers fire in whole milliseconds, late by ~0.5 ms on average: the last stretch
+# before a delivery is slept with time.sleep (blocking the loop at most this long)
+FINE_SLEEP_S = 1.5e-3
 
 
 class LinkProfile(BaseModel):
@@ -112,8 +116,8 @@ def get_profile(name: str) -> LinkProfile:
 class EmulatedLink:
     """Pure, deterministic link model: same seed and same calls give the same results.
 
-    Times are seconds on whatever clock the caller uses consistently (``loop.time()`` for
-    :class:`LinkSender`); nothing here sleeps or reads a clock.
+    Times are seconds on whatever clock the caller uses consistently (``time.monotonic()``
+    for :class:`LinkSender`); nothing here sleeps or reads a clock.
     """
 
     def __init__(self, profile: LinkProfile, seed: int = 0) -> None:
@@ -162,11 +166,22 @@ class EmulatedLink:
 PublishFn = Callable[[bytes], Awaitable[Any] | Any]
 
 
+async def sleep_until(deadline_s: float) -> None:
+    """Sleep until ``time.monotonic()`` reaches ``deadline_s``, to ~0.1 ms rather than the loop's 1 ms."""
+    coarse = deadline_s - time.monotonic() - FINE_SLEEP_S
+    if coarse > 0:
+        await asyncio.sleep(coarse)
+    rest = deadline_s - time.monotonic()
+    if rest > 0:
+        time.sleep(rest)
+
+
 class LinkSender:
     """Sends payloads through an :class:`EmulatedLink` on the running asyncio loop.
 
     ``send`` schedules the payload and returns at once; a background task sleeps until each
-    delivery time in FIFO order and then calls ``publish_fn(payload)`` (e.g. a Zenoh
+    delivery time in FIFO order (on ``time.monotonic()``: uvloop's ``loop.time()`` only has
+    millisecond resolution) and then calls ``publish_fn(payload)`` (e.g. a Zenoh
     publisher's ``put``; an async function is awaited). Lost payloads are never published.
     ``publish_fn`` runs on the loop thread: a Zenoh put with BLOCK congestion control can
     block it while the router's queue is full, which on loopback does not happen at radio rates.
@@ -188,9 +203,9 @@ class LinkSender:
         return cls(EmulatedLink(profile, seed))
 
     async def send(self, payload: bytes, publish_fn: PublishFn) -> float | None:
-        """Schedule ``payload``; its delivery time on ``loop.time()``'s clock, or ``None`` if lost."""
+        """Schedule ``payload``; its delivery time on ``time.monotonic()``'s clock, or ``None`` if lost."""
         loop = asyncio.get_running_loop()
-        deliver_at = self.link.schedule(len(payload), loop.time())
+        deliver_at = self.link.schedule(len(payload), time.monotonic())
         if deliver_at is None:
             return None
         self._queue.put_nowait((deliver_at, payload, publish_fn))
@@ -199,27 +214,22 @@ class LinkSender:
         return deliver_at
 
     def backlog_s(self, now_s: float | None = None) -> float:
-        """Seconds of transmission queued on the link (``now_s`` default: the loop's time).
+        """Seconds of transmission queued on the link (``now_s`` default: ``time.monotonic()``).
 
         An RSU drops a frame before publishing when this exceeds one frame period.
         """
-        if now_s is None:
-            now_s = asyncio.get_running_loop().time()
-        return self.link.backlog_s(now_s)
+        return self.link.backlog_s(time.monotonic() if now_s is None else now_s)
 
     def in_flight(self) -> int:
         """Payloads scheduled but not published yet."""
         return self._queue.qsize()
 
     async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             deliver_at, payload, publish_fn = await self._queue.get()
             try:
-                delay = deliver_at - loop.time()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                self.late_s_max = max(self.late_s_max, loop.time() - deliver_at)
+                await sleep_until(deliver_at)
+                self.late_s_max = max(self.late_s_max, time.monotonic() - deliver_at)
                 result = publish_fn(payload)
                 if inspect.isawaitable(result):
                     await result
