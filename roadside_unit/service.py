@@ -188,8 +188,13 @@ class Rsu:
 
 
 def block_qos() -> dict:
-    """Large frames: BLOCK congestion control (DROP loses whole frames under any pressure)."""
-    return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.DATA_HIGH}
+    """Large frames: BLOCK congestion control (DROP loses whole frames under any pressure);
+    express: sent at once, never held back to be batched with the next message."""
+    return {
+        "congestion_control": zenoh.CongestionControl.BLOCK,
+        "priority": zenoh.Priority.DATA_HIGH,
+        "express": True,
+    }
 
 
 def run_rsu(cfg: RsuConfig) -> None:

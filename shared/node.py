@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import torch
@@ -12,6 +13,11 @@ from shared.data.replay import default_sequence, sequence_samples
 from shared.data.sample import Sample
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import load_model
+
+# Zenoh callbacks and the loop's link timer share the GIL with the inference thread, whose
+# Python glue between torch ops would otherwise hold it for up to 5 ms (the default interval)
+# while a received frame waits to be stamped and handed over.
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 class NodeConfig(BaseModel):
@@ -32,6 +38,7 @@ class NodeConfig(BaseModel):
 def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], V2IHD]:
     """(dataset, sequence, its samples in capture order, model in eval mode)."""
     torch.set_num_threads(cfg.threads)
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     ds = V2IDataset(cfg.data, split=cfg.split)
     sequence = cfg.sequence or default_sequence(ds)
     model, _ = load_model(cfg.checkpoint)
