@@ -12,7 +12,7 @@ from shared.map_elements import MapClass, MapElement
 from shared.model.backbone import Backbone
 from shared.model.config import load_model_config
 from shared.model.fusion import RsuWarp
-from shared.model.inputs import rasterize
+from shared.model.inputs import rasterize, relevance_mask
 from shared.model.predict import decode_predictions
 from shared.model.projection import project_points
 from shared.model.v2i_hd import build_model
@@ -156,3 +156,16 @@ def test_rasterized_lines_land_on_their_cells() -> None:
     centers = grid.grid_to_metric(np.stack([rows, cols], axis=1))
     assert np.all(np.abs(centers[:, 1] - 2.5) <= 1.0)
     assert centers[:, 0].min() <= -9 and centers[:, 0].max() >= 19
+
+
+def test_relevance_mask_marks_the_map_in_the_rsu_grid() -> None:
+    grid = BevGrid(front=20, rear=20, left=20, right=20, resolution=1.0)
+    world_from_grid = Pose.planar(100.0, 50.0, 0.0)
+    divider = MapElement(MapClass.DIVIDER, np.array([[90.0, 45.0], [110.0, 45.0]]))  # grid y = -5
+    zebra = np.array([[105.0, 58.0], [109.0, 58.0], [109.0, 62.0], [105.0, 62.0]])  # grid x 5..9, y 8..12
+    mask = relevance_mask([divider, MapElement(MapClass.PED_CROSSING, zebra)], grid, world_from_grid)
+    assert mask.shape == grid.shape and set(np.unique(mask)) == {0.0, 1.0}
+    at = grid.metric_to_grid(np.array([[0.0, -5.0], [7.0, 10.0], [-15.0, 15.0]])).astype(int)
+    on_line, inside_zebra, far = (mask[r, c] for r, c in at)
+    assert on_line == 1 and inside_zebra == 1 and far == 0  # the crossing is filled, not just outlined
+    assert mask.mean() < 0.2

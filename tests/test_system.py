@@ -48,9 +48,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
         port=free_port(),
         start_delay_s=12,
         timeout_s=120,
-        rsus=[
-            RsuSpec(sequence=SEQUENCE, link="ideal", codec=CodecSpec(quant="fp16", compression="zstd"))
-        ],
+        rsus=[RsuSpec(sequence=SEQUENCE, link="ideal", codec=CodecSpec(quant="fp16", compression="zstd"))],
         vehicles=[
             VehicleSpec(sequence=SEQUENCE, sync="async"),
             VehicleSpec(sequence=SEQUENCE, use_rsu=False),

@@ -5,14 +5,20 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+from shared.data.loader import V2IDataset
 from shared.metrics.score import score_files
 from shared.model.config import load_model_config
+from shared.model.inputs import collate
+from shared.model.v2i_hd import build_model
 from shared.training.checkpoint import CheckpointError, load_model, read
+from shared.training.data import MapDataset
 from shared.training.evaluate import run_evaluation
-from shared.training.train import train
+from shared.training.train import build_criterion, forward_batch, sparse_link, total_loss, train
+from shared.wire import CodecSpec, decode_tensor, encode_tensor
 
 TINY = {
     "image_size": (64, 96),
@@ -86,3 +92,30 @@ def test_init_rejects_a_different_network(small_dataset: Path, tmp_path: Path) -
     other = load_model_config("tiny", overrides={**TINY, "decoder": {**TINY["decoder"], "instances": 6}})
     with pytest.raises(CheckpointError, match=r"different network.*decoder"):
         train(other, small_dataset, tmp_path / "b", max_steps=1, init=first, progress=False)
+
+
+def test_sparse_link_delivers_what_the_sparse_codec_delivers() -> None:
+    torch.manual_seed(0)
+    message = torch.randn(3, 5, 8, 8)
+    message[:, -1] *= 4  # confidence logits well away from the threshold
+    got = sparse_link(prob=1.0, threshold=0.5)(message)
+    spec = CodecSpec(quant="fp32", sparse_threshold=0.5, compression="none")
+    for item, arrived in zip(message.numpy(), got.numpy(), strict=True):
+        data, header = encode_tensor(item, spec)
+        np.testing.assert_array_equal(arrived, decode_tensor(data, header, item.shape))
+    assert torch.equal(sparse_link(prob=0.0, threshold=0.5)(message), message)
+
+
+def test_relevance_loss_teaches_the_rsu_confidence(small_dataset: Path) -> None:
+    cfg = tiny_cfg()
+    view = MapDataset(V2IDataset(small_dataset, split="train"), cfg, "vi", augment=False)
+    items = [view[0], view[1]]
+    assert items[0].target["rsu_relevance"].shape == cfg.rsu_bev.to_grid().shape
+    assert 0 < float(items[0].target["rsu_relevance"].mean()) < 1
+    model = build_model(cfg)
+    losses = total_loss(
+        cfg, build_criterion(cfg), forward_batch(model, collate(items)), [i.target for i in items]
+    )
+    assert losses["loss_rsu"].item() > 0
+    losses["loss"].backward()
+    assert model.compressor.confidence.weight.grad.abs().sum() > 0

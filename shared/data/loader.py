@@ -8,9 +8,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.data.format import DatasetError, IndexFile, SampleFile, camera_of, read_model
+from shared.data.format import DatasetError, IndexFile, MapFile, SampleFile, camera_of, read_model
 from shared.data.sample import CameraView, RoadsideView, RsuGrid, Sample
 from shared.geometry import BevGrid
+from shared.map_elements import MapElement
 
 
 class V2IDataset:
@@ -31,6 +32,7 @@ class V2IDataset:
             for inter in self.index.intersections
         }
         self.refs = [r for r in self.index.samples if split is None or r.split == split]
+        self._maps: dict[str, list[MapElement]] = {}
         if split is not None and not self.refs:
             splits = sorted({r.split for r in self.index.samples})
             raise DatasetError(f"{self.root / 'index.json'}: no samples in split '{split}' (has {splits})")
@@ -82,6 +84,16 @@ class V2IDataset:
             bev=self.bev,
             gt=[e.to_element() for e in f.gt],
         )
+
+    def world_map(self, intersection: str) -> list[MapElement]:
+        """The intersection's whole vector map in world coordinates (read once, then cached)."""
+        if intersection not in self._maps:
+            inter = next((i for i in self.index.intersections if i.id == intersection), None)
+            if inter is None:
+                raise DatasetError(f"{self.root / 'index.json'}: no intersection '{intersection}'")
+            elements = read_model(self.root / inter.map, MapFile).elements
+            self._maps[intersection] = [e.to_element() for e in elements]
+        return self._maps[intersection]
 
     @staticmethod
     def load_image(view: CameraView) -> np.ndarray:

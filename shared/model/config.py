@@ -52,6 +52,9 @@ class LossConfig(Strict):
     dir: float = 0.005
     seg: float = Field(1.0, ge=0, description="auxiliary BEV line segmentation (0: off)")
     seg_pos_weight: float = 4.0
+    rsu_relevance: float = Field(
+        0.5, ge=0, description="BCE teaching the RSU confidence channel where map elements are (0: off)"
+    )
 
 
 class TrainConfig(Strict):
@@ -67,6 +70,10 @@ class TrainConfig(Strict):
     grad_clip: float = 35.0
     rsu_drop_prob: float = Field(0.2, ge=0, le=1, description="vi-dropout: train as if the link failed")
     rsu_delay_prob: float = Field(0.2, ge=0, le=1, description="vi-dropout: use the previous RSU frame")
+    rsu_sparse_prob: float = Field(
+        0.2, ge=0, le=1, description="vi-dropout: the message arrives sparsified, as the codec sends it"
+    )
+    rsu_sparse_threshold: float = Field(0.5, gt=0, lt=1, description="confidence the sparsified cells pass")
     seed: int = 0
     workers: int = 0
 

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from shared.data.sample import CameraView, Sample
 from shared.geometry import BevGrid, Pose
-from shared.map_elements import CLASSES, MapElement, clip_elements
+from shared.map_elements import CLASSES, MapElement, clip_elements, transform_elements
 from shared.model.config import ModelConfig
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255
@@ -59,6 +59,22 @@ def rasterize(elements: list[MapElement], grid: BevGrid) -> np.ndarray:
         px = np.round(rc[:, ::-1] * 4).astype(np.int32)  # (col, row) with 2 bits of sub-cell precision
         cv2.polylines(mask[e.cls.index], [px], e.closed, 1, 1, cv2.LINE_8, shift=2)
     return mask.astype(np.float32)
+
+
+def relevance_mask(world_map: list[MapElement], grid: BevGrid, world_from_grid: Pose) -> np.ndarray:
+    """(H, W) float32 over the RSU grid: 1 on and next to map elements (crossings filled).
+
+    The target of the RSU's confidence channel, so that the codec's sparsification
+    (send only confident cells) keeps the cells the map is made of.
+    """
+    in_grid = transform_elements(world_map, world_from_grid.inverse())
+    inside = clip_elements(in_grid, grid.x_range, grid.y_range)
+    lines = rasterize(inside, grid).max(axis=0).astype(np.uint8)
+    for e in inside:
+        if e.closed:
+            rc = grid.metric_to_grid(e.points[:, :2]) + 0.5
+            cv2.fillPoly(lines, [np.round(rc[:, ::-1] * 4).astype(np.int32)], 1, cv2.LINE_8, shift=2)
+    return cv2.dilate(lines, np.ones((3, 3), np.uint8)).astype(np.float32)
 
 
 @dataclass
@@ -116,11 +132,22 @@ def encode(
     rsu_images: list[np.ndarray],
     cfg: ModelConfig,
     rsu_views: list[CameraView] | None = None,
+    world_map: list[MapElement] | None = None,
 ) -> Encoded:
-    """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones)."""
+    """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones).
+    world_map: the intersection's map in world coordinates, for the RSU relevance target
+    (target["rsu_relevance"], (Hr, Wr); zeros without it)."""
     views = [r.view for r in sample.roadside] if rsu_views is None else rsu_views
     world_from_grid = sample.rsu_grids[0].world_from_grid if sample.rsu_grids else None
     rsu = rsu_inputs(views, rsu_images, world_from_grid, cfg)
+    target = targets_of(sample.gt, cfg.ego_bev.to_grid(), cfg.decoder.points)
+    rsu_grid = cfg.rsu_bev.to_grid()
+    relevance = (
+        relevance_mask(world_map, rsu_grid, world_from_grid)
+        if world_map is not None and world_from_grid is not None
+        else np.zeros(rsu_grid.shape, np.float32)
+    )
+    target["rsu_relevance"] = torch.from_numpy(relevance)
     grid_from_ego = (
         (world_from_grid.inverse() @ sample.ego_pose).as_matrix() if world_from_grid else np.eye(4)
     )
@@ -129,7 +156,7 @@ def encode(
         **rsu,
         grid_from_ego=torch.from_numpy(grid_from_ego).float(),
         rsu_present=bool(rsu["rsu_mask"].any()),
-        target=targets_of(sample.gt, cfg.ego_bev.to_grid(), cfg.decoder.points),
+        target=target,
         token=sample.token,
     )
 

@@ -47,4 +47,6 @@ class MapDataset(Dataset):
         source = self.rsu_source(i, sample)
         views = [r.view for r in source.roadside] if source is not None else []
         images = [self.ds.load_image(v) for v in views]
-        return encode(sample, self.ds.load_image(sample.front), images, self.cfg, rsu_views=views)
+        world_map = self.ds.world_map(sample.intersection) if views and sample.rsu_grids else None
+        front = self.ds.load_image(sample.front)
+        return encode(sample, front, images, self.cfg, rsu_views=views, world_map=world_map)

@@ -9,6 +9,7 @@ run's weights (a longer second stage), and the exported metadata records that li
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +29,7 @@ from shared.model.matcher import HungarianMatcher
 from shared.model.v2i_hd import V2IHD, build_model
 from shared.training.checkpoint import FORMAT, CheckpointError, export, read, save_atomic
 from shared.training.data import MapDataset
+from shared.wire.codec import DROPPED_LOGIT
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -62,11 +64,28 @@ def forward_batch(
         batch["rsu_cam_from_grid"][idx],
         batch["rsu_mask"][idx],
     )
-    if link is not None:
-        part = link(part)
-    message = part.new_zeros((len(present), *part.shape[1:]))
-    message[idx] = part
-    return model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
+    sent = part if link is None else link(part)
+    message = sent.new_zeros((len(present), *sent.shape[1:]))
+    message[idx] = sent
+    outputs = model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
+    outputs[-1]["rsu_logit"], outputs[-1]["rsu_index"] = part[:, -1], idx  # (Bp, Hr, Wr), (Bp,)
+    return outputs
+
+
+def sparse_link(prob: float, threshold: float) -> Callable[[Tensor], Tensor]:
+    """Training stand-in for the sparsifying codec: with probability ``prob`` a message's cells
+    below ``threshold`` confidence arrive as ``decode_tensor`` returns dropped cells (features
+    0, confidence DROPPED_LOGIT), so the vehicle half learns to read sparsified messages."""
+    floor = math.log(threshold / (1.0 - threshold))  # sigmoid(logit) >= threshold <=> logit >= floor
+
+    def link(message: Tensor) -> Tensor:  # (B, C'+1, H, W) -> same
+        hit = torch.rand(message.shape[0], device=message.device) < prob
+        drop = (message[:, -1:] < floor) & hit[:, None, None, None]  # (B, 1, H, W)
+        dropped = torch.zeros_like(message)
+        dropped[:, -1] = DROPPED_LOGIT
+        return torch.where(drop, dropped, message)
+
+    return link
 
 
 def bev_seg_loss(logits: Tensor, targets: list[dict], pos_weight: float) -> Tensor:
@@ -76,13 +95,21 @@ def bev_seg_loss(logits: Tensor, targets: list[dict], pos_weight: float) -> Tens
     return F.binary_cross_entropy_with_logits(logits, mask, pos_weight=weight)
 
 
+def rsu_relevance_loss(out: dict, targets: list[dict]) -> Tensor:
+    """BCE of the RSU confidence logits (Bp, Hr, Wr) against where the map elements are."""
+    mask = torch.stack([targets[int(i)]["rsu_relevance"] for i in out["rsu_index"]])
+    return F.binary_cross_entropy_with_logits(out["rsu_logit"], mask)
+
+
 def total_loss(cfg: ModelConfig, criterion: SetCriterion, outputs: list[dict], targets: list[dict]) -> dict:
-    losses = criterion({**outputs[-1], "aux_outputs": outputs[:-1]}, targets)
+    last = outputs[-1]
+    losses = criterion({**last, "aux_outputs": outputs[:-1]}, targets)
     if cfg.loss.seg > 0:
-        losses["loss_seg"] = cfg.loss.seg * bev_seg_loss(
-            outputs[-1]["bev_seg"], targets, cfg.loss.seg_pos_weight
-        )
+        losses["loss_seg"] = cfg.loss.seg * bev_seg_loss(last["bev_seg"], targets, cfg.loss.seg_pos_weight)
         losses["loss"] = losses["loss"] + losses["loss_seg"]
+    if cfg.loss.rsu_relevance > 0 and "rsu_logit" in last:
+        losses["loss_rsu"] = cfg.loss.rsu_relevance * rsu_relevance_loss(last, targets)
+        losses["loss"] = losses["loss"] + losses["loss_rsu"]
     return losses
 
 
@@ -194,6 +221,7 @@ def train(
 
     bar = tqdm(total=total, initial=step, disable=not progress, unit="step", desc="train")
     start = time.perf_counter()
+    link = sparse_link(t.rsu_sparse_prob, t.rsu_sparse_threshold) if t.mode == "vi-dropout" else None
     model.train()
     while step < total:
         dataset.epoch = epoch
@@ -212,7 +240,7 @@ def train(
         )
         for batch in loader:
             batch = to_device(batch, dev)
-            outputs = forward_batch(model, batch)
+            outputs = forward_batch(model, batch, link)
             losses = total_loss(cfg, criterion, outputs, batch["targets"])
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -222,7 +250,7 @@ def train(
             step, step_in_epoch = step + 1, step_in_epoch + 1
             shown = {
                 k: round(float(losses[k].detach()), 3)
-                for k in ("loss", "loss_cls", "loss_pts", "loss_dir", "loss_seg")
+                for k in ("loss", "loss_cls", "loss_pts", "loss_dir", "loss_seg", "loss_rsu")
                 if k in losses
             }
             bar.set_postfix(shown)
