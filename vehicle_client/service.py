@@ -42,21 +42,29 @@ class Vehicle:
         self.preds: list[FrameVectors] = []
         self.gts: list[FrameVectors] = []
 
-    def infer(self, sample: Sample, rsu: RsuFrame | None) -> tuple[list, float]:
-        """Front camera (+ RSU message) -> top-k map elements; runs in the worker thread."""
+    def encode_front(self, sample: Sample) -> tuple[torch.Tensor, float]:
+        """Front camera -> ego BEV (1, C, He, We) and its ms; runs in the worker thread."""
         start = time.perf_counter()
         x = front_inputs(sample, self.ds.load_image(sample.front), self.model.cfg)
-        args = (x["front"][None], x["front_intrinsics"][None], x["cam_from_ego"][None])
+        with torch.no_grad():
+            ego = self.model.encode_ego(
+                x["front"][None], x["front_intrinsics"][None], x["cam_from_ego"][None]
+            )
+        return ego, (time.perf_counter() - start) * 1e3
+
+    def decode(self, sample: Sample, ego: torch.Tensor, rsu: RsuFrame | None) -> tuple[list, float]:
+        """Ego BEV (+ RSU message) -> fused BEV -> top-k map elements and the ms; worker thread."""
+        start = time.perf_counter()
         with torch.no_grad():
             if rsu is None:
-                out = self.model(*args)[-1]
+                out = self.model.decode_map(ego)[-1]
             else:
                 world_from_grid = rsu.header.world_from_grid.to_pose()
                 grid_from_ego = torch.from_numpy(
                     (world_from_grid.inverse() @ sample.ego_pose).as_matrix()
                 ).float()
                 message = torch.from_numpy(rsu.tensor)[None]
-                out = self.model(*args, rsu_message=message, grid_from_ego=grid_from_ego[None])[-1]
+                out = self.model.decode_map(ego, message, grid_from_ego[None])[-1]
         items = decode_predictions(out["pred_logits"], out["pred_points"], self.grid)[0]
         return items, (time.perf_counter() - start) * 1e3
 
@@ -107,10 +115,13 @@ class Vehicle:
         worker: ThreadPoolExecutor,
         writer: MapWriter,
     ) -> None:
-        """One ego frame: wait for its capture time, pick the RSU frame, infer, write, measure."""
+        """One ego frame: wait for its capture time, encode the own camera while the RSU frame is
+        picked (sync mode may wait for it), fuse and decode, write, measure."""
         cfg = self.cfg
+        loop = asyncio.get_running_loop()
         await clock.sleep_until(sample.timestamp_us)
         ego_us = clock.wall_us(sample.timestamp_us)  # when the front camera fired
+        encoding = loop.run_in_executor(worker, self.encode_front, sample)
         start = now_us()
         rsu, stale = None, False
         if alive is not None:
@@ -121,9 +132,10 @@ class Vehicle:
                 await feed.wait_for_match(ego_us, window, cfg.deadline_ms / 1e3, ego_xy, live)
             rsu, stale = feed.best(ego_us, cfg.staleness_ms, window, ego_xy, live)
         waited_ms = (now_us() - start) / 1e3
-        items, compute_ms = await asyncio.get_running_loop().run_in_executor(worker, self.infer, sample, rsu)
+        ego, encode_ms = await encoding
+        items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, rsu)
         done = now_us()
-        self.record(sample, rsu, stale, ego_us, done, waited_ms, compute_ms)
+        self.record(sample, rsu, stale, ego_us, done, waited_ms, encode_ms, decode_ms)
         info = (
             None
             if rsu is None
@@ -160,12 +172,14 @@ class Vehicle:
         ego_us: int,
         done: int,
         waited_ms: float,
-        compute_ms: float,
+        encode_ms: float,
+        decode_ms: float,
     ) -> None:
-        """Per-frame measurements; every time is wall-clock microseconds."""
+        """Per-frame measurements; every time is wall-clock microseconds. The own camera's
+        encoding (ego_bev) runs during the wait, so the stages overlap there."""
         frame = {
             "token": sample.token,
-            "compute_ms": compute_ms,
+            "compute_ms": encode_ms + decode_ms,
             "wait_ms": waited_ms,
             "frame_ms": (done - ego_us) / 1e3,
             "used_rsu": rsu is not None,
@@ -183,7 +197,8 @@ class Vehicle:
                         "link": (rsu.recv_us - h.send_ts_us) / 1e3,
                         "decode": rsu.decode_ms,
                         "wait": waited_ms,
-                        "fuse_map": compute_ms,
+                        "ego_bev": encode_ms,
+                        "fuse_map": decode_ms,
                     },
                 }
             )

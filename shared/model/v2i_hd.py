@@ -61,27 +61,28 @@ class V2IHD(nn.Module):
         bev = self.rsu_view(self.features(images), intrinsics, cam_from_grid, cam_mask)
         return self.compressor(bev)
 
-    def forward(
+    def encode_ego(self, front: Tensor, front_intrinsics: Tensor, cam_from_ego: Tensor) -> Tensor:
+        """The vehicle's own camera: front (B, 3, H, W), front_intrinsics (B, 3, 3), cam_from_ego
+        (B, 4, 4) -> ego BEV (B, C, He, We). Needs no RSU message, so the vehicle can run it while
+        the message is still on its way."""
+        ones = front.new_ones(front.shape[0], 1, dtype=bool)
+        return self.ego_view(
+            self.features(front[:, None]), front_intrinsics[:, None], cam_from_ego[:, None], ones
+        )
+
+    def decode_map(
         self,
-        front: Tensor,
-        front_intrinsics: Tensor,
-        cam_from_ego: Tensor,
+        ego: Tensor,
         rsu_message: Tensor | None = None,
         grid_from_ego: Tensor | None = None,
         rsu_present: Tensor | None = None,
     ) -> list[dict[str, Tensor]]:
-        """The vehicle half.
+        """Ego BEV (B, C, He, We) + RSU message (B, C' + 1, Hr, Wr) or None (vehicle-only / link
+        down), grid_from_ego (B, 4, 4), rsu_present (B,) bool: which batch items really have one.
 
-        front (B, 3, H, W), front_intrinsics (B, 3, 3), cam_from_ego (B, 4, 4);
-        rsu_message (B, C' + 1, Hr, Wr) or None (vehicle-only / link down), grid_from_ego (B, 4, 4),
-        rsu_present (B,) bool: which batch items really have a message.
         Returns one dict per decoder layer: pred_logits (B, N, K), pred_points (B, N, Nv, 2); the last
         also carries bev_seg (B, K, He, We), the fused BEV's per-class line logits (auxiliary loss).
         """
-        ones = front.new_ones(front.shape[0], 1, dtype=bool)
-        ego = self.ego_view(
-            self.features(front[:, None]), front_intrinsics[:, None], cam_from_ego[:, None], ones
-        )
         if rsu_message is None:
             fused = self.fusion(ego, None, None, None)
         else:
@@ -94,6 +95,19 @@ class V2IHD(nn.Module):
         outputs = self.decoder(fused)
         outputs[-1]["bev_seg"] = self.seg_head(fused)
         return outputs
+
+    def forward(
+        self,
+        front: Tensor,
+        front_intrinsics: Tensor,
+        cam_from_ego: Tensor,
+        rsu_message: Tensor | None = None,
+        grid_from_ego: Tensor | None = None,
+        rsu_present: Tensor | None = None,
+    ) -> list[dict[str, Tensor]]:
+        """The whole vehicle half: ``decode_map(encode_ego(...), ...)``."""
+        ego = self.encode_ego(front, front_intrinsics, cam_from_ego)
+        return self.decode_map(ego, rsu_message, grid_from_ego, rsu_present)
 
 
 def build_model(cfg: ModelConfig) -> V2IHD:
