@@ -2,7 +2,8 @@
 latency and online mAP, measured by real RSU and vehicle processes over Zenoh on loopback.
 
 Each row is one `launch` of a router, one RSU and one V&I vehicle (sync mode) on the same drive.
-The measured link stage is checked against its physical limit: bytes / bandwidth + latency.
+The measured link stage is checked against its physical limit: bytes / bandwidth + latency +
+mean jitter (goal: within 10%). A vehicle-only run on the same drive gives the baseline mAP.
 
     python -m benchmarks.bench_system --checkpoint checkpoints/tiny-vi.pt [--frames 16]
 """
@@ -55,6 +56,9 @@ def row(profile: str, codec: str, report: dict) -> dict:
         "latency_p99_ms": report["latency_ms"]["p99"],
         "link_p50_ms": link.get("p50"),
         "link_physical_limit_ms": round(limit_ms, 2),
+        "link_over_limit_pct": round(100 * (link["p50"] - limit_ms) / limit_ms, 1)
+        if link and limit_ms > 0
+        else None,
         "received": report["rsu_messages"]["received"],
         "used": report["rsu_messages"]["used"],
         "mAP": round(report["accuracy"]["mAP"], 2),
@@ -64,6 +68,7 @@ def row(profile: str, codec: str, report: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=Path("checkpoints/tiny-vi.pt"))
+    parser.add_argument("--vehicle-checkpoint", type=Path, default=Path("checkpoints/tiny-v.pt"))
     parser.add_argument("--frames", type=int, default=16, help="frames in the replayed drive")
     parser.add_argument("--profiles", nargs="+", default=PROFILES)
     args = parser.parse_args()
@@ -78,6 +83,17 @@ def main() -> None:
             val_samples=args.frames,
         )
         generate(cfg, data, progress=False)
+        alone = Scenario(
+            name="vehicle-only",
+            data=data,
+            checkpoint=args.vehicle_checkpoint,
+            port=free_port(),
+            start_delay_s=10,
+            vehicles=[VehicleSpec(sequence="int000_d000", use_rsu=False)],
+        )
+        baseline = launch(alone, Path(tmp) / alone.name)["vehicles"][0]
+        if "error" not in baseline:
+            print(f"vehicle-only ({args.vehicle_checkpoint}): mAP {baseline['accuracy']['mAP']:.1f}")
         for profile in args.profiles:
             for name, spec in CODECS.items():
                 sc = Scenario(
@@ -103,7 +119,16 @@ def main() -> None:
                     f"(limit {r['link_physical_limit_ms']})"
                     f"  used {r['used']}/{r['frames']}  mAP {r['mAP']:.1f}"
                 )
-    path = record("system", {"checkpoint": str(args.checkpoint), "frames": args.frames, "rows": rows})
+    vehicle_only = None if "error" in baseline else round(baseline["accuracy"]["mAP"], 2)
+    path = record(
+        "system",
+        {
+            "checkpoint": str(args.checkpoint),
+            "frames": args.frames,
+            "vehicle_only": {"checkpoint": str(args.vehicle_checkpoint), "mAP": vehicle_only},
+            "rows": rows,
+        },
+    )
     print(f"recorded {path}")
 
 
