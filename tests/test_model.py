@@ -134,6 +134,24 @@ def test_backbone_pretrained_must_be_a_local_file(tmp_path) -> None:
     assert not any(name.startswith("body.layer4") for name, _ in light.named_parameters())
 
 
+@pytest.mark.parametrize(
+    ("stages", "stride"), [(("layer2", "layer3"), 8), (("layer1", "layer2", "layer3"), 4)]
+)
+def test_backbone_stride_follows_its_finest_stage(stages: tuple[str, ...], stride: int) -> None:
+    net = Backbone(channels=16, stages=stages)
+    assert net.stride == stride and net(torch.randn(1, 3, 64, 96)).shape == (
+        1,
+        16,
+        64 // stride,
+        96 // stride,
+    )
+    with pytest.raises(ValueError, match="consecutive"):
+        Backbone(stages=("layer1", "layer3"))
+    model = build_model(small_cfg(backbone={"channels": 32, "stages": stages}))
+    out = model(**{k: v for k, v in inputs().items() if not k.startswith("rsu") and k != "grid_from_ego"})
+    assert out[-1]["pred_points"].shape == (2, 6, 5, 2)
+
+
 def test_decode_predictions_top_k_in_metres() -> None:
     grid = BevGrid()
     logits = torch.full((1, 4, 3), -5.0)

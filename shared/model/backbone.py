@@ -12,11 +12,16 @@ from torch import Tensor, nn
 from torchvision.models.feature_extraction import create_feature_extractor
 from torchvision.ops import FeaturePyramidNetwork
 
-STRIDES = {"layer2": 8, "layer3": 16, "layer4": 32}  # torchvision ResNet stage -> stride
+STRIDES = {"layer1": 4, "layer2": 8, "layer3": 16, "layer4": 32}  # torchvision ResNet stage -> stride
 STAGE_CHANNELS = {
-    "resnet18": {"layer2": 128, "layer3": 256, "layer4": 512},
-    "resnet50": {"layer2": 512, "layer3": 1024, "layer4": 2048},
+    "resnet18": {"layer1": 64, "layer2": 128, "layer3": 256, "layer4": 512},
+    "resnet50": {"layer1": 256, "layer2": 512, "layer3": 1024, "layer4": 2048},
 }
+
+
+def feature_stride(stages: tuple[str, ...]) -> int:
+    """Stride of the backbone's output: that of its finest stage (8 from layer2, 4 from layer1)."""
+    return STRIDES[stages[0]]
 
 
 def load_pretrained(model: nn.Module, path: str | None) -> None:
@@ -38,15 +43,14 @@ def load_pretrained(model: nn.Module, path: str | None) -> None:
 
 
 class Backbone(nn.Module):
-    """(B, 3, H, W) normalized images -> (B, C, H/8, W/8) features.
+    """(B, 3, H, W) normalized images -> (B, C, H/s, W/s) features, s = feature_stride(stages).
 
-    The chosen ResNet stages (default 2-4) go through an FPN; each level is upsampled to
-    stride 8 and the levels are concatenated and mixed by a 1x1 conv (the paper: "upsample
-    the pyramid features to a uniform size and stack them"). Stages not asked for are not
-    built into the graph (the tiny preset drops layer4, 75% of ResNet-18's weights).
+    The chosen ResNet stages (default 2-4) go through an FPN; each level is upsampled to the
+    finest one's stride (8 from layer2; 4 when layer1 is included, for small images) and the
+    levels are concatenated and mixed by a 1x1 conv (the paper: "upsample the pyramid features
+    to a uniform size and stack them"). Stages not asked for are not built into the graph (the
+    tiny preset drops layer4, 75% of ResNet-18's weights).
     """
-
-    stride = 8
 
     def __init__(
         self,
@@ -62,9 +66,17 @@ class Backbone(nn.Module):
             )
         resnet = getattr(torchvision.models, name)(weights=None)
         load_pretrained(resnet, pretrained)
-        if stages[0] != "layer2" or any(s not in STRIDES for s in stages):
-            raise ValueError(f"backbone.stages: {stages} must start with layer2 and use {sorted(STRIDES)}")
+        order = list(STRIDES)
+        if (
+            not stages
+            or any(s not in STRIDES for s in stages)
+            or list(stages) != order[order.index(stages[0]) :][: len(stages)]
+        ):
+            raise ValueError(f"backbone.stages: {stages} must be consecutive stages of {order}")
+        if stages[0] not in ("layer1", "layer2"):
+            raise ValueError(f"backbone.stages: {stages} must start with layer1 or layer2")
         self.stages = stages
+        self.stride = feature_stride(stages)
         self.body = create_feature_extractor(resnet, {k: k for k in stages})
         self.fpn = FeaturePyramidNetwork([STAGE_CHANNELS[name][k] for k in stages], channels)
         self.mix = nn.Sequential(
@@ -74,9 +86,9 @@ class Backbone(nn.Module):
         )
 
     def forward(self, images: Tensor) -> Tensor:
-        """(B, 3, H, W) -> (B, C, H/8, W/8)."""
+        """(B, 3, H, W) -> (B, C, H/s, W/s)."""
         levels = self.fpn(OrderedDict(self.body(images)))
-        size = levels["layer2"].shape[-2:]
+        size = levels[self.stages[0]].shape[-2:]
         stacked = [
             F.interpolate(levels[k], size=size, mode="bilinear", align_corners=False) for k in self.stages
         ]

@@ -13,7 +13,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
-from shared.model.backbone import Backbone
+from shared.model.backbone import Backbone, feature_stride
 from shared.model.bottleneck import Compressor, Decompressor
 from shared.model.config import ModelConfig
 from shared.model.decoder import MapDecoder
@@ -25,11 +25,12 @@ from shared.model.lss import LSSTransform
 
 def build_view_transform(cfg: ModelConfig, grid: BevGrid) -> nn.Module:
     vt, c = cfg.view_transform, cfg.backbone.channels
+    stride = feature_stride(cfg.backbone.stages)
     if vt.kind == "gkt":
-        return GKTTransform(c, grid, cfg.image_size, Backbone.stride, kernel=vt.kernel, heads=vt.heads)
+        return GKTTransform(c, grid, cfg.image_size, stride, kernel=vt.kernel, heads=vt.heads)
     if vt.kind == "ipm":
-        return IPMTransform(c, grid, cfg.image_size, Backbone.stride)
-    return LSSTransform(c, grid, cfg.image_size, Backbone.stride)
+        return IPMTransform(c, grid, cfg.image_size, stride)
+    return LSSTransform(c, grid, cfg.image_size, stride)
 
 
 class V2IHD(nn.Module):
@@ -51,7 +52,7 @@ class V2IHD(nn.Module):
         self.seg_head = nn.Conv2d(c, 3, 1)
 
     def features(self, images: Tensor) -> Tensor:
-        """(B, N, 3, H, W) -> (B, N, C, H/8, W/8)."""
+        """(B, N, 3, H, W) -> (B, N, C, H/s, W/s), s the backbone stride."""
         return self.backbone(images.flatten(0, 1)).unflatten(0, images.shape[:2])
 
     def encode_rsu(
