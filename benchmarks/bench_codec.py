@@ -34,6 +34,7 @@ def main() -> None:
     parser.add_argument(
         "--limit", type=int, default=120, help="val samples (the same ones for every setting)"
     )
+    parser.add_argument("--record", default="codec", help="results/<name>.json to write")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,7 +63,7 @@ def main() -> None:
         r["mAP_drop"] = round(base - r["mAP"], 2)
         r["meets_goal"] = r["payload_bytes"] <= 40_000 and r["mAP_drop"] <= 1.0
     path = record(
-        "codec",
+        args.record,
         {
             "checkpoint": str(args.checkpoint),
             "data": str(args.data),
