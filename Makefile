@@ -32,6 +32,8 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_fps
 	$(BIN)/python -m benchmarks.bench_codec
 	$(BIN)/python -m benchmarks.bench_system
+	$(BIN)/python -m benchmarks.bench_coverage
+	$(BIN)/python -m benchmarks.bench_bev_seg
 	$(BIN)/python -m benchmarks.bench_attention --repeats 3
 
 clean:
