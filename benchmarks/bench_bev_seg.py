@@ -36,6 +36,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path("data/tiny"))
     parser.add_argument("--mode", choices=["v", "vi"], default="vi")
     parser.add_argument("--limit", type=int, default=80)
+    parser.add_argument("--record", help="results/<name>.json to write (default: from the checkpoint)")
     args = parser.parse_args()
     model, _ = load_model(args.checkpoint)
     pos_weight = model.cfg.loss.seg_pos_weight
@@ -67,7 +68,7 @@ def main() -> None:
             f"{cls.value:<14} BCE {r['bce']:.3f} (constant {r['bce_constant']:.3f})  "
             f"p on lines {r['p_on_lines']}  elsewhere {r['p_elsewhere']}"
         )
-    name = f"bev_seg_{args.checkpoint.stem}_{args.mode}"
+    name = args.record or f"bev_seg_{args.checkpoint.stem}_{args.mode}"
     path = record(
         name, {"checkpoint": str(args.checkpoint), "mode": args.mode, "samples": len(z), "classes": rows}
     )
