@@ -56,7 +56,11 @@ class Rsu:
             "encode_ms": [],
             "codec_ms": [],
             "bytes": [],
+            "handover_ms": [],  # encoded (worker thread) -> handed to the link (loop)
+            "link_late_ms": [],  # emulated delivery time -> publish started
+            "publish_ms": [],  # the Zenoh put
         }
+        self.encoded_us = 0
         self.counts = {"published": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
 
     def meta_bytes(self) -> bytes:
@@ -82,8 +86,8 @@ class Rsu:
         )
         return encode_message("meta", header)
 
-    def encode_frame(self, sample: Sample, seq: int, capture_wall_us: int) -> bytes:
-        """Cameras -> model -> codec -> message bytes (runs in the worker thread)."""
+    def encode_frame(self, sample: Sample, seq: int, capture_wall_us: int) -> tuple[BevHeader, bytes]:
+        """Cameras -> model -> codec -> (header without its send time, payload); worker thread."""
         t0 = time.perf_counter()
         views = [r.view for r in sample.roadside]
         images = [self.ds.load_image(v) for v in views]
@@ -104,14 +108,22 @@ class Rsu:
             rsu_id=self.rsu_id,
             seq=seq,
             capture_ts_us=capture_wall_us,
-            send_ts_us=now_us(),
+            send_ts_us=0,  # stamped by the loop as it hands the message to the link: see message()
             grid=self.grid,
             world_from_grid=self.world_from_grid,
             codec=spec,
             shape=list(tensor.shape),
             stages_ms=stages,
         )
-        data = encode_message("bev", header, payload)
+        self.encoded_us = now_us()
+        return header, payload
+
+    def message(self, header: BevHeader, payload: bytes) -> bytes:
+        """The envelope, stamped now: the link stage the vehicle measures (recv - send) then
+        holds the link and the transport only, not the worker-to-loop hand-over."""
+        send_us = now_us()
+        self.stats["handover_ms"].append((send_us - self.encoded_us) / 1e3)
+        data = encode_message("bev", header.model_copy(update={"send_ts_us": send_us}), payload)
         self.stats["bytes"].append(len(data))
         return data
 
@@ -136,9 +148,10 @@ class Rsu:
                     self.counts["dropped_backlog"] += 1
                     continue
                 try:
-                    data = await loop.run_in_executor(
+                    header, payload = await loop.run_in_executor(
                         worker, self.encode_frame, sample, seq, clock.wall_us(capture)
                     )
+                    data = self.message(header, payload)
                 except (DatasetError, ValueError, WireError) as exc:  # a bad frame is skipped, not fatal
                     self.counts["frame_errors"] += 1
                     print(f"frame {seq} skipped: {str(exc).splitlines()[0]}", flush=True)
@@ -155,6 +168,8 @@ class Rsu:
                 beat.put(encode_message("heartbeat", status))
             await sender.drain()
         finally:
+            self.stats["link_late_ms"] = [t * 1e3 for t in sender.late_s]
+            self.stats["publish_ms"] = [t * 1e3 for t in sender.publish_s]
             await sender.aclose()
             for handle in reversed(handles):
                 handle.undeclare()
@@ -178,7 +193,7 @@ class Rsu:
             "frames": len(self.samples),
             **self.counts,
         }
-        for key in ("load_ms", "encode_ms", "codec_ms", "bytes"):
+        for key in ("load_ms", "encode_ms", "codec_ms", "bytes", "handover_ms", "link_late_ms", "publish_ms"):
             values = np.array(self.stats[key], dtype=float)
             summary[key] = {
                 "mean": float(values.mean()) if len(values) else 0.0,

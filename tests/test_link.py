@@ -146,6 +146,7 @@ def test_sender_publishes_at_delivery_time_in_order() -> None:
         assert t >= d  # never early
         assert t < d + 0.25  # and not much late, even on a loaded machine
     assert sender.published == 3 and sender.publish_errors == 0
+    assert len(sender.late_s) == len(sender.publish_s) == 3 and min(sender.late_s) >= 0
 
 
 def test_sender_drops_lost_payloads_and_survives_publish_errors() -> None:

@@ -27,6 +27,7 @@ import inspect
 import math
 import random
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from typing import Any
 
@@ -194,6 +195,9 @@ class LinkSender:
         self.published = 0
         self.publish_errors = 0
         self.late_s_max = 0.0  # worst lateness of a publish behind its delivery time
+        # the last publishes' lateness and publish_fn durations (seconds), to locate overheads
+        self.late_s: deque[float] = deque(maxlen=1024)
+        self.publish_s: deque[float] = deque(maxlen=1024)
 
     @classmethod
     def for_profile(cls, profile: LinkProfile | str, seed: int = 0) -> LinkSender:
@@ -229,10 +233,13 @@ class LinkSender:
             deliver_at, payload, publish_fn = await self._queue.get()
             try:
                 await sleep_until(deliver_at)
-                self.late_s_max = max(self.late_s_max, time.monotonic() - deliver_at)
+                start = time.monotonic()
+                self.late_s.append(start - deliver_at)
+                self.late_s_max = max(self.late_s_max, start - deliver_at)
                 result = publish_fn(payload)
                 if inspect.isawaitable(result):
                     await result
+                self.publish_s.append(time.monotonic() - start)
                 self.published += 1
             except asyncio.CancelledError:
                 raise
