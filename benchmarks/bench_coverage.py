@@ -19,7 +19,6 @@ import torch
 from benchmarks.common import record
 from shared.data.loader import V2IDataset
 from shared.data.sample import Sample
-from shared.geometry import BevGrid, Pose
 from shared.map_elements import CLASSES
 from shared.model.config import load_model_config
 from shared.model.inputs import scaled_intrinsics, targets_of
@@ -44,12 +43,6 @@ def in_view(
     return valid[0], valid[1:].any(0) if len(views) > 1 else np.zeros(len(points_ego), bool)
 
 
-def inside_grid(points_ego: np.ndarray, grid: BevGrid, grid_from_ego: Pose) -> np.ndarray:
-    xy = grid_from_ego.transform_points(points_ego)
-    (x0, x1), (y0, y1) = grid.x_range, grid.y_range
-    return (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("data/tiny"))
@@ -59,15 +52,16 @@ def main() -> None:
     cfg = load_model_config("tiny")
     ego_grid, rsu_grid = cfg.ego_bev.to_grid(), cfg.rsu_bev.to_grid()
     ds = V2IDataset(args.data, split=args.split)
+    cells = ego_grid.cell_centers().reshape(-1, 2)  # (He * We, 2) ego-frame metres
     counts = {c.value: np.zeros(4, np.int64) for c in CLASSES}  # cells, ego, rsu, either
     cams = []
     for i in range(0, len(ds), args.every):
         sample = ds[i]
         mask = targets_of(sample.gt, ego_grid, cfg.decoder.points)["bev_mask"].numpy() > 0  # (K, H, W)
-        ego_sees, rsu_sees = in_view(ego_grid.cell_centers().reshape(-1, 2), sample, cfg.image_size)
+        ego_sees, rsu_sees = in_view(cells, sample, cfg.image_size)
         if sample.rsu_grids:
             grid_from_ego = sample.rsu_grids[0].world_from_grid.inverse() @ sample.ego_pose
-            rsu_sees &= inside_grid(ego_grid.cell_centers().reshape(-1, 2), rsu_grid, grid_from_ego)
+            rsu_sees &= rsu_grid.contains(grid_from_ego.transform_points(cells))
         cams.append(len(sample.roadside))
         for cls in CLASSES:
             on = mask[cls.index].reshape(-1)

@@ -50,14 +50,21 @@ def targets_of(gt: list[MapElement], grid: BevGrid, num_points: int) -> dict[str
     }
 
 
+SHIFT = 2  # OpenCV fixed-point drawing: 2 bits of sub-cell precision
+
+
+def subpixels(element: MapElement, grid: BevGrid) -> np.ndarray:
+    """An element's vertices as OpenCV fixed-point (col, row) pixels of ``grid`` (shift SHIFT)."""
+    rc = grid.metric_to_grid(element.points[:, :2]) + 0.5  # continuous (row, col), cell edges at integers
+    return np.round(rc[:, ::-1] * (1 << SHIFT)).astype(np.int32)
+
+
 def rasterize(elements: list[MapElement], grid: BevGrid) -> np.ndarray:
     """(K, H, W) float32: 1 on the cells each class's lines cross (crossings by their outline)."""
     h, w = grid.shape
     mask = np.zeros((len(CLASSES), h, w), np.uint8)
     for e in elements:
-        rc = grid.metric_to_grid(e.points[:, :2]) + 0.5  # continuous (row, col), cell edges at integers
-        px = np.round(rc[:, ::-1] * 4).astype(np.int32)  # (col, row) with 2 bits of sub-cell precision
-        cv2.polylines(mask[e.cls.index], [px], e.closed, 1, 1, cv2.LINE_8, shift=2)
+        cv2.polylines(mask[e.cls.index], [subpixels(e, grid)], e.closed, 1, 1, cv2.LINE_8, shift=SHIFT)
     return mask.astype(np.float32)
 
 
@@ -72,8 +79,7 @@ def relevance_mask(world_map: list[MapElement], grid: BevGrid, world_from_grid: 
     lines = rasterize(inside, grid).max(axis=0).astype(np.uint8)
     for e in inside:
         if e.closed:
-            rc = grid.metric_to_grid(e.points[:, :2]) + 0.5
-            cv2.fillPoly(lines, [np.round(rc[:, ::-1] * 4).astype(np.int32)], 1, cv2.LINE_8, shift=2)
+            cv2.fillPoly(lines, [subpixels(e, grid)], 1, cv2.LINE_8, shift=SHIFT)
     return cv2.dilate(lines, np.ones((3, 3), np.uint8)).astype(np.float32)
 
 
@@ -132,22 +138,18 @@ def encode(
     rsu_images: list[np.ndarray],
     cfg: ModelConfig,
     rsu_views: list[CameraView] | None = None,
-    world_map: list[MapElement] | None = None,
+    rsu_relevance: np.ndarray | None = None,
 ) -> Encoded:
     """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones).
-    world_map: the intersection's map in world coordinates, for the RSU relevance target
-    (target["rsu_relevance"], (Hr, Wr); zeros without it)."""
+    rsu_relevance: the RSU grid's relevance_mask (Hr, Wr), the target of the RSU confidence
+    (target["rsu_relevance"]; zeros without it)."""
     views = [r.view for r in sample.roadside] if rsu_views is None else rsu_views
     world_from_grid = sample.rsu_grids[0].world_from_grid if sample.rsu_grids else None
     rsu = rsu_inputs(views, rsu_images, world_from_grid, cfg)
     target = targets_of(sample.gt, cfg.ego_bev.to_grid(), cfg.decoder.points)
-    rsu_grid = cfg.rsu_bev.to_grid()
-    relevance = (
-        relevance_mask(world_map, rsu_grid, world_from_grid)
-        if world_map is not None and world_from_grid is not None
-        else np.zeros(rsu_grid.shape, np.float32)
-    )
-    target["rsu_relevance"] = torch.from_numpy(relevance)
+    if rsu_relevance is None:
+        rsu_relevance = np.zeros(cfg.rsu_bev.to_grid().shape, np.float32)
+    target["rsu_relevance"] = torch.from_numpy(rsu_relevance)
     grid_from_ego = (
         (world_from_grid.inverse() @ sample.ego_pose).as_matrix() if world_from_grid else np.eye(4)
     )

@@ -194,8 +194,8 @@ class LinkSender:
         self._task: asyncio.Task[None] | None = None
         self.published = 0
         self.publish_errors = 0
-        self.late_s_max = 0.0  # worst lateness of a publish behind its delivery time
-        # the last publishes' lateness and publish_fn durations (seconds), to locate overheads
+        # the last publishes' lateness behind their delivery times and publish_fn durations
+        # (seconds), to locate overheads
         self.late_s: deque[float] = deque(maxlen=1024)
         self.publish_s: deque[float] = deque(maxlen=1024)
 
@@ -235,7 +235,6 @@ class LinkSender:
                 await sleep_until(deliver_at)
                 start = time.monotonic()
                 self.late_s.append(start - deliver_at)
-                self.late_s_max = max(self.late_s_max, start - deliver_at)
                 result = publish_fn(payload)
                 if inspect.isawaitable(result):
                     await result
