@@ -10,6 +10,7 @@ from shared.geometry import BevGrid, PinholeCamera, Pose
 from shared.geometry.pose import camera_from_body_mount
 from shared.map_elements import MapClass, MapElement
 from shared.model.backbone import Backbone
+from shared.model.bev_encoder import BevEncoder
 from shared.model.config import load_model_config
 from shared.model.fusion import RsuWarp
 from shared.model.inputs import rasterize, relevance_mask
@@ -150,6 +151,21 @@ def test_backbone_stride_follows_its_finest_stage(stages: tuple[str, ...], strid
     model = build_model(small_cfg(backbone={"channels": 32, "stages": stages}))
     out = model(**{k: v for k, v in inputs().items() if not k.startswith("rsu") and k != "grid_from_ego"})
     assert out[-1]["pred_points"].shape == (2, 6, 5, 2)
+
+
+def test_bev_encoder_keeps_the_grid_and_widens_the_context() -> None:
+    torch.manual_seed(0)
+    encoder = BevEncoder(8, blocks=2).eval()
+    x = torch.randn(1, 8, 61, 31, requires_grad=True)  # odd sizes: the U-Net must come back exactly
+    y = encoder(x)
+    assert y.shape == x.shape
+    y[0, :, 30, 15].sum().backward()
+    seen_rows = (x.grad[0].abs().sum(dim=(0, 2)) > 0).nonzero()
+    assert int(seen_rows.max() - seen_rows.min()) >= 40  # a single 3x3 conv would see 3 rows
+    with pytest.raises(ValueError, match="bev_encoder.blocks"):
+        BevEncoder(8, blocks=0)
+    # configs written before the encoder existed (blocks 0) build the network they were trained with
+    assert isinstance(build_model(small_cfg(bev_encoder={"blocks": 0})).bev_encoder, torch.nn.Identity)
 
 
 def test_decode_predictions_top_k_in_metres() -> None:

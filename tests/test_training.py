@@ -94,6 +94,29 @@ def test_init_rejects_a_different_network(small_dataset: Path, tmp_path: Path) -
         train(other, small_dataset, tmp_path / "b", max_steps=1, init=first, progress=False)
 
 
+def test_init_may_add_a_bev_encoder_to_a_run_without_one(small_dataset: Path, tmp_path: Path) -> None:
+    ipm = {**TINY, "view_transform": {"kind": "ipm"}}
+    plain = load_model_config("tiny", overrides={**ipm, "bev_encoder": {"blocks": 0}})
+    first = train(plain, small_dataset, tmp_path / "a", max_steps=1, progress=False)
+    grown = load_model_config("tiny", overrides={**ipm, "rsu_bev": {**TINY["rsu_bev"], "resolution": 2.0}})
+    assert grown.bev_encoder.blocks > 0
+    second = train(grown, small_dataset, tmp_path / "b", max_steps=0, init=first, progress=False)
+    stage = read(second)["meta"]["init_from"][-1]
+    assert stage["added_modules"] == ["bev_encoder"] and stage["changed"]["rsu_bev"]["resolution"] == 4.0
+    a, b = weights(first), weights(second)
+    assert any(k.startswith("bev_encoder.") for k in b) and not any(k.startswith("bev_encoder.") for k in a)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], msg=f"{key} not loaded by --init")
+    # the way back would drop trained weights: refused
+    with pytest.raises(CheckpointError, match=r"different network.*bev_encoder"):
+        train(plain, small_dataset, tmp_path / "c", max_steps=1, init=second, progress=False)
+    # GKT learns one query per RSU cell: another RSU grid does not fit
+    gkt = train(tiny_cfg(), small_dataset, tmp_path / "d", max_steps=1, progress=False)
+    regrid = load_model_config("tiny", overrides={**TINY, "rsu_bev": {**TINY["rsu_bev"], "resolution": 2.0}})
+    with pytest.raises(CheckpointError, match=r"rsu_view.query.*do not fit"):
+        train(regrid, small_dataset, tmp_path / "e", max_steps=1, init=gkt, progress=False)
+
+
 def test_sparse_link_delivers_what_the_sparse_codec_delivers() -> None:
     torch.manual_seed(0)
     message = torch.randn(3, 5, 8, 8)

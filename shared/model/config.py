@@ -35,6 +35,12 @@ class ViewTransformConfig(Strict):
     heads: int = 4
 
 
+class BevEncoderConfig(Strict):
+    blocks: int = Field(
+        0, ge=0, description="ResNet basic blocks per stage of the BEV encoder after fusion (0: none)"
+    )
+
+
 class DecoderConfig(Strict):
     instances: int = Field(50, ge=1)
     points: int = Field(20, ge=2)
@@ -86,14 +92,16 @@ class ModelConfig(Strict):
     rsu_bev: GridConfig = GridConfig(front=50, rear=50, left=50, right=50, resolution=0.5)
     max_rsu_cameras: int = 4
     bottleneck_channels: int = Field(16, ge=1, description="channels the RSU sends (C -> C')")
+    # default off so that checkpoints made before it existed load unchanged; every preset turns it on
+    bev_encoder: BevEncoderConfig = BevEncoderConfig()
     decoder: DecoderConfig = DecoderConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
 
 
 PRESETS: dict[str, dict] = {
-    "paper-r18": {},
-    "paper-r50": {"backbone": {"name": "resnet50"}, "image_size": (1080, 1920)},
+    "paper-r18": {"bev_encoder": {"blocks": 2}},
+    "paper-r50": {"backbone": {"name": "resnet50"}, "image_size": (1080, 1920), "bev_encoder": {"blocks": 2}},
     "tiny": {
         "image_size": (144, 256),
         "backbone": {"channels": 64, "stages": ("layer2", "layer3")},
@@ -101,6 +109,7 @@ PRESETS: dict[str, dict] = {
         "ego_bev": {"front": 30, "rear": 30, "left": 15, "right": 15, "resolution": 0.5},
         "rsu_bev": {"front": 45, "rear": 45, "left": 45, "right": 45, "resolution": 1.5},
         "bottleneck_channels": 16,
+        "bev_encoder": {"blocks": 2},
         "decoder": {"instances": 30, "points": 10, "layers": 3, "ffn": 128},
         # trained from scratch here (no ImageNet weights offline), so the backbone learns at full rate
         "train": {"epochs": 5, "batch_size": 4, "lr": 5e-4, "backbone_lr_mult": 1.0},

@@ -5,7 +5,8 @@ Data path (shapes for batch B, RSU cameras Nr):
              -> compressor -> message (B, C' + 1, Hr, Wr)            [encode_rsu: runs on the RSU]
     vehicle: front image (B, 3, H, W) -> backbone -> view transform on the ego grid (B, C, He, We)
              message -> decompressor -> warp into the ego grid -> uncertainty fusion
-             -> map decoder -> class logits (B, N, K), points (B, N, Nv, 2)   [forward: on the vehicle]
+             -> BEV encoder -> map decoder -> class logits (B, N, K), points (B, N, Nv, 2)
+                                                                         [forward: on the vehicle]
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from torch import Tensor, nn
 
 from shared.geometry import BevGrid
 from shared.model.backbone import Backbone, feature_stride
+from shared.model.bev_encoder import BevEncoder
 from shared.model.bottleneck import Compressor, Decompressor
 from shared.model.config import ModelConfig
 from shared.model.decoder import MapDecoder
@@ -47,6 +49,8 @@ class V2IHD(nn.Module):
         self.decompressor = Decompressor(cfg.bottleneck_channels, c)
         self.warp = RsuWarp(cfg.ego_bev.to_grid(), cfg.rsu_bev.to_grid())
         self.fusion = UncertaintyFusion(c)
+        blocks = cfg.bev_encoder.blocks
+        self.bev_encoder = BevEncoder(c, blocks) if blocks > 0 else nn.Identity()
         self.decoder = MapDecoder(cfg.decoder, c)
         # dense auxiliary supervision of the fused BEV (as MapTRv2): where each class's lines are
         self.seg_head = nn.Conv2d(c, 3, 1)
@@ -93,6 +97,7 @@ class V2IHD(nn.Module):
             if rsu_present is not None:
                 valid = valid * rsu_present.to(valid.dtype)[:, None, None, None]
             fused = self.fusion(ego, warped, conf, valid)
+        fused = self.bev_encoder(fused)
         outputs = self.decoder(fused)
         outputs[-1]["bev_seg"] = self.seg_head(fused)
         return outputs

@@ -138,19 +138,41 @@ def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
+# Modules an --init may add to a checkpoint trained without them (their config there: off).
+# They start from scratch; every tensor the checkpoint has must still fit the new network.
+GROWABLE = {"bev_encoder": lambda c: c.bev_encoder.blocks == 0}
+# Settings an --init may change where no weight depends on them: IPM and LSS sample the RSU
+# grid cell by cell, so its extent and resolution are free (the convolutions after it then
+# learn the new cell size); GKT's per-cell queries do not fit another grid and are refused.
+REGRIDDABLE = {"rsu_bev"}
+
+
 def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     """Load another run's weights; returns the lineage to record (that run's metadata first)."""
     payload = read(path)
     skip = {"train": True, "loss": True, "backbone": {"pretrained"}}  # how it learns, not what it is
-    theirs = ModelConfig(**payload["config"]).model_dump(exclude=skip)
-    ours = cfg.model_dump(exclude=skip)
-    if theirs != ours:
-        differ = sorted(k for k in ours if ours[k] != theirs.get(k))
+    their_cfg = ModelConfig(**payload["config"])
+    theirs, ours = their_cfg.model_dump(exclude=skip), cfg.model_dump(exclude=skip)
+    differ = sorted(k for k in ours if ours[k] != theirs.get(k))
+    added = [k for k in differ if k in GROWABLE and GROWABLE[k](their_cfg)]
+    regridded = [k for k in differ if k in REGRIDDABLE]
+    if len(added) + len(regridded) < len(differ):
         raise CheckpointError(f"{path}: --init checkpoint is a different network (differs in {differ})")
-    model.load_state_dict(payload["model"])
+    ours_state = model.state_dict()
+    misfit = [k for k, v in payload["model"].items() if k in ours_state and ours_state[k].shape != v.shape]
+    if misfit:
+        raise CheckpointError(f"{path}: --init checkpoint's {misfit[:3]} do not fit this network's shapes")
+    missing, unexpected = model.load_state_dict(payload["model"], strict=not added)
+    stray = [k for k in missing if k.split(".")[0] not in added] + list(unexpected)
+    if stray:
+        raise CheckpointError(f"{path}: --init checkpoint does not fit this network (e.g. {stray[:3]})")
     meta = payload.get("meta", {})
     before = meta.get("init_from", [])
     this = {"checkpoint": str(path), "command": meta.get("command", ""), "steps": meta.get("steps")}
+    if added:
+        this["added_modules"] = added
+    if regridded:
+        this["changed"] = {k: theirs[k] for k in regridded}
     return [*before, this]
 
 
