@@ -21,6 +21,8 @@ SETTINGS = {
     "fp32": CodecSpec(quant="fp32", compression="none"),
     "fp16+zstd": CodecSpec(quant="fp16", compression="zstd"),
     "int8+zstd": CodecSpec(quant="int8", compression="zstd"),
+    "int8+zstd19": CodecSpec(quant="int8", compression="zstd", level=19),
+    "int8+sparse0.2+zstd": CodecSpec(quant="int8", sparse_threshold=0.2, compression="zstd"),
     "int8+sparse0.3+zstd": CodecSpec(quant="int8", sparse_threshold=0.3, compression="zstd"),
     "int8+sparse0.5+zstd": CodecSpec(quant="int8", sparse_threshold=0.5, compression="zstd"),
     "fp16+sparse0.5+lz4": CodecSpec(quant="fp16", sparse_threshold=0.5, compression="lz4"),

@@ -1,7 +1,11 @@
 """Vehicle-side compute FPS: front camera -> ego BEV -> fusion with an RSU message -> map decoder
 -> vector map, batch 1, and the RSU side (cameras -> message) next to it.
 
-    python -m benchmarks.bench_fps [--presets tiny paper-r18] [--device cuda] [--iters 30]
+    python -m benchmarks.bench_fps [--presets tiny paper-r18] [--checkpoints checkpoints/tiny-vi.pt]
+                                   [--device cuda] [--iters 30]
+
+A preset is timed as the preset builds it (random weights); a checkpoint as it was shipped
+(its own configuration, e.g. IPM instead of the preset's GKT, and its weights).
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
@@ -18,7 +23,8 @@ from shared.geometry import Pose
 from shared.geometry.pose import camera_from_body_mount
 from shared.model.config import ModelConfig, load_model_config
 from shared.model.predict import decode_predictions
-from shared.model.v2i_hd import build_model
+from shared.model.v2i_hd import V2IHD, build_model
+from shared.training.checkpoint import load_model
 
 
 def inputs(cfg: ModelConfig, device: torch.device, rsu_cams: int = 2) -> dict:
@@ -60,9 +66,9 @@ def timed(fn: Callable[[], None], device: torch.device, iters: int) -> list[floa
     return times
 
 
-def bench(preset: str, device: torch.device, iters: int) -> dict:
-    cfg = load_model_config(preset)
-    model = build_model(cfg).to(device).eval()
+def bench(name: str, model: V2IHD, device: torch.device, iters: int) -> dict:
+    cfg = model.cfg
+    model = model.to(device).eval()
     x = inputs(cfg, device)
     grid = cfg.ego_bev.to_grid()
     with torch.no_grad():
@@ -80,7 +86,9 @@ def bench(preset: str, device: torch.device, iters: int) -> dict:
             model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
 
         result = {
-            "preset": preset,
+            "preset": name,
+            "view_transform": cfg.view_transform.kind,
+            "rsu_cells": cfg.rsu_bev.to_grid().shape[0] * cfg.rsu_bev.to_grid().shape[1],
             "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
             "threads": torch.get_num_threads(),
             "image_size": list(cfg.image_size),
@@ -93,15 +101,19 @@ def bench(preset: str, device: torch.device, iters: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", nargs="+", default=["tiny"])
+    parser.add_argument("--presets", nargs="*", default=["tiny"])
+    parser.add_argument("--checkpoints", nargs="*", type=Path, default=[Path("checkpoints/tiny-vi.pt")])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--iters", type=int, default=30)
     args = parser.parse_args()
     device = torch.device(args.device)
-    rows = [bench(p, device, args.iters) for p in args.presets]
+    models = [(p, build_model(load_model_config(p))) for p in args.presets]
+    models += [(str(c), load_model(c)[0]) for c in args.checkpoints]
+    rows = [bench(name, model, device, args.iters) for name, model in models]
     for r in rows:
         print(
-            f"{r['preset']:<10} {r['device']:<12} vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
+            f"{r['preset']:<24} {r['view_transform']:<4} {r['device']:<6} "
+            f"vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
             f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
             f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"
         )

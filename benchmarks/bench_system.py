@@ -26,7 +26,7 @@ PROFILES = ["ideal", "dsrc-6mbps", "dsrc-27mbps", "cv2x", "lte", "5g"]
 CODECS = {
     "fp16+zstd": CodecSpec(quant="fp16", compression="zstd"),
     "int8+zstd": CodecSpec(quant="int8", compression="zstd"),
-    "int8+sparse0.5+zstd": CodecSpec(quant="int8", sparse_threshold=0.5, compression="zstd"),
+    "int8+sparse0.2+zstd": CodecSpec(quant="int8", sparse_threshold=0.2, compression="zstd"),
 }
 
 
