@@ -86,7 +86,7 @@ def bench(name: str, model: V2IHD, device: torch.device, iters: int) -> dict:
             model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
 
         result = {
-            "preset": name,
+            "model": name,
             "view_transform": cfg.view_transform.kind,
             "rsu_cells": cfg.rsu_bev.to_grid().shape[0] * cfg.rsu_bev.to_grid().shape[1],
             "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
@@ -112,7 +112,7 @@ def main() -> None:
     rows = [bench(name, model, device, args.iters) for name, model in models]
     for r in rows:
         print(
-            f"{r['preset']:<24} {r['view_transform']:<4} {r['device']:<6} "
+            f"{r['model']:<24} {r['view_transform']:<4} {r['device']:<6} "
             f"vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
             f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
             f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"

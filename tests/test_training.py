@@ -92,6 +92,13 @@ def test_init_rejects_a_different_network(small_dataset: Path, tmp_path: Path) -
     other = load_model_config("tiny", overrides={**TINY, "decoder": {**TINY["decoder"], "instances": 6}})
     with pytest.raises(CheckpointError, match=r"different network.*decoder"):
         train(other, small_dataset, tmp_path / "b", max_steps=1, init=first, progress=False)
+    # same config but a tensor this network has no place for: a one-line error, not torch's
+    payload = read(first)
+    payload["model"]["stray.weight"] = torch.zeros(1)
+    stray = tmp_path / "stray.pt"
+    torch.save(payload, stray)
+    with pytest.raises(CheckpointError, match=r"does not fit.*stray.weight"):
+        train(tiny_cfg(), small_dataset, tmp_path / "c", max_steps=1, init=stray, progress=False)
 
 
 def test_init_may_add_a_bev_encoder_to_a_run_without_one(small_dataset: Path, tmp_path: Path) -> None:
@@ -102,7 +109,7 @@ def test_init_may_add_a_bev_encoder_to_a_run_without_one(small_dataset: Path, tm
     assert grown.bev_encoder.blocks > 0
     second = train(grown, small_dataset, tmp_path / "b", max_steps=0, init=first, progress=False)
     stage = read(second)["meta"]["init_from"][-1]
-    assert stage["added_modules"] == ["bev_encoder"] and stage["changed"]["rsu_bev"]["resolution"] == 4.0
+    assert stage["added_modules"] == ["bev_encoder"] and stage["changed_from"]["rsu_bev"]["resolution"] == 4.0
     a, b = weights(first), weights(second)
     assert any(k.startswith("bev_encoder.") for k in b) and not any(k.startswith("bev_encoder.") for k in a)
     for key in a:
@@ -113,8 +120,13 @@ def test_init_may_add_a_bev_encoder_to_a_run_without_one(small_dataset: Path, tm
     # GKT learns one query per RSU cell: another RSU grid does not fit
     gkt = train(tiny_cfg(), small_dataset, tmp_path / "d", max_steps=1, progress=False)
     regrid = load_model_config("tiny", overrides={**TINY, "rsu_bev": {**TINY["rsu_bev"], "resolution": 2.0}})
-    with pytest.raises(CheckpointError, match=r"rsu_view.query.*do not fit"):
+    with pytest.raises(CheckpointError, match=r"different network.*rsu_bev"):
         train(regrid, small_dataset, tmp_path / "e", max_steps=1, init=gkt, progress=False)
+    # ... even when the cell count stays the same (the queries would land on other cells)
+    same_cells = {"front": 20, "rear": 20, "left": 20, "right": 20, "resolution": 2.0}
+    shifted = load_model_config("tiny", overrides={**TINY, "rsu_bev": same_cells})
+    with pytest.raises(CheckpointError, match=r"different network.*rsu_bev"):
+        train(shifted, small_dataset, tmp_path / "f", max_steps=1, init=gkt, progress=False)
 
 
 def test_sparse_link_delivers_what_the_sparse_codec_delivers() -> None:

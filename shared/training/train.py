@@ -4,7 +4,8 @@ AdamW, lr 2e-4 (backbone x0.1), weight decay 1e-4, multi-step decay by 1/3 at 70
 90% of the steps, gradient clipping. A resumable checkpoint (``last.pt``) is written
 atomically every ``save_every`` steps and at each epoch end; ``--resume`` continues from
 the exact batch where a killed run stopped. ``--init`` starts a new schedule from another
-run's weights (a longer second stage), and the exported metadata records that lineage.
+run's weights (a next stage; it may add the BEV encoder or change the RSU grid, see
+``warm_start``), and the exported metadata records that lineage.
 """
 
 from __future__ import annotations
@@ -140,11 +141,13 @@ def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
 
 # Modules an --init may add to a checkpoint trained without them (their config there: off).
 # They start from scratch; every tensor the checkpoint has must still fit the new network.
-GROWABLE = {"bev_encoder": lambda c: c.bev_encoder.blocks == 0}
+GROWABLE: dict[str, Callable[[ModelConfig], bool]] = {"bev_encoder": lambda c: c.bev_encoder.blocks == 0}
 # Settings an --init may change where no weight depends on them: IPM and LSS sample the RSU
 # grid cell by cell, so its extent and resolution are free (the convolutions after it then
 # learn the new cell size); GKT's per-cell queries do not fit another grid and are refused.
-REGRIDDABLE = {"rsu_bev"}
+REGRIDDABLE: dict[str, Callable[[ModelConfig], bool]] = {
+    "rsu_bev": lambda c: c.view_transform.kind in ("ipm", "lss")
+}
 
 
 def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
@@ -155,14 +158,14 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     theirs, ours = their_cfg.model_dump(exclude=skip), cfg.model_dump(exclude=skip)
     differ = sorted(k for k in ours if ours[k] != theirs.get(k))
     added = [k for k in differ if k in GROWABLE and GROWABLE[k](their_cfg)]
-    regridded = [k for k in differ if k in REGRIDDABLE]
+    regridded = [k for k in differ if k in REGRIDDABLE and REGRIDDABLE[k](cfg)]
     if len(added) + len(regridded) < len(differ):
         raise CheckpointError(f"{path}: --init checkpoint is a different network (differs in {differ})")
     ours_state = model.state_dict()
     misfit = [k for k, v in payload["model"].items() if k in ours_state and ours_state[k].shape != v.shape]
     if misfit:
         raise CheckpointError(f"{path}: --init checkpoint's {misfit[:3]} do not fit this network's shapes")
-    missing, unexpected = model.load_state_dict(payload["model"], strict=not added)
+    missing, unexpected = model.load_state_dict(payload["model"], strict=False)  # judged just below
     stray = [k for k in missing if k.split(".")[0] not in added] + list(unexpected)
     if stray:
         raise CheckpointError(f"{path}: --init checkpoint does not fit this network (e.g. {stray[:3]})")
@@ -172,7 +175,7 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     if added:
         this["added_modules"] = added
     if regridded:
-        this["changed"] = {k: theirs[k] for k in regridded}
+        this["changed_from"] = {k: theirs[k] for k in regridded}
     return [*before, this]
 
 
@@ -197,7 +200,8 @@ def train(
 
     max_steps shortens the whole schedule; stop_after interrupts it (as a kill would, after a
     checkpoint) without changing it, and returns None. init: a checkpoint whose weights
-    (same network) start this run; optimizer and schedule start fresh.
+    start this run (the same network, or one ``warm_start`` may grow or regrid it into);
+    optimizer and schedule start fresh.
     """
     t = cfg.train
     torch.manual_seed(t.seed)
