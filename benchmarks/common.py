@@ -31,13 +31,21 @@ def machine() -> dict:
 
 
 def commit() -> str:
+    """HEAD's short hash, with "-dirty" when tracked files differ from it (numbers measured on
+    code not yet committed)."""
     try:
-        out = subprocess.run(
+        head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
-        )
-        return out.stdout.strip()
+        ).stdout.strip()
+        changed = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+    return f"{head}-dirty" if changed else head
 
 
 def record(name: str, result: dict) -> Path:

@@ -57,7 +57,8 @@ class Rsu:
             "codec_ms": [],
             "bytes": [],
             "handover_ms": [],  # encoded (worker thread) -> handed to the link (loop)
-            "link_late_ms": [],  # emulated delivery time -> publish started
+            "link_late_ms": [],  # emulated departure (end of serialization) -> publish started
+            "link_model_ms": [],  # hand-over to the link -> the radio model's delivery time
             "publish_ms": [],  # the Zenoh put
         }
         self.encoded_us = 0
@@ -156,7 +157,10 @@ class Rsu:
                     self.counts["frame_errors"] += 1
                     print(f"frame {seq} skipped: {str(exc).splitlines()[0]}", flush=True)
                     continue
-                delivered = await sender.send(data, pub.put)
+                handed = time.monotonic()
+                delivered = await sender.send(data, lambda payload, stamp: pub.put(payload, attachment=stamp))
+                if delivered is not None:
+                    self.stats["link_model_ms"].append((delivered - handed) * 1e3)
                 self.counts["published" if delivered is not None else "lost_on_link"] += 1
                 status = HeartbeatHeader(
                     rsu_id=self.rsu_id,
@@ -193,7 +197,16 @@ class Rsu:
             "frames": len(self.samples),
             **self.counts,
         }
-        for key in ("load_ms", "encode_ms", "codec_ms", "bytes", "handover_ms", "link_late_ms", "publish_ms"):
+        for key in (
+            "load_ms",
+            "encode_ms",
+            "codec_ms",
+            "bytes",
+            "handover_ms",
+            "link_model_ms",
+            "link_late_ms",
+            "publish_ms",
+        ):
             values = np.array(self.stats[key], dtype=float)
             summary[key] = {
                 "mean": float(values.mean()) if len(values) else 0.0,

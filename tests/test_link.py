@@ -16,6 +16,7 @@ from shared.transport.link import (
     LinkSender,
     get_profile,
 )
+from shared.transport.link_arrival import decode_arrival, wall_us
 
 FLAT_6MBPS = LinkProfile(name="flat", bandwidth_mbps=6.0)
 
@@ -121,30 +122,36 @@ def test_profiles_are_documented_and_sane() -> None:
         LinkProfile(name="bad", loss=1.0)
 
 
-def test_sender_publishes_at_delivery_time_in_order() -> None:
+def test_sender_publishes_at_departure_with_the_delivery_stamp() -> None:
     profile = LinkProfile(name="slow", bandwidth_mbps=8.0, latency_ms=20.0)
 
-    async def main() -> tuple[list[tuple[float, bytes]], list[float | None], float, LinkSender]:
+    async def main() -> tuple[list[tuple[float, bytes, int]], list[float], float, LinkSender, int]:
         sender = LinkSender.for_profile(profile)
-        got: list[tuple[float, bytes]] = []
-        t0 = time.monotonic()
-        due = [
-            await sender.send(bytes([i]) * 10_000, lambda b: got.append((time.monotonic(), b)))
-            for i in range(3)
-        ]
+        got: list[tuple[float, bytes, int]] = []
+        t0, wall0 = time.monotonic(), wall_us()
+
+        def publish(payload: bytes, stamp: bytes) -> None:
+            arrival = decode_arrival(stamp)
+            assert arrival is not None
+            got.append((time.monotonic(), payload, arrival))
+
+        due = [await sender.send(bytes([i]) * 10_000, publish) for i in range(3)]
         backlog = sender.backlog_s()
         await asyncio.wait_for(sender.drain(), 2.0)
         await sender.aclose()
-        return [(t - t0, b) for t, b in got], [d - t0 for d in due], backlog, sender
+        due_s = [d - t0 for d in due if d is not None]
+        return [(t - t0, b, a) for t, b, a in got], due_s, backlog, sender, wall0
 
-    got, due, backlog, sender = asyncio.run(main())
-    assert [b[0] for _, b in got] == [0, 1, 2]
-    # 10 kB at 8 Mbit/s = 10 ms each, plus 20 ms latency: due at 30, 40, 50 ms.
+    got, due, backlog, sender, wall0 = asyncio.run(main())
+    assert [b[0] for _, b, _ in got] == [0, 1, 2]
+    # 10 kB at 8 Mbit/s = 10 ms each: they leave the radio at 10, 20, 30 ms and, 20 ms of
+    # latency later, arrive at 30, 40, 50 ms.
     assert due == pytest.approx([0.03, 0.04, 0.05], abs=0.002)
     assert backlog == pytest.approx(0.03, abs=0.002)
-    for (t, _), d in zip(got, due, strict=True):
-        assert t >= d  # never early
-        assert t < d + 0.25  # and not much late, even on a loaded machine
+    for (t, _, arrival), departs, d in zip(got, [0.01, 0.02, 0.03], due, strict=True):
+        assert t >= departs - 1e-4  # never before the radio finished sending
+        assert t < departs + 0.25  # and not much late, even on a loaded machine
+        assert (arrival - wall0) / 1e6 == pytest.approx(d, abs=0.003)  # stamped with the delivery
     assert sender.published == 3 and sender.publish_errors == 0
     assert len(sender.late_s) == len(sender.publish_s) == 3 and min(sender.late_s) >= 0
 
@@ -154,7 +161,7 @@ def test_sender_drops_lost_payloads_and_survives_publish_errors() -> None:
         sender = LinkSender.for_profile(LinkProfile(name="lossy", loss=0.5), seed=2)
         got: list[bytes] = []
 
-        def publish(b: bytes) -> None:
+        def publish(b: bytes, _stamp: bytes) -> None:
             if b == b"boom":
                 raise RuntimeError("publish failed")
             got.append(b)

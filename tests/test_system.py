@@ -48,7 +48,9 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
         port=free_port(),
         start_delay_s=12,
         timeout_s=120,
-        rsus=[RsuSpec(sequence=SEQUENCE, link="ideal", codec=CodecSpec(quant="fp16", compression="zstd"))],
+        # 5g: no loss, 23.5 ms latency + jitter, so the emulated link's receiving end holds
+        # every message the loopback hop delivers early
+        rsus=[RsuSpec(sequence=SEQUENCE, link="5g", codec=CodecSpec(quant="fp16", compression="zstd"))],
         vehicles=[
             VehicleSpec(sequence=SEQUENCE, sync="async"),
             VehicleSpec(sequence=SEQUENCE, use_rsu=False),
@@ -63,6 +65,12 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     assert vi["accuracy"]["mAP"] > v["accuracy"]["mAP"], (vi["accuracy"]["mAP"], v["accuracy"]["mAP"])
     for key in ("fps", "latency_ms", "bandwidth", "rsu_messages", "feature_age_ms", "accuracy"):
         assert key in vi
+    # the link stage follows the radio model: never under latency + serialization (the real
+    # hop runs inside it), and each fused message was held to its stamped arrival
+    serialization_ms = vi["bandwidth"]["bytes_per_message"] * 8 / 100e6 * 1e3
+    link = vi["latency_ms"]["stages"]["link"]
+    assert link["p50"] >= 23.5 + serialization_ms - 0.5, link
+    assert vi["link_hold_ms"]["held"] >= vi["rsu_messages"]["used"] and vi["link_hold_ms"]["p50"] > 5
 
 
 def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path) -> None:

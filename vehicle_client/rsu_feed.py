@@ -31,6 +31,7 @@ class RsuFrame:
     nbytes: int
     recv_us: int
     decode_ms: float
+    hold_ms: float = 0.0  # time the emulated link's receiving end held it after Zenoh delivered it
 
     @property
     def key(self) -> tuple[str, int]:
@@ -86,7 +87,8 @@ class RsuFeed:
         except ValueError:
             self.rejected["bad_key"] += 1
             return None
-        return RsuFrame(header, tensor, len(item.payload), item.recv_us, (time.perf_counter() - start) * 1e3)
+        decode_ms = (time.perf_counter() - start) * 1e3
+        return RsuFrame(header, tensor, len(item.payload), item.recv_us, decode_ms, item.hold_us / 1e3)
 
     def candidates(self, ego_xy: np.ndarray | None, alive: set[str] | None) -> list[RsuFrame]:
         """Frames of live RSUs whose grid holds the ego."""

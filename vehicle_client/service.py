@@ -26,6 +26,7 @@ from shared.model.predict import decode_predictions
 from shared.node import load_node
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
 from shared.transport.keys import region_wildcard, rsu_of_key
+from shared.transport.link_arrival import ArrivalHold
 from shared.transport.session import open_session
 from shared.wire import GridSpec
 from vehicle_client.config import VehicleConfig
@@ -80,6 +81,7 @@ class Vehicle:
         feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
         session = open_session(cfg.zenoh_config, connect=cfg.connect)
         subscriber, alive = None, None
+        hold = ArrivalHold()  # the receiving end of the emulated radio link
         run_start = time.perf_counter()
         try:
             await clock.sleep_until(self.samples[0].timestamp_us)
@@ -91,6 +93,7 @@ class Vehicle:
                     loop,
                     slot,
                     key_fn=lambda item: rsu_of_key(item.key)[1],
+                    hold=hold,
                 )
                 alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
             for sample in self.samples:
@@ -101,9 +104,10 @@ class Vehicle:
             if alive is not None:
                 alive.close()
             session.close()
+            hold.close()
             worker.shutdown(wait=False)
             writer.close()
-            report = self.report(feed, time.perf_counter() - run_start)
+            report = self.report(feed, hold, time.perf_counter() - run_start)
         return report
 
     async def frame(
@@ -149,7 +153,7 @@ class Vehicle:
         self.preds.append(FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items])))
         self.gts.append(FrameVectors(sample.token, sample.gt))
 
-    def report(self, feed: RsuFeed, duration_s: float) -> dict:
+    def report(self, feed: RsuFeed, hold: ArrivalHold, duration_s: float) -> dict:
         """Written even when the run is cut short (SIGTERM), over the frames done so far."""
         rejected = feed.rejected + Counter({"bad_key": feed.slot.rejected} if feed.slot.rejected else {})
         counts = {
@@ -161,6 +165,7 @@ class Vehicle:
         accuracy = evaluate(self.preds, self.gts)
         report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
+        report["link_hold_ms"].update({"held": hold.held, "ignored_stamps": hold.ignored})
         write_json_atomic(self.cfg.report or self.cfg.out / "report.json", report, indent=2)
         return report
 
@@ -190,6 +195,7 @@ class Vehicle:
             h = rsu.header
             frame.update(
                 {
+                    "link_hold_ms": rsu.hold_ms,
                     "e2e_ms": (done - h.capture_ts_us) / 1e3,
                     "feature_age_ms": (ego_us - h.capture_ts_us) / 1e3,
                     "stages": {

@@ -50,6 +50,9 @@ def build_report(
         },
         "rsu_messages": rsu_messages,
         "feature_age_ms": percentiles([f["feature_age_ms"] for f in frames if "feature_age_ms" in f]),
+        # part of the link stage: how long the emulated link's receiving end held the fused
+        # messages after Zenoh delivered them (~ emulated latency - the real hop)
+        "link_hold_ms": percentiles([f["link_hold_ms"] for f in frames if "link_hold_ms" in f]),
         "frames_with_rsu": used,
         "duration_s": round(duration_s, 2),
         "accuracy": accuracy,

@@ -5,7 +5,8 @@ bounded FIFO, and a slow callback stalls every subscriber of the session. So the
 here only copy the bytes out of the sample and hand them to the loop:
 
 * :class:`LatestSlot`: newest-frame-wins mailbox, one item per key (e.g. per RSU);
-* :func:`subscribe_latest`: a subscriber that feeds a :class:`LatestSlot`;
+* :func:`subscribe_latest`: a subscriber that feeds a :class:`LatestSlot` (optionally through
+  an :class:`~shared.transport.link_arrival.ArrivalHold`, the emulated radio's receiving end);
 * :class:`LivelinessWatcher` / :func:`declare_alive`: the set of RSUs whose session lives;
 * :func:`serve_queryable` / :func:`query_once`: request-reply for meta data.
 """
@@ -14,14 +15,14 @@ from __future__ import annotations
 
 import asyncio
 import threading
-import time
 from collections.abc import Callable, Hashable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Generic, TypeVar
 
 import zenoh
 
 from shared.transport.keys import rsu_of_key
+from shared.transport.link_arrival import ArrivalHold, decode_arrival, wall_us
 from shared.transport.session import one_line
 
 T = TypeVar("T")
@@ -35,7 +36,8 @@ class Received:
     key: str
     payload: bytes
     attachment: bytes | None
-    recv_us: int  # wall clock (time.time_ns() // 1000) when the callback started
+    recv_us: int  # wall clock µs when the application got it (Zenoh callback, or end of hold)
+    hold_us: int = 0  # how long an ArrivalHold kept it after Zenoh delivered it
 
 
 class LatestSlot(Generic[T]):
@@ -124,19 +126,22 @@ def subscribe_latest(
     loop: asyncio.AbstractEventLoop,
     slot: LatestSlot[Received],
     key_fn: Callable[[Received], Hashable] | None = None,
+    hold: ArrivalHold | None = None,
 ) -> zenoh.Subscriber:
     """Subscribe to ``key_expr``; each sample goes to ``slot`` under ``key_fn(received)``.
 
     The callback (zenoh thread) only stamps the receive time, copies payload and attachment
     to ``bytes`` and stores them: all decoding happens on the loop. Default ``key_fn``: the
     sample's key expression (one slot entry per RSU for ``v2i/<region>/*/bev``). A sample
-    ``key_fn`` rejects (raises) is dropped and counted in ``slot.rejected``.
+    ``key_fn`` rejects (raises) is dropped and counted in ``slot.rejected``. With ``hold``, a
+    sample carrying a link-emulation stamp reaches ``slot`` at its stamped arrival time
+    (``recv_us`` is then the hand-over time, ``hold_us`` the wait).
     Undeclare the returned subscriber (or close the session) to stop.
     """
     slot.bind(loop)
 
     def on_sample(sample: zenoh.Sample) -> None:
-        recv_us = time.time_ns() // 1000
+        recv_us = wall_us()
         attachment = sample.attachment
         item = Received(
             key=str(sample.key_expr),
@@ -149,7 +154,14 @@ def subscribe_latest(
         except Exception:
             slot.rejected += 1
             return
-        slot.put_threadsafe(item, key)
+        if hold is None:
+            slot.put_threadsafe(item, key)
+            return
+
+        def release(now_us: int) -> None:
+            slot.put_threadsafe(replace(item, recv_us=now_us, hold_us=now_us - item.recv_us), key)
+
+        hold.offer(decode_arrival(item.attachment), release)
 
     return session.declare_subscriber(key_expr, on_sample)
 

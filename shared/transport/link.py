@@ -1,9 +1,11 @@
 """Application-level emulation of the RSU -> vehicle radio link (netem is not available).
 
-The RSU sends every message through a :class:`LinkSender`: the message is held back for as
-long as the emulated radio would need to deliver it, or dropped if the radio would lose it,
-and only then published on Zenoh. The vehicle so receives bytes when a radio would deliver
-them; the Zenoh hop itself (loopback, shared memory off) adds well under a millisecond.
+The RSU sends every message through a :class:`LinkSender`: the message is held back until
+the emulated radio has finished sending it (queueing + serialization), or dropped if the
+radio would lose it, and only then published on Zenoh with its delivery time attached. The
+vehicle's :class:`~shared.transport.link_arrival.ArrivalHold` hands it on at that time: the
+Zenoh hop (~1 ms on loopback through a router) so runs inside the emulated latency instead
+of on top of it, and the vehicle receives bytes when a radio would deliver them.
 
 Model (:meth:`EmulatedLink.schedule`), one FIFO serializer per link:
 
@@ -32,6 +34,8 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
+
+from shared.transport.link_arrival import encode_arrival, wall_us
 
 GEONET_MTU_BYTES = 1398  # ETSI GeoNetworking payload per 802.11p frame (1500 - headers)
 # uvloop timers fire in whole milliseconds, late by ~0.5 ms on average: the last stretch
@@ -164,7 +168,7 @@ class EmulatedLink:
         return max(0.0, self.link_free_at - now_s)
 
 
-PublishFn = Callable[[bytes], Awaitable[Any] | Any]
+PublishFn = Callable[[bytes, bytes], Awaitable[Any] | Any]  # (payload, arrival stamp attachment)
 
 
 async def sleep_until(deadline_s: float) -> None:
@@ -181,20 +185,22 @@ class LinkSender:
     """Sends payloads through an :class:`EmulatedLink` on the running asyncio loop.
 
     ``send`` schedules the payload and returns at once; a background task sleeps until each
-    delivery time in FIFO order (on ``time.monotonic()``: uvloop's ``loop.time()`` only has
-    millisecond resolution) and then calls ``publish_fn(payload)`` (e.g. a Zenoh
-    publisher's ``put``; an async function is awaited). Lost payloads are never published.
-    ``publish_fn`` runs on the loop thread: a Zenoh put with BLOCK congestion control can
-    block it while the router's queue is full, which on loopback does not happen at radio rates.
+    payload has left the emulated radio (end of its serialization, FIFO order; on
+    ``time.monotonic()``: uvloop's ``loop.time()`` only has millisecond resolution) and then
+    calls ``publish_fn(payload, stamp)``, ``stamp`` being the attachment that tells the
+    receiver's ``ArrivalHold`` when the radio delivers it (an async function is awaited).
+    Lost payloads are never published. ``publish_fn`` runs on the loop thread: a Zenoh put
+    with BLOCK congestion control can block it while the router's queue is full, which on
+    loopback does not happen at radio rates.
     """
 
     def __init__(self, link: EmulatedLink) -> None:
         self.link = link
-        self._queue: asyncio.Queue[tuple[float, bytes, PublishFn]] = asyncio.Queue()
+        self._queue: asyncio.Queue[tuple[float, float, bytes, PublishFn]] = asyncio.Queue()
         self._task: asyncio.Task[None] | None = None
         self.published = 0
         self.publish_errors = 0
-        # the last publishes' lateness behind their delivery times and publish_fn durations
+        # the last publishes' lateness behind their departure times and publish_fn durations
         # (seconds), to locate overheads
         self.late_s: deque[float] = deque(maxlen=1024)
         self.publish_s: deque[float] = deque(maxlen=1024)
@@ -212,7 +218,8 @@ class LinkSender:
         deliver_at = self.link.schedule(len(payload), time.monotonic())
         if deliver_at is None:
             return None
-        self._queue.put_nowait((deliver_at, payload, publish_fn))
+        departs_at = self.link.link_free_at  # end of this payload's serialization
+        self._queue.put_nowait((departs_at, deliver_at, payload, publish_fn))
         if self._task is None or self._task.done():
             self._task = loop.create_task(self._run(), name="link-sender")
         return deliver_at
@@ -230,12 +237,13 @@ class LinkSender:
 
     async def _run(self) -> None:
         while True:
-            deliver_at, payload, publish_fn = await self._queue.get()
+            departs_at, deliver_at, payload, publish_fn = await self._queue.get()
             try:
-                await sleep_until(deliver_at)
+                await sleep_until(departs_at)
                 start = time.monotonic()
-                self.late_s.append(start - deliver_at)
-                result = publish_fn(payload)
+                self.late_s.append(start - departs_at)
+                stamp = encode_arrival(wall_us() + round((deliver_at - start) * 1e6))
+                result = publish_fn(payload, stamp)
                 if inspect.isawaitable(result):
                     await result
                 self.publish_s.append(time.monotonic() - start)
