@@ -4,7 +4,9 @@ latency and online mAP, measured by real RSU and vehicle processes over Zenoh on
 Each row is one `launch` of a router, one RSU and one V&I vehicle (sync mode) on the same drive.
 The measured link stage (RSU hand-over -> the vehicle's application receives it) is checked
 against its physical limit: bytes / bandwidth + latency + mean jitter (goal: within 10%).
-The real loopback Zenoh hop runs inside the emulated latency (shared/transport/link_arrival.py).
+The real loopback Zenoh hop runs inside the emulated latency (shared/transport/link_arrival.py),
+so that check covers the radio model and the vehicle's hold timing, and the hop only where it
+outlasts the latency; the hop itself (publish -> Zenoh delivery) is recorded beside it.
 A vehicle-only run on the same drive gives the baseline mAP.
 
     python -m benchmarks.bench_system --checkpoint checkpoints/tiny-vi.pt [--frames 16]
@@ -38,8 +40,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def row(profile: str, codec: str, report: dict, rsu_stats: dict) -> dict:
+def row(profile: str, codec: str, report: dict) -> dict:
     link = report["latency_ms"]["stages"].get("link", {})
+    emulation = report.get("link_emulation", {})
     prof = get_profile(profile)
     nbytes = report["bandwidth"]["bytes_per_message"]
     serialization_ms = nbytes * 8 / (prof.bandwidth_mbps * 1e6) * 1e3 if prof.bandwidth_mbps else 0.0
@@ -57,10 +60,13 @@ def row(profile: str, codec: str, report: dict, rsu_stats: dict) -> dict:
         "latency_p50_ms": report["latency_ms"]["p50"],
         "latency_p99_ms": report["latency_ms"]["p99"],
         "link_p50_ms": link.get("p50"),
-        # what the radio model asked for with this run's own jitter draws (RSU stats), and how
-        # much of the link stage the vehicle's end held after Zenoh delivered early
-        "link_model_p50_ms": round(rsu_stats.get("link_model_ms", {}).get("p50", 0.0), 3),
-        "link_hold_p50_ms": report.get("link_hold_ms", {}).get("p50"),
+        # the same fused messages' link stage taken apart: what the radio model asked for (its own
+        # jitter draws), the real Zenoh hop (publish -> delivery) and the hold in between
+        "link_model_p50_ms": emulation.get("model_ms", {}).get("p50"),
+        "transport_p50_ms": emulation.get("transport_ms", {}).get("p50"),
+        "transport_p99_ms": emulation.get("transport_ms", {}).get("p99"),
+        "link_hold_p50_ms": emulation.get("hold_ms", {}).get("p50"),
+        "overdue": emulation.get("overdue"),
         "link_physical_limit_ms": round(limit_ms, 2),
         "link_over_limit_pct": round(100 * (link["p50"] - limit_ms) / limit_ms, 1)
         if link and limit_ms > 0
@@ -116,13 +122,14 @@ def main() -> None:
                 if "error" in report:
                     print(f"{sc.name}: {report['error']}")
                     continue
-                r = row(profile, name, report, summary["rsus"][0])
+                r = row(profile, name, report)
                 rows.append(r)
                 print(
                     f"{profile:<12}{name:<22}{r['bytes_per_message'] / 1e3:7.1f} KB {r['mbps']:7.3f} Mbps "
                     f"FPS {r['fps_compute']:5.1f}/{r['fps_end_to_end']:5.1f}  lat {r['latency_p50_ms']:6.0f}/"
                     f"{r['latency_p99_ms']:6.0f} ms  link {r['link_p50_ms']} "
-                    f"(limit {r['link_physical_limit_ms']}, model {r['link_model_p50_ms']})"
+                    f"(limit {r['link_physical_limit_ms']}, model {r['link_model_p50_ms']}, "
+                    f"hop {r['transport_p50_ms']})"
                     f"  used {r['used']}/{r['frames']}  mAP {r['mAP']:.1f}"
                 )
     vehicle_only = None if "error" in baseline else round(baseline["accuracy"]["mAP"], 2)

@@ -62,7 +62,10 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     from vehicle_client.service import run_vehicle
 
     try:
-        report = run_vehicle(config_from(VehicleConfig, args, use_rsu=not args.no_rsu))
+        cfg = config_from(
+            VehicleConfig, args, use_rsu=not args.no_rsu, link_stamps=not args.ignore_link_stamps
+        )
+        report = run_vehicle(cfg)
     except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     if args.print_json:
@@ -108,6 +111,11 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     veh.add_argument("--deadline-ms", type=float, default=300.0)
     veh.add_argument("--staleness-ms", type=float, default=600.0)
     veh.add_argument("--no-rsu", action="store_true", help="vehicle-only")
+    veh.add_argument(
+        "--ignore-link-stamps",
+        action="store_true",
+        help="hand RSU messages on when Zenoh delivers them, not at their emulated-link arrival stamp",
+    )
     veh.add_argument("--out", type=Path, default=Path("vehicle_out"))
     veh.add_argument("--report", type=Path, help="report JSON (default OUT/report.json)")
     veh.add_argument("--print-json", action="store_true")

@@ -16,7 +16,7 @@ from shared.transport.link import (
     LinkSender,
     get_profile,
 )
-from shared.transport.link_arrival import decode_arrival, wall_us
+from shared.transport.link_arrival import LinkStamp, wall_us
 
 FLAT_6MBPS = LinkProfile(name="flat", bandwidth_mbps=6.0)
 
@@ -123,35 +123,37 @@ def test_profiles_are_documented_and_sane() -> None:
 
 
 def test_sender_publishes_at_departure_with_the_delivery_stamp() -> None:
-    profile = LinkProfile(name="slow", bandwidth_mbps=8.0, latency_ms=20.0)
+    # 300 ms of latency: publishing at the delivery time instead of the departure would be
+    # far outside the tolerance below
+    profile = LinkProfile(name="slow", bandwidth_mbps=8.0, latency_ms=300.0)
 
-    async def main() -> tuple[list[tuple[float, bytes, int]], list[float], float, LinkSender, int]:
+    async def main() -> tuple[list[tuple[float, bytes, LinkStamp]], list[float], float, LinkSender, int]:
         sender = LinkSender.for_profile(profile)
-        got: list[tuple[float, bytes, int]] = []
+        got: list[tuple[float, bytes, LinkStamp]] = []
         t0, wall0 = time.monotonic(), wall_us()
 
-        def publish(payload: bytes, stamp: bytes) -> None:
-            arrival = decode_arrival(stamp)
-            assert arrival is not None
-            got.append((time.monotonic(), payload, arrival))
+        def publish(payload: bytes, attachment: bytes) -> None:
+            stamp = LinkStamp.decode(attachment)
+            assert stamp is not None
+            got.append((time.monotonic(), payload, stamp))
 
         due = [await sender.send(bytes([i]) * 10_000, publish) for i in range(3)]
         backlog = sender.backlog_s()
         await asyncio.wait_for(sender.drain(), 2.0)
         await sender.aclose()
         due_s = [d - t0 for d in due if d is not None]
-        return [(t - t0, b, a) for t, b, a in got], due_s, backlog, sender, wall0
+        return [(t - t0, b, st) for t, b, st in got], due_s, backlog, sender, wall0
 
     got, due, backlog, sender, wall0 = asyncio.run(main())
     assert [b[0] for _, b, _ in got] == [0, 1, 2]
-    # 10 kB at 8 Mbit/s = 10 ms each: they leave the radio at 10, 20, 30 ms and, 20 ms of
-    # latency later, arrive at 30, 40, 50 ms.
-    assert due == pytest.approx([0.03, 0.04, 0.05], abs=0.002)
+    # 10 kB at 8 Mbit/s = 10 ms each: they leave the radio at 10, 20, 30 ms and, 300 ms of
+    # latency later, arrive at 310, 320, 330 ms.
+    assert due == pytest.approx([0.31, 0.32, 0.33], abs=0.002)
     assert backlog == pytest.approx(0.03, abs=0.002)
-    for (t, _, arrival), departs, d in zip(got, [0.01, 0.02, 0.03], due, strict=True):
-        assert t >= departs - 1e-4  # never before the radio finished sending
-        assert t < departs + 0.25  # and not much late, even on a loaded machine
-        assert (arrival - wall0) / 1e6 == pytest.approx(d, abs=0.003)  # stamped with the delivery
+    for (t, _, stamp), departs, d in zip(got, [0.01, 0.02, 0.03], due, strict=True):
+        assert departs - 1e-4 <= t < d - 0.1  # published when sent, well before the delivery
+        assert (stamp.departure_us - wall0) / 1e6 == pytest.approx(t, abs=0.003)
+        assert (stamp.arrival_us - wall0) / 1e6 == pytest.approx(d, abs=0.003)  # stamped with the delivery
     assert sender.published == 3 and sender.publish_errors == 0
     assert len(sender.late_s) == len(sender.publish_s) == 3 and min(sender.late_s) >= 0
 

@@ -70,7 +70,10 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     serialization_ms = vi["bandwidth"]["bytes_per_message"] * 8 / 100e6 * 1e3
     link = vi["latency_ms"]["stages"]["link"]
     assert link["p50"] >= 23.5 + serialization_ms - 0.5, link
-    assert vi["link_hold_ms"]["held"] >= vi["rsu_messages"]["used"] and vi["link_hold_ms"]["p50"] > 5
+    emulation = vi["link_emulation"]
+    assert emulation["held"] >= vi["rsu_messages"]["used"] and emulation["hold_ms"]["p50"] > 5
+    assert 0 < emulation["transport_ms"]["p50"] < emulation["model_ms"]["p50"]  # the real hop, inside
+    assert link["p50"] >= emulation["model_ms"]["p50"] - 0.1  # never before the model's delivery
 
 
 def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path) -> None:

@@ -18,6 +18,9 @@ class VehicleConfig(NodeConfig):
     deadline_ms: float = Field(300.0, ge=0, description="sync: how long a frame waits for its RSU frame")
     staleness_ms: float = Field(600.0, gt=0, description="RSU features older than this are not fused")
     use_rsu: bool = Field(True, description="False: vehicle-only (subscribe to nothing)")
+    link_stamps: bool = Field(
+        True, description="hold RSU messages until their emulated-link arrival stamp (one host only)"
+    )
     out: Path = Field(Path("vehicle_out"), description="frames.jsonl, map.geojson, report.json go here")
     report: Path | None = None
     show_score: float = Field(0.3, ge=0, le=1, description="GeoJSON keeps elements above this score")

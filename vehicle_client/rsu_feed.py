@@ -17,6 +17,7 @@ import numpy as np
 
 from shared.transport.bridge import LatestSlot, Received
 from shared.transport.keys import rsu_of_key
+from shared.transport.link_arrival import LinkStamp
 from shared.wire import BevHeader, GridSpec, WireError, decode_message, decode_tensor
 
 HISTORY = 8  # frames kept per RSU
@@ -31,7 +32,19 @@ class RsuFrame:
     nbytes: int
     recv_us: int
     decode_ms: float
-    hold_ms: float = 0.0  # time the emulated link's receiving end held it after Zenoh delivered it
+    hold_us: int = 0  # how long the emulated link's receiving end held it after Zenoh delivered it
+    stamp: LinkStamp | None = None  # the emulated link's departure / arrival stamp, if honoured
+
+    def link_emulation_ms(self) -> dict[str, float] | None:
+        """model: hand-over -> the radio model's delivery; transport: the real Zenoh hop
+        (publish -> delivery); hold: Zenoh delivery -> hand-over to the application."""
+        if self.stamp is None:
+            return None
+        return {
+            "model_ms": (self.stamp.arrival_us - self.header.send_ts_us) / 1e3,
+            "transport_ms": (self.recv_us - self.hold_us - self.stamp.departure_us) / 1e3,
+            "hold_ms": self.hold_us / 1e3,
+        }
 
     @property
     def key(self) -> tuple[str, int]:
@@ -88,7 +101,7 @@ class RsuFeed:
             self.rejected["bad_key"] += 1
             return None
         decode_ms = (time.perf_counter() - start) * 1e3
-        return RsuFrame(header, tensor, len(item.payload), item.recv_us, decode_ms, item.hold_us / 1e3)
+        return RsuFrame(header, tensor, len(item.payload), item.recv_us, decode_ms, item.hold_us, item.stamp)
 
     def candidates(self, ego_xy: np.ndarray | None, alive: set[str] | None) -> list[RsuFrame]:
         """Frames of live RSUs whose grid holds the ego."""

@@ -81,7 +81,7 @@ class Vehicle:
         feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
         session = open_session(cfg.zenoh_config, connect=cfg.connect)
         subscriber, alive = None, None
-        hold = ArrivalHold()  # the receiving end of the emulated radio link
+        hold = ArrivalHold() if cfg.link_stamps else None  # the emulated radio link's receiving end
         run_start = time.perf_counter()
         try:
             await clock.sleep_until(self.samples[0].timestamp_us)
@@ -104,7 +104,8 @@ class Vehicle:
             if alive is not None:
                 alive.close()
             session.close()
-            hold.close()
+            if hold is not None:
+                hold.close()
             worker.shutdown(wait=False)
             writer.close()
             report = self.report(feed, hold, time.perf_counter() - run_start)
@@ -153,7 +154,7 @@ class Vehicle:
         self.preds.append(FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items])))
         self.gts.append(FrameVectors(sample.token, sample.gt))
 
-    def report(self, feed: RsuFeed, hold: ArrivalHold, duration_s: float) -> dict:
+    def report(self, feed: RsuFeed, hold: ArrivalHold | None, duration_s: float) -> dict:
         """Written even when the run is cut short (SIGTERM), over the frames done so far."""
         rejected = feed.rejected + Counter({"bad_key": feed.slot.rejected} if feed.slot.rejected else {})
         counts = {
@@ -165,7 +166,8 @@ class Vehicle:
         accuracy = evaluate(self.preds, self.gts)
         report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
-        report["link_hold_ms"].update({"held": hold.held, "ignored_stamps": hold.ignored})
+        if hold is not None:
+            report["link_emulation"].update(hold.counts())
         write_json_atomic(self.cfg.report or self.cfg.out / "report.json", report, indent=2)
         return report
 
@@ -195,7 +197,6 @@ class Vehicle:
             h = rsu.header
             frame.update(
                 {
-                    "link_hold_ms": rsu.hold_ms,
                     "e2e_ms": (done - h.capture_ts_us) / 1e3,
                     "feature_age_ms": (ego_us - h.capture_ts_us) / 1e3,
                     "stages": {
@@ -208,6 +209,9 @@ class Vehicle:
                     },
                 }
             )
+            emulation = rsu.link_emulation_ms()
+            if emulation is not None:
+                frame["link_emulation"] = emulation
         self.frames.append(frame)
 
 

@@ -50,9 +50,15 @@ def build_report(
         },
         "rsu_messages": rsu_messages,
         "feature_age_ms": percentiles([f["feature_age_ms"] for f in frames if "feature_age_ms" in f]),
-        # part of the link stage: how long the emulated link's receiving end held the fused
-        # messages after Zenoh delivered them (~ emulated latency - the real hop)
-        "link_hold_ms": percentiles([f["link_hold_ms"] for f in frames if "link_hold_ms" in f]),
+        # the link stage of the fused messages taken apart: what the radio model asked for, the
+        # real Zenoh hop, and the hold between them (shared/transport/link_arrival.py)
+        "link_emulation": {
+            "frames": sum("link_emulation" in f for f in frames),
+            **{
+                k: percentiles([f["link_emulation"][k] for f in frames if "link_emulation" in f])
+                for k in ("model_ms", "transport_ms", "hold_ms")
+            },
+        },
         "frames_with_rsu": used,
         "duration_s": round(duration_s, 2),
         "accuracy": accuracy,
@@ -74,6 +80,18 @@ def format_report(report: dict) -> str:
         f"rejected {sum(msgs['rejected'].values())} {msgs['rejected'] or ''}",
         f"feature age ms  p50 {report['feature_age_ms']['p50']:.1f}   "
         f"p99 {report['feature_age_ms']['p99']:.1f}",
+        *link_emulation_lines(report.get("link_emulation")),
         format_table(report["accuracy"]),
     ]
     return "\n".join(lines)
+
+
+def link_emulation_lines(emulation: dict | None) -> list[str]:
+    """The link stage taken apart, when the messages carried emulated-link stamps."""
+    if not emulation or not emulation.get("frames"):
+        return []
+    counts = ", ".join(f"{k} {emulation[k]}" for k in ("held", "overdue", "ignored_stamps") if k in emulation)
+    return [
+        f"link emulation ms  model p50 {emulation['model_ms']['p50']:.2f}   real hop p50 "
+        f"{emulation['transport_ms']['p50']:.2f}   held p50 {emulation['hold_ms']['p50']:.2f}   ({counts})"
+    ]

@@ -22,7 +22,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from shared.transport.keys import rsu_of_key
-from shared.transport.link_arrival import ArrivalHold, decode_arrival, wall_us
+from shared.transport.link_arrival import ArrivalHold, LinkStamp, wall_us
 from shared.transport.session import one_line
 
 T = TypeVar("T")
@@ -38,6 +38,12 @@ class Received:
     attachment: bytes | None
     recv_us: int  # wall clock µs when the application got it (Zenoh callback, or end of hold)
     hold_us: int = 0  # how long an ArrivalHold kept it after Zenoh delivered it
+    stamp: LinkStamp | None = None  # the emulated link's stamp, when it went through an ArrivalHold
+
+    @property
+    def zenoh_us(self) -> int:
+        """When Zenoh delivered it (the subscriber callback started)."""
+        return self.recv_us - self.hold_us
 
 
 class LatestSlot(Generic[T]):
@@ -158,10 +164,14 @@ def subscribe_latest(
             slot.put_threadsafe(item, key)
             return
 
-        def release(now_us: int) -> None:
-            slot.put_threadsafe(replace(item, recv_us=now_us, hold_us=now_us - item.recv_us), key)
+        stamp = LinkStamp.decode(item.attachment)
 
-        hold.offer(decode_arrival(item.attachment), release)
+        def release(now_us: int) -> None:
+            slot.put_threadsafe(
+                replace(item, recv_us=now_us, hold_us=now_us - item.recv_us, stamp=stamp), key
+            )
+
+        hold.offer(stamp.arrival_us if stamp is not None else None, release)
 
     return session.declare_subscriber(key_expr, on_sample)
 

@@ -35,7 +35,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.transport.link_arrival import encode_arrival, wall_us
+from shared.transport.link_arrival import LinkStamp, wall_us
 
 GEONET_MTU_BYTES = 1398  # ETSI GeoNetworking payload per 802.11p frame (1500 - headers)
 # uvloop timers fire in whole milliseconds, late by ~0.5 ms on average: the last stretch
@@ -242,8 +242,9 @@ class LinkSender:
                 await sleep_until(departs_at)
                 start = time.monotonic()
                 self.late_s.append(start - departs_at)
-                stamp = encode_arrival(wall_us() + round((deliver_at - start) * 1e6))
-                result = publish_fn(payload, stamp)
+                departure_us = wall_us()
+                stamp = LinkStamp(departure_us, departure_us + max(0, round((deliver_at - start) * 1e6)))
+                result = publish_fn(payload, stamp.encode())
                 if inspect.isawaitable(result):
                     await result
                 self.publish_s.append(time.monotonic() - start)
