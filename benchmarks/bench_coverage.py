@@ -27,10 +27,11 @@ from shared.model.projection import project_points
 SIDES = ("ego", "rsu", "either")
 
 
-def in_view(
+def project_ground(
     points_ego: np.ndarray, sample: Sample, size_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(P, 2) ego-frame ground points -> (seen by the front camera (P,), by any RSU camera (P,))."""
+    """(P, 2) ego-frame ground points -> pixels (1 + Nr, P, 2) float64 and valid (1 + Nr, P) in
+    the front camera (row 0) and each RSU camera, at input size ``size_hw``."""
     pts = torch.from_numpy(np.concatenate([points_ego, np.zeros((len(points_ego), 1))], 1)).float()
     views = [sample.front] + [r.view for r in sample.roadside]
     cams = [sample.camera_from_ego] + [
@@ -38,9 +39,16 @@ def in_view(
     ]
     k = torch.tensor(np.array([scaled_intrinsics(v, size_hw) for v in views]), dtype=torch.float32)[None]
     pose = torch.tensor(np.array([c.as_matrix() for c in cams]), dtype=torch.float32)[None]
-    _, valid = project_points(pts, k, pose, size_hw)  # (1, 1 + Nr, P)
-    valid = valid[0].numpy()
-    return valid[0], valid[1:].any(0) if len(views) > 1 else np.zeros(len(points_ego), bool)
+    uv, valid = project_points(pts, k, pose, size_hw)  # (1, 1 + Nr, P, 2), (1, 1 + Nr, P)
+    return uv[0].double().numpy(), valid[0].numpy()
+
+
+def in_view(
+    points_ego: np.ndarray, sample: Sample, size_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 2) ego-frame ground points -> (seen by the front camera (P,), by any RSU camera (P,))."""
+    _, valid = project_ground(points_ego, sample, size_hw)
+    return valid[0], valid[1:].any(0) if len(valid) > 1 else np.zeros(len(points_ego), bool)
 
 
 def main() -> None:
