@@ -14,6 +14,8 @@ from shared.metrics.score import add_score_parser
 from shared.services import add_service_parsers
 from shared.training.commands import add_training_parsers
 
+SHIPPED_VI = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"  # in the source tree
+
 
 def cmd_launch(args: argparse.Namespace) -> int:
     from shared.launch import format_summary, launch, load_scenario
@@ -53,7 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the end-to-end demo (make demo): fresh data, one RSU, V&I vs V-only")
     demo.add_argument("--out", type=Path, default=Path("demo_out"))
-    demo.add_argument("--checkpoint", type=Path, default=Path("checkpoints/tiny-vi.pt"))
+    demo.add_argument(
+        "--checkpoint", type=Path, default=SHIPPED_VI, help="default: the shipped tiny-vi.pt, from any folder"
+    )
     demo.add_argument("--seed", type=int, default=101, help="dataset seed (intersections unseen in training)")
     demo.add_argument("--port", type=int, default=7447)
     demo.set_defaults(func=cmd_demo)
