@@ -56,16 +56,19 @@ def cmd_rsu(args: argparse.Namespace) -> int:
     return 0
 
 
+def vehicle_config(args: argparse.Namespace) -> BaseModel:
+    """The VehicleConfig of a ``v2i vehicle`` command line (raises ValidationError on bad values)."""
+    from vehicle_client.config import VehicleConfig
+
+    return config_from(VehicleConfig, args, use_rsu=not args.no_rsu, link_stamps=not args.ignore_link_stamps)
+
+
 def cmd_vehicle(args: argparse.Namespace) -> int:
     from shared.training.checkpoint import CheckpointError
-    from vehicle_client.config import VehicleConfig
     from vehicle_client.service import run_vehicle
 
     try:
-        cfg = config_from(
-            VehicleConfig, args, use_rsu=not args.no_rsu, link_stamps=not args.ignore_link_stamps
-        )
-        report = run_vehicle(cfg)
+        report = run_vehicle(vehicle_config(args))
     except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     if args.print_json:

@@ -11,10 +11,12 @@ from pathlib import Path
 
 import pytest
 
+from shared.cli import build_parser
 from shared.data.replay import now_us
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
 from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch
+from shared.services import vehicle_config
 from shared.wire import CodecSpec
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
@@ -120,3 +122,13 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
     late = [f for f in got if start + (f["ts_us"] - first_ts) > killed_at + 600_000]
     assert late and all(f["rsu"] is None for f in late)
     assert all(len(f["vectors"]) > 0 for f in got)
+
+
+def test_vehicle_command_line_maps_to_its_config() -> None:
+    base = ["vehicle", "--data", "d", "--checkpoint", "c.pt"]
+    default = vehicle_config(build_parser().parse_args(base))
+    assert default.link_stamps and default.use_rsu and default.sync == "sync"
+    cfg = vehicle_config(
+        build_parser().parse_args([*base, "--ignore-link-stamps", "--no-rsu", "--sync", "async"])
+    )
+    assert not cfg.link_stamps and not cfg.use_rsu and cfg.sync == "async"

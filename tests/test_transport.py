@@ -38,6 +38,7 @@ from shared.transport import (
     rsu_of_key,
     subscribe_latest,
 )
+from shared.transport.link_arrival import ArrivalHold
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -71,6 +72,30 @@ with open_session(deploy_config("rsu"), connect=[endpoint]) as session:
             if interval:
                 time.sleep(interval)
         print("DONE", flush=True)
+    sys.stdin.read()
+"""
+
+# argv: endpoint key count latency_ms: publishes through an emulated link, as an RSU does
+LINKED_PUBLISHER = """
+import asyncio, sys, time
+import zenoh
+from shared.transport.link import LinkProfile, LinkSender
+from shared.transport.session import deploy_config, open_session
+endpoint, key, count, latency = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+async def main(pub):
+    sender = LinkSender.for_profile(LinkProfile(name="slow", bandwidth_mbps=8.0, latency_ms=latency))
+    for i in range(count):
+        await sender.send(bytes([i]) * 10_000, lambda b, stamp: pub.put(b, attachment=stamp))
+        await asyncio.sleep(0.05)
+    await sender.drain()
+with open_session(deploy_config("rsu"), connect=[endpoint]) as session:
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    print("READY", flush=True)
+    deadline = time.monotonic() + 5.0
+    while not pub.matching_status and time.monotonic() < deadline:
+        time.sleep(0.01)
+    asyncio.run(main(pub))
+    print("DONE", flush=True)
     sys.stdin.read()
 """
 
@@ -253,6 +278,39 @@ def test_latest_slot_keeps_only_newest_for_slow_consumer(router: str, vehicle: z
     for seq, item in zip(seqs, items, strict=True):
         assert item.key == key and item.payload == random.Random(seq).randbytes(10_000)
     assert all(it.recv_us >= seq_and_send_us(it.attachment)[1] for it in items)
+
+
+def test_emulated_link_is_held_to_its_stamped_arrival(router: str, vehicle: zenoh.Session) -> None:
+    """An RSU-side LinkSender process -> router -> this vehicle through an ArrivalHold: each
+    sample reaches the slot at the radio model's delivery time, not when Zenoh delivered it."""
+    key, count, latency_ms = bev_key("r1", "rsu-l"), 5, 80.0
+
+    async def consume() -> list[Received]:
+        loop = asyncio.get_running_loop()
+        slot: LatestSlot[Received] = LatestSlot()
+        hold = ArrivalHold()
+        sub = subscribe_latest(vehicle, key, loop, slot, hold=hold)
+        pub = Child(LINKED_PUBLISHER, router, key, str(count), str(latency_ms))
+        items: list[Received] = []
+        try:
+            pub.wait_for("READY")
+            while len(items) < count:
+                items.append(await asyncio.wait_for(slot.get(), 8.0))
+        finally:
+            pub.stop()
+            sub.undeclare()
+            hold.close()
+        return items
+
+    items = asyncio.run(consume())
+    assert [it.payload[0] for it in items] == list(range(count))
+    for it in items:
+        assert it.stamp is not None
+        # 10 kB at 8 Mbit/s leaves the radio 10 ms after the hand-over, arrives 80 ms later
+        assert it.stamp.arrival_us - it.stamp.departure_us == pytest.approx(latency_ms * 1e3, abs=500)
+        assert it.recv_us >= it.stamp.arrival_us  # never handed on early
+        assert it.zenoh_us - it.stamp.departure_us < latency_ms * 1e3  # the real hop was shorter
+        assert it.hold_us > 0
 
 
 def test_latest_slot_threads_keys_and_wakeups() -> None:
