@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_codec
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_coverage
+	$(BIN)/python -m benchmarks.bench_resolution
 	$(BIN)/python -m benchmarks.bench_bev_seg
 	$(BIN)/python -m benchmarks.bench_attention --repeats 3
 
