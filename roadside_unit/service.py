@@ -58,7 +58,6 @@ class Rsu:
             "bytes": [],
             "handover_ms": [],  # encoded (worker thread) -> handed to the link (loop)
             "link_late_ms": [],  # emulated departure (end of serialization) -> publish started
-            "link_model_ms": [],  # hand-over to the link -> the radio model's delivery time
             "publish_ms": [],  # the Zenoh put
         }
         self.encoded_us = 0
@@ -157,10 +156,7 @@ class Rsu:
                     self.counts["frame_errors"] += 1
                     print(f"frame {seq} skipped: {str(exc).splitlines()[0]}", flush=True)
                     continue
-                handed = time.monotonic()
                 delivered = await sender.send(data, lambda payload, stamp: pub.put(payload, attachment=stamp))
-                if delivered is not None:
-                    self.stats["link_model_ms"].append((delivered - handed) * 1e3)
                 self.counts["published" if delivered is not None else "lost_on_link"] += 1
                 status = HeartbeatHeader(
                     rsu_id=self.rsu_id,
@@ -203,7 +199,6 @@ class Rsu:
             "codec_ms",
             "bytes",
             "handover_ms",
-            "link_model_ms",
             "link_late_ms",
             "publish_ms",
         ):

@@ -32,7 +32,7 @@ class RsuFrame:
     nbytes: int
     recv_us: int
     decode_ms: float
-    hold_us: int = 0  # how long the emulated link's receiving end held it after Zenoh delivered it
+    zenoh_us: int = 0  # when Zenoh delivered it (recv_us is later when an ArrivalHold held it)
     stamp: LinkStamp | None = None  # the emulated link's departure / arrival stamp, if honoured
 
     def link_emulation_ms(self) -> dict[str, float] | None:
@@ -42,8 +42,8 @@ class RsuFrame:
             return None
         return {
             "model_ms": (self.stamp.arrival_us - self.header.send_ts_us) / 1e3,
-            "transport_ms": (self.recv_us - self.hold_us - self.stamp.departure_us) / 1e3,
-            "hold_ms": self.hold_us / 1e3,
+            "transport_ms": (self.zenoh_us - self.stamp.departure_us) / 1e3,
+            "hold_ms": (self.recv_us - self.zenoh_us) / 1e3,
         }
 
     @property
@@ -101,7 +101,7 @@ class RsuFeed:
             self.rejected["bad_key"] += 1
             return None
         decode_ms = (time.perf_counter() - start) * 1e3
-        return RsuFrame(header, tensor, len(item.payload), item.recv_us, decode_ms, item.hold_us, item.stamp)
+        return RsuFrame(header, tensor, len(item.payload), item.recv_us, decode_ms, item.zenoh_us, item.stamp)
 
     def candidates(self, ego_xy: np.ndarray | None, alive: set[str] | None) -> list[RsuFrame]:
         """Frames of live RSUs whose grid holds the ego."""

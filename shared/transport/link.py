@@ -39,7 +39,7 @@ from shared.transport.link_arrival import LinkStamp, wall_us
 
 GEONET_MTU_BYTES = 1398  # ETSI GeoNetworking payload per 802.11p frame (1500 - headers)
 # uvloop timers fire in whole milliseconds, late by ~0.5 ms on average: the last stretch
-# before a delivery is slept with time.sleep (blocking the loop at most this long)
+# before a departure is slept with time.sleep (blocking the loop at most this long)
 FINE_SLEEP_S = 1.5e-3
 
 
