@@ -54,7 +54,15 @@ class Scenario(Strict):
 def load_scenario(path: Path, **overrides: object) -> Scenario:
     raw = read_yaml_mapping(Path(path), "scenario settings")
     raw.update({k: v for k, v in overrides.items() if v is not None})
-    return Scenario(**raw)
+    sc = Scenario(**raw)
+    # caught here, before any process starts, instead of in each child's log
+    if not (sc.data / "index.json").is_file():
+        raise ValueError(
+            f"{path}: data {sc.data} is not a dataset (no index.json; pass --data DIR or run make demo)"
+        )
+    if not sc.checkpoint.is_file():
+        raise ValueError(f"{path}: checkpoint {sc.checkpoint} is missing")
+    return sc
 
 
 def cli(*args: object) -> list[str]:

@@ -306,8 +306,10 @@ def test_emulated_link_is_held_to_its_stamped_arrival(router: str, vehicle: zeno
     assert [it.payload[0] for it in items] == list(range(count))
     for it in items:
         assert it.stamp is not None
-        # 10 kB at 8 Mbit/s leaves the radio 10 ms after the hand-over, arrives 80 ms later
-        assert it.stamp.arrival_us - it.stamp.departure_us == pytest.approx(latency_ms * 1e3, abs=500)
+        # 10 kB at 8 Mbit/s leaves the radio 10 ms after the hand-over and arrives 80 ms later;
+        # the departure stamp is the actual publish, which may run late, never early
+        in_air_us = it.stamp.arrival_us - it.stamp.departure_us
+        assert latency_ms * 1e3 - 20_000 < in_air_us <= latency_ms * 1e3 + 500
         assert it.recv_us >= it.stamp.arrival_us  # never handed on early
         assert it.zenoh_us - it.stamp.departure_us < latency_ms * 1e3  # the real hop was shorter
         assert it.hold_us > 0
