@@ -27,10 +27,16 @@ from shared.model.v2i_hd import V2IHD, build_model
 from shared.training.checkpoint import load_model
 
 
+def intrinsics(size: tuple[int, int], device: torch.device) -> torch.Tensor:
+    """(3, 3) K of a ~70 deg horizontal field of view at (H, W) = size."""
+    h, w = size
+    f = 0.5 * w / 0.7
+    return torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]], device=device)
+
+
 def inputs(cfg: ModelConfig, device: torch.device, rsu_cams: int = 2) -> dict:
-    h, w = cfg.image_size
-    f = 0.5 * w / 0.7  # ~70 deg horizontal field of view
-    k = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]], device=device)
+    (h, w), (hr, wr) = cfg.image_size, cfg.rsu_input_size
+    k, kr = intrinsics(cfg.image_size, device), intrinsics(cfg.rsu_input_size, device)
     front = camera_from_body_mount(Pose.from_xyz_ypr(1.6, 0.0, 1.5, 0.0, 0.03))
     pole = camera_from_body_mount(Pose.from_xyz_ypr(-15.0, 5.0, 8.0, -0.3, 0.5))
     n = cfg.max_rsu_cameras
@@ -44,8 +50,8 @@ def inputs(cfg: ModelConfig, device: torch.device, rsu_cams: int = 2) -> dict:
         "front": torch.randn(1, 3, h, w, device=device),
         "front_intrinsics": k[None],
         "cam_from_ego": mat(front)[None],
-        "rsu_images": torch.randn(1, n, 3, h, w, device=device),
-        "rsu_intrinsics": k.expand(1, n, 3, 3),
+        "rsu_images": torch.randn(1, n, 3, hr, wr, device=device),
+        "rsu_intrinsics": kr.expand(1, n, 3, 3),
         "rsu_cam_from_grid": mat(pole).expand(1, n, 4, 4),
         "rsu_mask": mask,
         "grid_from_ego": mat(Pose.planar(-20.0, 5.0, 0.3))[None],
@@ -92,6 +98,7 @@ def bench(name: str, model: V2IHD, device: torch.device, iters: int) -> dict:
             "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
             "threads": torch.get_num_threads(),
             "image_size": list(cfg.image_size),
+            "rsu_image_size": list(cfg.rsu_input_size),
         }
         for name, fn in (("vehicle_vi", vehicle), ("vehicle_only", vehicle_only), ("rsu_2cams", rsu)):
             t = statistics.median(timed(fn, device, iters))

@@ -69,6 +69,20 @@ def test_forward_shapes_and_gradients(kind: str, attn: str) -> None:
     assert model.backbone.mix[0].weight.grad is not None and model.compressor.squeeze.weight.grad is not None
 
 
+def test_rsu_cameras_may_run_at_their_own_input_size() -> None:
+    cfg = small_cfg(view_transform={"kind": "ipm"}, rsu_image_size=(128, 192))
+    model = build_model(cfg)
+    assert model.rsu_view.image_size == (128, 192) and model.ego_view.image_size == (64, 96)
+    x = inputs()
+    big = torch.nn.functional.interpolate(x["rsu_images"].flatten(0, 1), size=(128, 192)).unflatten(0, (2, 3))
+    k2 = x["rsu_intrinsics"].clone()
+    k2[..., :2, :] *= 2.0  # the same cameras at twice the pixels
+    message = model.encode_rsu(big, k2, x["rsu_cam_from_grid"], x["rsu_mask"])
+    assert message.shape == (2, cfg.bottleneck_channels + 1, 20, 20)
+    outs = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], message, x["grid_from_ego"])
+    assert outs[-1]["pred_points"].shape == (2, 6, 5, 2)
+
+
 def test_absent_rsu_equals_vehicle_only() -> None:
     """The same model serves both: a message marked absent changes nothing."""
     torch.manual_seed(0)

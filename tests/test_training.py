@@ -129,6 +129,23 @@ def test_init_may_add_a_bev_encoder_to_a_run_without_one(small_dataset: Path, tm
         train(shifted, small_dataset, tmp_path / "f", max_steps=1, init=gkt, progress=False)
 
 
+def test_init_may_give_the_rsu_cameras_another_input_size(small_dataset: Path, tmp_path: Path) -> None:
+    first = train(tiny_cfg(), small_dataset, tmp_path / "a", max_steps=1, progress=False)
+    larger = load_model_config("tiny", overrides={**TINY, "rsu_image_size": (96, 144)})
+    ds = V2IDataset(small_dataset, "train")
+    i = next(i for i in range(len(ds)) if ds[i].roadside)
+    same, item = (MapDataset(ds, cfg, mode="vi", augment=False)[i] for cfg in (tiny_cfg(), larger))
+    assert item.rsu_images.shape[-2:] == (96, 144) and item.front.shape[-2:] == (64, 96)
+    # the intrinsics follow the RSU images (1.5x the pixels), the front camera's stay
+    cams = item.rsu_mask  # padding cameras keep identity intrinsics
+    torch.testing.assert_close(item.rsu_intrinsics[cams, :2], 1.5 * same.rsu_intrinsics[cams, :2])
+    torch.testing.assert_close(item.front_intrinsics, same.front_intrinsics)
+    second = train(larger, small_dataset, tmp_path / "b", max_steps=1, init=first, progress=False)
+    stage = read(second)["meta"]["init_from"][-1]
+    assert stage["changed_from"] == {"rsu_image_size": None}
+    assert load_model(second)[0].rsu_view.image_size == (96, 144)
+
+
 def test_sparse_link_delivers_what_the_sparse_codec_delivers() -> None:
     torch.manual_seed(0)
     message = torch.randn(3, 5, 8, 8)

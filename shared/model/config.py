@@ -86,6 +86,9 @@ class TrainConfig(Strict):
 
 class ModelConfig(Strict):
     image_size: tuple[int, int] = Field((1080, 1920), description="(H, W) the network sees")
+    # an RSU's cameras may run at another input size than the vehicle's (the RSU box has its own
+    # compute budget); None: the same as image_size
+    rsu_image_size: tuple[int, int] | None = Field(None, description="(H, W) of the RSU cameras")
     backbone: BackboneConfig = BackboneConfig()
     view_transform: ViewTransformConfig = ViewTransformConfig()
     ego_bev: GridConfig = GridConfig(front=30, rear=30, left=15, right=15, resolution=0.3)
@@ -97,6 +100,11 @@ class ModelConfig(Strict):
     decoder: DecoderConfig = DecoderConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
+
+    @property
+    def rsu_input_size(self) -> tuple[int, int]:
+        """(H, W) the network sees for the RSU cameras."""
+        return self.rsu_image_size or self.image_size
 
 
 PRESETS: dict[str, dict] = {

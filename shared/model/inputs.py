@@ -90,7 +90,7 @@ class Encoded:
     front: Tensor  # (3, H, W)
     front_intrinsics: Tensor  # (3, 3)
     cam_from_ego: Tensor  # (4, 4)
-    rsu_images: Tensor  # (Nr, 3, H, W), padded
+    rsu_images: Tensor  # (Nr, 3, Hr, Wr), padded; (Hr, Wr) = cfg.rsu_input_size
     rsu_intrinsics: Tensor  # (Nr, 3, 3)
     rsu_cam_from_grid: Tensor  # (Nr, 4, 4)
     rsu_mask: Tensor  # (Nr,) bool
@@ -112,9 +112,10 @@ def front_inputs(sample: Sample, image: np.ndarray, cfg: ModelConfig) -> dict[st
 def rsu_inputs(
     views: list[CameraView], images: list[np.ndarray], world_from_grid: Pose | None, cfg: ModelConfig
 ) -> dict[str, Tensor]:
-    """Roadside cameras, padded to max_rsu_cameras: rsu_images (Nr, 3, H, W), rsu_intrinsics (Nr, 3, 3),
+    """Roadside cameras, padded to max_rsu_cameras: rsu_images (Nr, 3, Hr, Wr), rsu_intrinsics (Nr, 3, 3),
     rsu_cam_from_grid (Nr, 4, 4), rsu_mask (Nr,) bool."""
-    n_max, (h, w) = cfg.max_rsu_cameras, cfg.image_size
+    n_max, size = cfg.max_rsu_cameras, cfg.rsu_input_size
+    h, w = size
     out = {
         "rsu_images": torch.zeros(n_max, 3, h, w),
         "rsu_intrinsics": torch.eye(3).repeat(n_max, 1, 1),
@@ -124,8 +125,8 @@ def rsu_inputs(
     if world_from_grid is None:
         return out
     for i, (view, image) in enumerate(list(zip(views, images, strict=True))[:n_max]):
-        out["rsu_images"][i] = image_tensor(image, cfg.image_size)
-        out["rsu_intrinsics"][i] = torch.from_numpy(scaled_intrinsics(view, cfg.image_size)).float()
+        out["rsu_images"][i] = image_tensor(image, size)
+        out["rsu_intrinsics"][i] = torch.from_numpy(scaled_intrinsics(view, size)).float()
         cam_from_grid = view.camera.camera_from_world @ world_from_grid
         out["rsu_cam_from_grid"][i] = torch.from_numpy(cam_from_grid.as_matrix()).float()
         out["rsu_mask"][i] = True

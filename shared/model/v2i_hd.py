@@ -25,14 +25,14 @@ from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
 
 
-def build_view_transform(cfg: ModelConfig, grid: BevGrid) -> nn.Module:
+def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int, int]) -> nn.Module:
     vt, c = cfg.view_transform, cfg.backbone.channels
     stride = feature_stride(cfg.backbone.stages)
     if vt.kind == "gkt":
-        return GKTTransform(c, grid, cfg.image_size, stride, kernel=vt.kernel, heads=vt.heads)
+        return GKTTransform(c, grid, image_size, stride, kernel=vt.kernel, heads=vt.heads)
     if vt.kind == "ipm":
-        return IPMTransform(c, grid, cfg.image_size, stride)
-    return LSSTransform(c, grid, cfg.image_size, stride)
+        return IPMTransform(c, grid, image_size, stride)
+    return LSSTransform(c, grid, image_size, stride)
 
 
 class V2IHD(nn.Module):
@@ -43,9 +43,9 @@ class V2IHD(nn.Module):
         self.backbone = Backbone(
             cfg.backbone.name, c, cfg.backbone.pretrained, cfg.backbone.stages
         )  # one CNN for both sides
-        self.rsu_view = build_view_transform(cfg, cfg.rsu_bev.to_grid())
+        self.rsu_view = build_view_transform(cfg, cfg.rsu_bev.to_grid(), cfg.rsu_input_size)
         self.compressor = Compressor(c, cfg.bottleneck_channels)
-        self.ego_view = build_view_transform(cfg, cfg.ego_bev.to_grid())
+        self.ego_view = build_view_transform(cfg, cfg.ego_bev.to_grid(), cfg.image_size)
         self.decompressor = Decompressor(cfg.bottleneck_channels, c)
         self.warp = RsuWarp(cfg.ego_bev.to_grid(), cfg.rsu_bev.to_grid())
         self.fusion = UncertaintyFusion(c)

@@ -145,8 +145,10 @@ GROWABLE: dict[str, Callable[[ModelConfig], bool]] = {"bev_encoder": lambda c: c
 # Settings an --init may change where no weight depends on them: IPM and LSS sample the RSU
 # grid cell by cell, so its extent and resolution are free (the convolutions after it then
 # learn the new cell size); GKT's per-cell queries do not fit another grid and are refused.
-REGRIDDABLE: dict[str, Callable[[ModelConfig], bool]] = {
-    "rsu_bev": lambda c: c.view_transform.kind in ("ipm", "lss")
+# The RSU cameras' input size only changes how many pixels the shared backbone sees.
+FREE_SETTINGS: dict[str, Callable[[ModelConfig], bool]] = {
+    "rsu_bev": lambda c: c.view_transform.kind in ("ipm", "lss"),
+    "rsu_image_size": lambda c: True,
 }
 
 
@@ -158,8 +160,8 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     theirs, ours = their_cfg.model_dump(exclude=skip), cfg.model_dump(exclude=skip)
     differ = sorted(k for k in ours if ours[k] != theirs.get(k))
     added = [k for k in differ if k in GROWABLE and GROWABLE[k](their_cfg)]
-    regridded = [k for k in differ if k in REGRIDDABLE and REGRIDDABLE[k](cfg)]
-    if len(added) + len(regridded) < len(differ):
+    changed = [k for k in differ if k in FREE_SETTINGS and FREE_SETTINGS[k](cfg)]
+    if len(added) + len(changed) < len(differ):
         raise CheckpointError(f"{path}: --init checkpoint is a different network (differs in {differ})")
     ours_state = model.state_dict()
     misfit = [k for k, v in payload["model"].items() if k in ours_state and ours_state[k].shape != v.shape]
@@ -174,8 +176,8 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     this = {"checkpoint": str(path), "command": meta.get("command", ""), "steps": meta.get("steps")}
     if added:
         this["added_modules"] = added
-    if regridded:
-        this["changed_from"] = {k: theirs[k] for k in regridded}
+    if changed:
+        this["changed_from"] = {k: theirs[k] for k in changed}
     return [*before, this]
 
 
