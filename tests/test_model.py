@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from shared.geometry import BevGrid, PinholeCamera, Pose
+from shared.geometry.bev import warp_grid
 from shared.geometry.pose import camera_from_body_mount
 from shared.map_elements import MapClass, MapElement
 from shared.model.backbone import Backbone
@@ -121,6 +122,19 @@ def test_rsu_warp_puts_world_features_where_the_ego_sees_them() -> None:
     peak = np.unravel_index(int(warped[0, 0].argmax()), ego.shape)
     np.testing.assert_allclose(ego.grid_to_metric(np.array(peak)), [10.5, 2.5], atol=1.0)
     assert valid[0, 0].float().mean() < 1.0, "cells beyond the RSU grid are marked invalid"
+
+
+def test_rsu_warp_is_the_geometry_warp_batched() -> None:
+    ego, rsu = BevGrid(15, 5, 6, 6, 0.25), BevGrid(20, 20, 20, 20, 0.5)
+    world_from_grid = Pose.planar(250.0, -40.0, 0.7)
+    poses = [Pose.planar(262.0, -31.0, 2.1), Pose.planar(240.0, -45.0, -0.4)]
+    grid_from_ego = torch.tensor(
+        np.stack([(world_from_grid.inverse() @ p).as_matrix() for p in poses]), dtype=torch.float32
+    )
+    got = RsuWarp(ego, rsu).coords(grid_from_ego).double().numpy()
+    for b, world_from_ego in enumerate(poses):
+        want, _ = warp_grid(rsu, world_from_grid, ego, world_from_ego)
+        np.testing.assert_allclose(got[b], want, atol=1e-5)
 
 
 def test_projection_matches_the_camera_model() -> None:

@@ -12,9 +12,10 @@ intersection's world frame (``world_from_grid``), computed once per RSU.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.geometry.pose import Pose
 
@@ -119,23 +120,28 @@ class BevGrid:
 
 
 class BevGridModel(BaseModel):
-    """A BevGrid as configs and files spell it (metres, metres per cell)."""
+    """A BevGrid as configs, dataset files and wire headers spell it (metres, metres per cell)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     front: float
     rear: float
     left: float
     right: float
     resolution: float = Field(gt=0)
 
+    @model_validator(mode="after")
+    def _has_area(self) -> Self:
+        if self.front + self.rear <= 0 or self.left + self.right <= 0:
+            raise ValueError("front + rear and left + right must be positive")
+        return self
+
     def to_grid(self) -> BevGrid:
         return BevGrid(self.front, self.rear, self.left, self.right, self.resolution)
 
-    @staticmethod
-    def of(grid: BevGrid) -> BevGridModel:
-        return BevGridModel(
-            front=grid.front, rear=grid.rear, left=grid.left, right=grid.right, resolution=grid.resolution
-        )
+    @classmethod
+    def of(cls, grid: BevGrid) -> Self:
+        g = grid
+        return cls(front=g.front, rear=g.rear, left=g.left, right=g.right, resolution=g.resolution)
 
 
 def world_to_frame(points_world: np.ndarray, world_from_frame: Pose) -> np.ndarray:
@@ -154,7 +160,8 @@ def warp_grid(
 
     Returns (coords (H_dst, W_dst, 2) grid_sample coordinates into the source tensor,
     valid (H_dst, W_dst) bool: the cell lies inside the source range). Used to warp an
-    RSU BEV (src, fixed in the world) into the ego BEV (dst) with the relative pose.
+    RSU BEV (src, fixed in the world) into the ego BEV (dst) with the relative pose; the
+    network's batched torch form is ``shared.model.fusion.RsuWarp.coords``.
     """
     src_from_dst = world_from_src.inverse() @ world_from_dst
     centers_src = src_from_dst.transform_points(dst.cell_centers())

@@ -26,14 +26,20 @@ class RsuWarp(nn.Module):
         )
         self.ego_shape = ego.shape
 
-    def forward(self, rsu_bev: Tensor, grid_from_ego: Tensor) -> tuple[Tensor, Tensor]:
-        """rsu_bev (B, C, Hr, Wr), grid_from_ego (B, 4, 4) -> warped (B, C, He, We), valid (B, 1, He, We)."""
+    def coords(self, grid_from_ego: Tensor) -> Tensor:
+        """grid_from_ego (B, 4, 4) -> (B, He, We, 2) grid_sample coordinates of each ego cell centre
+        in the RSU grid: the batched torch form of ``shared.geometry.bev.warp_grid`` (the tests
+        hold the two equal)."""
         planar = grid_from_ego[:, [0, 1]][:, :, [0, 1, 3]]  # (B, 2, 3): x, y rows; x, y, t columns
         xy = torch.einsum("bij,hwj->bhwi", planar, self.ego_cells)  # (B, He, We, 2) in the RSU grid
         g = self.rsu
         u = (g.left - xy[..., 1]) / (g.left + g.right) * 2 - 1  # columns run from left (y max)
         v = (g.front - xy[..., 0]) / (g.front + g.rear) * 2 - 1  # rows run from front (x max)
-        coords = torch.stack([u, v], dim=-1)
+        return torch.stack([u, v], dim=-1)
+
+    def forward(self, rsu_bev: Tensor, grid_from_ego: Tensor) -> tuple[Tensor, Tensor]:
+        """rsu_bev (B, C, Hr, Wr), grid_from_ego (B, 4, 4) -> warped (B, C, He, We), valid (B, 1, He, We)."""
+        coords = self.coords(grid_from_ego)
         valid = ((coords.abs() <= 1).all(dim=-1))[:, None].to(rsu_bev.dtype)
         warped = F.grid_sample(rsu_bev, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
         return warped, valid

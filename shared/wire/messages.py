@@ -20,7 +20,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from shared.geometry import BevGrid, Pose
+from shared.geometry import Pose
+from shared.geometry.bev import BevGridModel
 from shared.wire.codec import CodecSpec, WireError
 
 VERSION = 1
@@ -65,29 +66,10 @@ class PoseSpec(WireModel):
         return PoseSpec(**pose.to_dict())
 
 
-class GridSpec(WireModel):
-    """A BEV grid (shared.geometry.BevGrid): extents in metres, resolution in m per cell."""
+class GridSpec(BevGridModel):
+    """A BEV grid (shared.geometry.BevGrid) in a header: the config schema, read as headers are."""
 
-    front: float
-    rear: float
-    left: float
-    right: float
-    resolution: float = Field(gt=0)
-
-    @model_validator(mode="after")
-    def _has_area(self) -> GridSpec:
-        if self.front + self.rear <= 0 or self.left + self.right <= 0:
-            raise ValueError("front + rear and left + right must be positive")
-        return self
-
-    def to_grid(self) -> BevGrid:
-        return BevGrid(self.front, self.rear, self.left, self.right, self.resolution)
-
-    @staticmethod
-    def of(grid: BevGrid) -> GridSpec:
-        return GridSpec(
-            front=grid.front, rear=grid.rear, left=grid.left, right=grid.right, resolution=grid.resolution
-        )
+    model_config = WireModel.model_config
 
 
 class CameraSpec(WireModel):
