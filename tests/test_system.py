@@ -76,6 +76,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     assert emulation["held"] >= vi["rsu_messages"]["used"] and emulation["hold_ms"]["p50"] > 5
     assert 0 < emulation["transport_ms"]["p50"] < emulation["model_ms"]["p50"]  # the real hop, inside
     assert link["p50"] >= emulation["model_ms"]["p50"] - 0.1  # never before the model's delivery
+    assert "held" not in v.get("link_emulation", {})  # a vehicle-only run has no link to hold for
 
 
 def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path) -> None:

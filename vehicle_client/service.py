@@ -81,7 +81,8 @@ class Vehicle:
         feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
         session = open_session(cfg.zenoh_config, connect=cfg.connect)
         subscriber, alive = None, None
-        hold = ArrivalHold() if cfg.link_stamps else None  # the emulated radio link's receiving end
+        # the emulated radio link's receiving end; a vehicle-only run has no link to emulate
+        hold = ArrivalHold() if cfg.link_stamps and cfg.use_rsu else None
         run_start = time.perf_counter()
         try:
             await clock.sleep_until(self.samples[0].timestamp_us)
