@@ -28,19 +28,28 @@ SIDES = ("ego", "rsu", "either")
 
 
 def project_ground(
-    points_ego: np.ndarray, sample: Sample, size_hw: tuple[int, int]
+    points_ego: np.ndarray,
+    sample: Sample,
+    size_hw: tuple[int, int],
+    rsu_size_hw: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(P, 2) ego-frame ground points -> pixels (1 + Nr, P, 2) float64 and valid (1 + Nr, P) in
-    the front camera (row 0) and each RSU camera, at input size ``size_hw``."""
+    the front camera (row 0, at input size ``size_hw``) and each RSU camera (at ``rsu_size_hw``,
+    default the same)."""
     pts = torch.from_numpy(np.concatenate([points_ego, np.zeros((len(points_ego), 1))], 1)).float()
+    sizes = [size_hw] + [rsu_size_hw or size_hw] * len(sample.roadside)
     views = [sample.front] + [r.view for r in sample.roadside]
     cams = [sample.camera_from_ego] + [
         r.view.camera.camera_from_world @ sample.ego_pose for r in sample.roadside
     ]
-    k = torch.tensor(np.array([scaled_intrinsics(v, size_hw) for v in views]), dtype=torch.float32)[None]
-    pose = torch.tensor(np.array([c.as_matrix() for c in cams]), dtype=torch.float32)[None]
-    uv, valid = project_points(pts, k, pose, size_hw)  # (1, 1 + Nr, P, 2), (1, 1 + Nr, P)
-    return uv[0].double().numpy(), valid[0].numpy()
+    uvs, valids = [], []
+    for view, cam, size in zip(views, cams, sizes, strict=True):
+        k = torch.tensor(scaled_intrinsics(view, size), dtype=torch.float32)[None, None]
+        pose = torch.tensor(cam.as_matrix(), dtype=torch.float32)[None, None]
+        uv, valid = project_points(pts, k, pose, size)  # (1, 1, P, 2), (1, 1, P)
+        uvs.append(uv[0, 0].double().numpy())
+        valids.append(valid[0, 0].numpy())
+    return np.stack(uvs), np.stack(valids)
 
 
 def in_view(

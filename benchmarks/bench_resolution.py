@@ -32,6 +32,7 @@ from shared.model.config import load_model_config
 STEP_M = 0.05  # finite-difference step along the normal
 POINTS = 20  # per element
 SIDES = ("front", "rsu", "either")
+InputSizes = tuple[tuple[int, int], tuple[int, int]]  # (H, W) of the front camera, of the RSU cameras
 
 
 def normals(points: np.ndarray, closed: bool) -> np.ndarray:
@@ -44,23 +45,21 @@ def normals(points: np.ndarray, closed: bool) -> np.ndarray:
     return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
 
 
-def metres_per_pixel(
-    points: np.ndarray, normal: np.ndarray, sample: Sample, size_hw: tuple[int, int]
-) -> np.ndarray:
+def metres_per_pixel(points: np.ndarray, normal: np.ndarray, sample: Sample, sizes: InputSizes) -> np.ndarray:
     """(P, 2) ego-frame ground points and normals -> (1 + Nr, P) ground metres per pixel across
     the element in each camera (front first), inf where the point is out of view."""
     base = np.concatenate([points, points + STEP_M * normal])  # (2P, 2)
-    uv, valid = project_ground(base, sample, size_hw)  # (1 + Nr, 2P, 2), (1 + Nr, 2P)
+    uv, valid = project_ground(base, sample, *sizes)  # (1 + Nr, 2P, 2), (1 + Nr, 2P)
     p = len(points)
     shift_px = np.linalg.norm(uv[:, p:] - uv[:, :p], axis=-1)  # (1 + Nr, P)
     seen = valid[:, :p] & valid[:, p:] & (shift_px > 1e-9)
     return np.where(seen, STEP_M / np.where(seen, shift_px, 1.0), np.inf)
 
 
-def element_resolution(element: MapElement, sample: Sample, size_hw: tuple[int, int]) -> dict[str, float]:
+def element_resolution(element: MapElement, sample: Sample, sizes: InputSizes) -> dict[str, float]:
     """Median over the element's points of the best camera's m/px, per side (inf: never in view)."""
     pts = element.resampled(POINTS)
-    m_per_px = metres_per_pixel(pts, normals(pts, element.closed), sample, size_hw)
+    m_per_px = metres_per_pixel(pts, normals(pts, element.closed), sample, sizes)
     best = {
         "front": m_per_px[0],
         "rsu": m_per_px[1:].min(0) if len(m_per_px) > 1 else np.full(len(pts), np.inf),
@@ -91,26 +90,37 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--every", type=int, default=5, help="use every N-th sample")
     parser.add_argument("--presets", nargs="+", default=["tiny", "paper-r18"])
+    parser.add_argument(
+        "--configs",
+        nargs="*",
+        type=Path,
+        default=[Path("deploy/tiny-ipm-rsu1m-rsu512.yaml")],
+        help="model YAML files on the tiny preset, as more rows (named by the file)",
+    )
     args = parser.parse_args()
     ds = V2IDataset(args.data, split=args.split)
     samples = [ds[i] for i in range(0, len(ds), args.every)]
     results = {}
-    for preset in args.presets:
-        cfg = load_model_config(preset)
+    models = {p: load_model_config(p) for p in args.presets}
+    models.update({path.stem: load_model_config("tiny", path) for path in args.configs})
+    for preset, cfg in models.items():
         grid, stride = cfg.ego_bev.to_grid(), feature_stride(cfg.backbone.stages)
+        sizes = (tuple(cfg.image_size), tuple(cfg.rsu_input_size))
         per_class: dict[str, dict[str, list[float]]] = {c.value: {s: [] for s in SIDES} for c in CLASSES}
         for sample in samples:
             for element in clip_elements(sample.gt, grid.x_range, grid.y_range):
-                for side, value in element_resolution(element, sample, tuple(cfg.image_size)).items():
+                for side, value in element_resolution(element, sample, sizes).items():
                     per_class[element.cls.value][side].append(value)
         results[preset] = {
             "image_size": list(cfg.image_size),
+            "rsu_image_size": list(cfg.rsu_input_size),
             "feature_stride": stride,
             "classes": {
                 c: {s: summarize(v, stride) for s, v in sides.items()} for c, sides in per_class.items()
             },
         }
-        print(f"{preset}: input {cfg.image_size[1]}x{cfg.image_size[0]}, feature stride {stride}")
+        (h, w), (hr, wr) = sizes
+        print(f"{preset}: input {w}x{h} (RSU {wr}x{hr}), feature stride {stride}")
         print(f"  {'class':<13}{'side':<8}{'seen':>6}{'m/px':>8}{'m/cell':>8}{'cell<=0.5m':>12}")
         for c, sides in results[preset]["classes"].items():
             for s, r in sides.items():

@@ -29,9 +29,24 @@ def test_depth_footprint_matches_the_pinhole_formula(small_dataset: Path) -> Non
     distances = np.array([10.0, 20.0])
     points = np.stack([cam_in_ego[0] + distances, np.full(2, cam_in_ego[1])], 1)
     across = np.tile([[1.0, 0.0]], (2, 1))  # the normal of a stop line straight ahead: depth
-    front = metres_per_pixel(points, across, sample, size_hw)[0]
+    front = metres_per_pixel(points, across, sample, (size_hw, size_hw))[0]
     # the camera is pitched a few degrees down, so the formula holds to ~15%
     assert front == pytest.approx(distances**2 / (height * fy), rel=0.15)
     assert front[1] > 3.5 * front[0]  # quadratic in distance
-    behind = metres_per_pixel(-points, across, sample, size_hw)[0]
+    behind = metres_per_pixel(-points, across, sample, (size_hw, size_hw))[0]
     assert np.isinf(behind).all()  # out of view
+
+
+def test_rsu_cameras_at_twice_the_input_see_half_the_metres_per_pixel(small_dataset: Path) -> None:
+    ds = V2IDataset(small_dataset, split="val")
+    sample = next(s for s in (ds[i] for i in range(len(ds))) if s.roadside)
+    # points the RSU sees: its cameras look at the junction, so take GT points in their view
+    points = np.concatenate([e.resampled(20) for e in sample.gt])
+    normal = np.tile([[1.0, 0.0]], (len(points), 1))
+    small, large = (144, 256), (288, 512)
+    same = metres_per_pixel(points, normal, sample, (small, small))
+    finer = metres_per_pixel(points, normal, sample, (small, large))
+    seen = np.isfinite(same[1:])
+    assert seen.any(), "no GT point in any RSU camera's view"
+    np.testing.assert_array_equal(finer[0], same[0])  # the front camera's input is unchanged
+    np.testing.assert_allclose(finer[1:][seen], same[1:][seen] / 2, rtol=0.02)
