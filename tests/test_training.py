@@ -12,7 +12,7 @@ import torch
 from shared.data.loader import V2IDataset
 from shared.metrics.score import score_files
 from shared.model.config import load_model_config
-from shared.model.inputs import collate
+from shared.model.inputs import collate, upsampling_note
 from shared.model.v2i_hd import build_model
 from shared.training.checkpoint import CheckpointError, load_model, read
 from shared.training.data import MapDataset
@@ -144,6 +144,15 @@ def test_init_may_give_the_rsu_cameras_another_input_size(small_dataset: Path, t
     stage = read(second)["meta"]["init_from"][-1]
     assert stage["changed_from"] == {"rsu_image_size": None}
     assert load_model(second)[0].rsu_view.image_size == (96, 144)
+
+
+def test_evaluation_names_cameras_it_must_upsample(small_dataset: Path) -> None:
+    sample = next(s for s in V2IDataset(small_dataset, "val") if s.roadside)  # images 96 x 64
+    assert upsampling_note(sample, tiny_cfg()) is None
+    larger = load_model_config("tiny", overrides={**TINY, "rsu_image_size": (96, 144)})
+    note = upsampling_note(sample, larger)
+    assert note is not None and "rsu_cam0 96x64 -> 144x96" in note and "front" not in note
+    assert upsampling_note(sample, larger, rsu=False) is None  # vehicle-only runs read no RSU image
 
 
 def test_sparse_link_delivers_what_the_sparse_codec_delivers() -> None:

@@ -38,6 +38,22 @@ def scaled_intrinsics(view: CameraView, size_hw: tuple[int, int]) -> np.ndarray:
     return k
 
 
+def upsampling_note(sample: Sample, cfg: ModelConfig, rsu: bool = True) -> str | None:
+    """One line naming the cameras (the RSU's too if ``rsu``) whose images are smaller than the
+    input the model expects: they are upsampled, which a checkpoint trained on sharper images
+    sees as blur. None if none."""
+    sides = [("front", sample.front, cfg.image_size)]
+    sides += [(r.view.name, r.view, cfg.rsu_input_size) for r in sample.roadside if rsu]
+    small = sorted(
+        {
+            f"{name} {v.camera.width}x{v.camera.height} -> {w}x{h}"
+            for name, v, (h, w) in sides
+            if v.camera.width < w or v.camera.height < h
+        }
+    )
+    return f"note: images upsampled to the model's input: {', '.join(small)}" if small else None
+
+
 def targets_of(gt: list[MapElement], grid: BevGrid, num_points: int) -> dict[str, Tensor]:
     """GT elements (ego frame) -> labels (G,), points (G, Nv, 2) normalized to [0, 1], closed (G,)."""
     gt = clip_elements(gt, grid.x_range, grid.y_range)  # the model's range may be smaller than the data's

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from tqdm import tqdm
 from shared.data.loader import V2IDataset
 from shared.io import write_json_atomic
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
-from shared.model.inputs import collate
+from shared.model.inputs import collate, upsampling_note
 from shared.model.predict import decode_predictions
 from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
@@ -60,6 +61,9 @@ def run_evaluation(
     cfg = model.cfg
     ds = V2IDataset(data_dir, split=split)
     view = MapDataset(ds, cfg, "v" if mode == "v" else "vi", augment=False)
+    note = upsampling_note(ds[0], cfg, rsu=mode != "v") if len(ds) else None
+    if note:
+        print(note, file=sys.stderr)
     indices = list(range(len(view)))[:limit]
     loader = DataLoader(torch.utils.data.Subset(view, indices), batch_size=4, collate_fn=collate)
     preds, gts, compute_s = [], [], 0.0
