@@ -10,6 +10,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from shared.data.commands import add_dataset_parser
+from shared.io import validation_message
 from shared.metrics.score import add_score_parser
 from shared.services import add_service_parsers
 from shared.training.commands import add_training_parsers
@@ -22,7 +23,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     try:
         scenario = load_scenario(args.scenario, port=args.port, data=args.data, checkpoint=args.checkpoint)
-    except (ValueError, ValidationError) as exc:
+    except ValidationError as exc:
+        print(f"error: {validation_message(exc, str(args.scenario))}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
         print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
     summary = launch(scenario, args.out or Path("runs") / "launch" / scenario.name)

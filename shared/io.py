@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 
 import yaml
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 
 def read_text(path: Path, error: type[Exception]) -> str:
@@ -55,3 +55,19 @@ def read_yaml_mapping(path: Path, what: str) -> dict:
     if not isinstance(loaded, dict):
         raise ValueError(f"{path}: expected a mapping of {what}, got {type(loaded).__name__}")
     return loaded
+
+
+def validation_message(exc: ValidationError, what: str, names: dict[str, str] | None = None) -> str:
+    """One line for a pydantic error: ``what``, the first bad field (renamed through ``names``,
+    e.g. to the command-line option that set it), what was wrong, and the value given."""
+    errors = exc.errors()
+    err = errors[0]
+    loc = [str(part) for part in err["loc"]]
+    field = ".".join(loc)
+    if names and loc and loc[0] in names:
+        field = ".".join([names[loc[0]], *loc[1:]])
+    msg = err["msg"].removeprefix("Value error, ")
+    value = err.get("input")
+    given = f" (got {value!r})" if err["type"] != "missing" and len(repr(value)) <= 40 else ""
+    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{what}: {field}: {msg}{given}{more}" if loc else f"{what}: {msg}{more}"

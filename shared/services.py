@@ -12,6 +12,7 @@ from pathlib import Path
 from pydantic import BaseModel, ValidationError
 
 from shared.data.format import DatasetError
+from shared.io import validation_message
 from shared.wire import CodecSpec
 
 
@@ -43,14 +44,27 @@ def config_from(schema: type[BaseModel], args: argparse.Namespace, **extra: obje
     return schema(**values, **extra)
 
 
+def options(schema: type[BaseModel], **renamed: str) -> dict[str, str]:
+    """Config field -> the command-line option that sets it (``--snake-case``, unless renamed)."""
+    names = {name: "--" + name.replace("_", "-") for name in schema.model_fields}
+    names.update({name: "--" + name.replace("_", "-") for name in CodecSpec.model_fields})
+    return {**names, **renamed}
+
+
 def cmd_rsu(args: argparse.Namespace) -> int:
     from roadside_unit.config import RsuConfig
     from roadside_unit.service import run_rsu
     from shared.training.checkpoint import CheckpointError
 
-    codec = CodecSpec(quant=args.quant, sparse_threshold=args.sparse, compression=args.compression)
     try:
-        run_rsu(config_from(RsuConfig, args, codec=codec))
+        codec = CodecSpec(
+            quant=args.quant, sparse_threshold=args.sparse, compression=args.compression, level=args.level
+        )
+        config = config_from(RsuConfig, args, codec=codec)
+    except ValidationError as exc:
+        return fail(validation_message(exc, "v2i rsu", options(RsuConfig, sparse_threshold="--sparse")))
+    try:
+        run_rsu(config)
     except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     return 0
@@ -65,10 +79,15 @@ def vehicle_config(args: argparse.Namespace) -> BaseModel:
 
 def cmd_vehicle(args: argparse.Namespace) -> int:
     from shared.training.checkpoint import CheckpointError
+    from vehicle_client.config import VehicleConfig
     from vehicle_client.service import run_vehicle
 
     try:
-        report = run_vehicle(vehicle_config(args))
+        config = vehicle_config(args)
+    except ValidationError as exc:
+        return fail(validation_message(exc, "v2i vehicle", options(VehicleConfig)))
+    try:
+        report = run_vehicle(config)
     except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     if args.print_json:
@@ -100,6 +119,7 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     rsu.add_argument("--quant", choices=["fp32", "fp16", "int8"], default="fp16")
     rsu.add_argument("--sparse", type=float, help="send only cells with confidence >= this (0-1)")
     rsu.add_argument("--compression", choices=["none", "zstd", "lz4"], default="zstd")
+    rsu.add_argument("--level", type=int, default=3, help="compression level (zstd 1-22, lz4 0-16)")
     rsu.add_argument(
         "--link", default="ideal", help="link profile: ideal, dsrc-6mbps, dsrc-27mbps, cv2x, lte, 5g"
     )

@@ -9,10 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
 from shared.geometry.bev import BevGridModel
 from shared.io import read_yaml_mapping
+
+ImageSize = tuple[PositiveInt, PositiveInt]  # (H, W) pixels
 
 
 class Strict(BaseModel):
@@ -85,10 +87,10 @@ class TrainConfig(Strict):
 
 
 class ModelConfig(Strict):
-    image_size: tuple[int, int] = Field((1080, 1920), description="(H, W) the network sees")
+    image_size: ImageSize = Field((1080, 1920), description="(H, W) the network sees")
     # an RSU's cameras may run at another input size than the vehicle's (the RSU box has its own
     # compute budget); None: the same as image_size
-    rsu_image_size: tuple[int, int] | None = Field(None, description="(H, W) of the RSU cameras")
+    rsu_image_size: ImageSize | None = Field(None, description="(H, W) of the RSU cameras")
     backbone: BackboneConfig = BackboneConfig()
     view_transform: ViewTransformConfig = ViewTransformConfig()
     ego_bev: GridConfig = GridConfig(front=30, rear=30, left=15, right=15, resolution=0.3)

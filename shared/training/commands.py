@@ -10,6 +10,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from shared.data.format import DatasetError
+from shared.io import validation_message
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
 from shared.metrics.score import format_table
 from shared.model.config import PRESETS, load_model_config
@@ -30,7 +31,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             overrides["train"][key] = getattr(args, key)
     try:
         cfg = load_model_config(args.preset, args.config, overrides)
-    except (ValueError, OSError, ValidationError) as exc:
+    except ValidationError as exc:
+        return fail(validation_message(exc, f"model settings ({args.config or 'preset ' + args.preset})"))
+    except (ValueError, OSError) as exc:
         return fail(str(exc).replace("\n", " "))
     command = "v2i " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:

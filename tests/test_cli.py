@@ -1,0 +1,60 @@
+"""Bad settings on the command line and in YAML files get one line naming what and where."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel, Field, ValidationError
+
+from shared.cli import main
+from shared.io import validation_message
+
+CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
+
+
+class Knobs(BaseModel):
+    speed: float = Field(ge=0)
+    size: tuple[int, int] = (1, 1)
+
+
+def test_validation_message_names_the_field_the_value_and_the_rest() -> None:
+    with pytest.raises(ValidationError) as caught:
+        Knobs(speed=-1, size=(1, "x"))
+    line = validation_message(caught.value, "knobs.yaml", {"speed": "--speed"})
+    assert line.startswith("knobs.yaml: --speed: Input should be greater than or equal to 0 (got -1)")
+    assert line.endswith("(+1 more)") and "\n" not in line
+
+
+def one_error_line(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_service_options_out_of_range_name_the_option(
+    small_dataset: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    common = ["--data", str(small_dataset), "--checkpoint", str(CHECKPOINT)]
+    line = one_error_line(capsys, ["rsu", *common, "--sparse", "2"])
+    assert line.startswith("error: v2i rsu: --sparse:") and "2.0" in line
+    assert "outside 1..22" in one_error_line(capsys, ["rsu", *common, "--level", "40"])
+    assert "v2i vehicle: --speed:" in one_error_line(capsys, ["vehicle", *common, "--speed", "-1"])
+
+
+def test_bad_model_and_scenario_files_are_named(
+    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = tmp_path / "model.yaml"
+    model.write_text("image_size: [144, -256]\n")
+    line = one_error_line(
+        capsys,
+        ["train", "--data", str(small_dataset), "--out", str(tmp_path / "run"), "--config", str(model)],
+    )
+    assert f"({model})" in line and "image_size.1" in line and "greater than 0" in line
+    assert not (tmp_path / "run").exists()  # refused before anything is written
+    scenario = tmp_path / "scenario.yaml"
+    scenario.write_text("name: x\nport: 7447\n")
+    line = one_error_line(capsys, ["launch", str(scenario)])
+    assert line.startswith(f"error: {scenario}: ") and "Field required" in line
