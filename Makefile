@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint bench clean
+.PHONY: setup demo test test-all lint bench bench-gpu clean
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -36,6 +36,12 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_resolution
 	$(BIN)/python -m benchmarks.bench_bev_seg
 	$(BIN)/python -m benchmarks.bench_attention --repeats 3
+
+# On a machine with a CUDA GPU (about 5 minutes): paper-r18 and tiny FPS, and the attention
+# comparison, recorded as results/fps_gpu.json and results/attention_gpu.json.
+bench-gpu: $(STAMP)
+	$(BIN)/python -m benchmarks.bench_fps --device cuda --presets tiny paper-r18 --iters 50
+	$(BIN)/python -m benchmarks.bench_attention --device cuda --repeats 20
 
 clean:
 	rm -rf demo_out .pytest_cache

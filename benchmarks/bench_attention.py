@@ -291,7 +291,9 @@ def main() -> None:
         "block_macs": macs,
         "notes": notes,
     }
-    path = record("attention_quick" if args.quick else "attention", result)
+    gpu = "_gpu" if args.device.startswith("cuda") else ""  # keep the CPU record beside it
+    name = ("attention_quick" if args.quick else "attention") + gpu
+    path = record(name, result)
     print(f"\n{notes}\nrecorded {path}")
 
 
