@@ -26,19 +26,20 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
 
-# Every benchmark; each prints its numbers and records them in benchmarks/results/ (tens of minutes on 2 cores).
+# Every benchmark, on the CPU; each prints its numbers and records them in benchmarks/results/
+# (tens of minutes on 2 cores).
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_generator
-	$(BIN)/python -m benchmarks.bench_fps
+	$(BIN)/python -m benchmarks.bench_fps --device cpu
 	$(BIN)/python -m benchmarks.bench_codec
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_coverage
 	$(BIN)/python -m benchmarks.bench_resolution
 	$(BIN)/python -m benchmarks.bench_bev_seg
-	$(BIN)/python -m benchmarks.bench_attention --repeats 3
+	$(BIN)/python -m benchmarks.bench_attention --device cpu --repeats 3
 
 # On a machine with a CUDA GPU (about 5 minutes): paper-r18 and tiny FPS, and the attention
-# comparison, recorded as results/fps_gpu.json and results/attention_gpu.json.
+# comparison, recorded as benchmarks/results/fps_gpu.json and attention_gpu.json.
 bench-gpu: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_fps --device cuda --presets tiny paper-r18 --iters 50
 	$(BIN)/python -m benchmarks.bench_attention --device cuda --repeats 20

@@ -22,6 +22,7 @@ ratios per size, with the block's analytic MAC ratio.
         [--repeats 20] [--warmup 3] [--dropout 0.1] [--quick]
 
 --quick (smoke test): 50x20 only, 3 repeats, 1 warm-up; records attention_quick.json instead.
+On CUDA the records are attention_gpu.json / attention_quick_gpu.json, beside the CPU ones.
 """
 
 from __future__ import annotations

@@ -8,10 +8,12 @@ which a camera 1.5 m above the road resolves poorly at 15-25 m; an RSU camera se
 up looks down on it. For every GT point in view: the ground distance along the element's
 normal that moves its image by one pixel (projection Jacobian by finite differences); the
 best camera of each side; per element the median over its points; per class the median over
-elements and the share of elements one feature cell resolves to 0.5 m. For each preset's
-input size and feature stride, with the dataset's calibrations (scaled to that input size).
+elements and the share of elements one feature cell resolves to 0.5 m. For each preset's (and
+each model YAML's) input sizes, front and RSU, and feature stride, with the dataset's
+calibrations (scaled to those input sizes).
 
     python -m benchmarks.bench_resolution --data data/tiny [--split val] [--every 5]
+        [--presets tiny paper-r18] [--configs deploy/tiny-ipm-rsu1m-rsu512.yaml]
 """
 
 from __future__ import annotations

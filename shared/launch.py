@@ -69,6 +69,14 @@ def cli(*args: object) -> list[str]:
     return [sys.executable, "-m", "shared.cli", *map(str, args)]
 
 
+def codec_options(codec: CodecSpec) -> list[object]:
+    """The ``v2i rsu`` options that select ``codec`` (the inverse of services.cmd_rsu's reading)."""
+    out: list[object] = ["--quant", codec.quant, "--compression", codec.compression, "--level", codec.level]
+    if codec.sparse_threshold is not None:
+        out += ["--sparse", codec.sparse_threshold]
+    return out
+
+
 def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     """Run the scenario; returns the summary (also written to out/summary.json)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -102,9 +110,7 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
             sc.speed,
         ]
         for i, r in enumerate(sc.rsus):
-            codec = ["--quant", r.codec.quant, "--compression", r.codec.compression]
-            if r.codec.sparse_threshold is not None:
-                codec += ["--sparse", r.codec.sparse_threshold]
+            codec = codec_options(r.codec)
             rsus.append(
                 start(
                     f"rsu{i}",

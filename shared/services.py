@@ -44,11 +44,17 @@ def config_from(schema: type[BaseModel], args: argparse.Namespace, **extra: obje
     return schema(**values, **extra)
 
 
-def options(schema: type[BaseModel], **renamed: str) -> dict[str, str]:
-    """Config field -> the command-line option that sets it (``--snake-case``, unless renamed)."""
-    names = {name: "--" + name.replace("_", "-") for name in schema.model_fields}
-    names.update({name: "--" + name.replace("_", "-") for name in CodecSpec.model_fields})
+def options(*schemas: type[BaseModel], **renamed: str) -> dict[str, str]:
+    """Config field -> the command-line option that sets it (``--kebab-case``, unless renamed)."""
+    names = {name: "--" + name.replace("_", "-") for schema in schemas for name in schema.model_fields}
     return {**names, **renamed}
+
+
+def codec_from(args: argparse.Namespace) -> CodecSpec:
+    """The RSU's wire codec from its command line (``launch.codec_options`` writes these)."""
+    return CodecSpec(
+        quant=args.quant, sparse_threshold=args.sparse, compression=args.compression, level=args.level
+    )
 
 
 def cmd_rsu(args: argparse.Namespace) -> int:
@@ -57,12 +63,11 @@ def cmd_rsu(args: argparse.Namespace) -> int:
     from shared.training.checkpoint import CheckpointError
 
     try:
-        codec = CodecSpec(
-            quant=args.quant, sparse_threshold=args.sparse, compression=args.compression, level=args.level
-        )
-        config = config_from(RsuConfig, args, codec=codec)
+        config = config_from(RsuConfig, args, codec=codec_from(args))
     except ValidationError as exc:
-        return fail(validation_message(exc, "v2i rsu", options(RsuConfig, sparse_threshold="--sparse")))
+        return fail(
+            validation_message(exc, "v2i rsu", options(RsuConfig, CodecSpec, sparse_threshold="--sparse"))
+        )
     try:
         run_rsu(config)
     except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
@@ -85,7 +90,8 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     try:
         config = vehicle_config(args)
     except ValidationError as exc:
-        return fail(validation_message(exc, "v2i vehicle", options(VehicleConfig)))
+        names = options(VehicleConfig, use_rsu="--no-rsu", link_stamps="--ignore-link-stamps")
+        return fail(validation_message(exc, "v2i vehicle", names))
     try:
         report = run_vehicle(config)
     except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:

@@ -7,8 +7,11 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel, Field, ValidationError
 
-from shared.cli import main
+from shared.cli import build_parser, main
 from shared.io import validation_message
+from shared.launch import codec_options
+from shared.services import codec_from
+from shared.wire import CodecSpec
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 
@@ -58,3 +61,16 @@ def test_bad_model_and_scenario_files_are_named(
     scenario.write_text("name: x\nport: 7447\n")
     line = one_error_line(capsys, ["launch", str(scenario)])
     assert line.startswith(f"error: {scenario}: ") and "Field required" in line
+
+
+@pytest.mark.parametrize(
+    "codec",
+    [
+        CodecSpec(quant="int8", compression="zstd", level=19),
+        CodecSpec(quant="fp16", sparse_threshold=0.3, compression="lz4", level=9),
+        CodecSpec(quant="fp32", compression="none"),
+    ],
+)
+def test_a_scenarios_codec_reaches_the_rsu_command_line_whole(codec: CodecSpec) -> None:
+    argv = ["rsu", "--data", "d", "--checkpoint", "c", *map(str, codec_options(codec))]
+    assert codec_from(build_parser().parse_args(argv)) == codec

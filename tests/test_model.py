@@ -84,6 +84,37 @@ def test_rsu_cameras_may_run_at_their_own_input_size() -> None:
     assert outs[-1]["pred_points"].shape == (2, 6, 5, 2)
 
 
+def ramp_features(hf: int, wf: int, channels: int) -> torch.Tensor:
+    """(1, 1, C, Hf, Wf) features holding each cell centre's normalized image position (u, v)."""
+    feats = torch.zeros(1, 1, channels, hf, wf)
+    feats[0, 0, 0] = ((torch.arange(wf) + 0.5) / wf).expand(hf, wf)
+    feats[0, 0, 1] = ((torch.arange(hf) + 0.5) / hf)[:, None].expand(hf, wf)
+    return feats
+
+
+def test_rsu_view_samples_the_same_ground_point_at_either_input_size() -> None:
+    small_cfg_, big_cfg = (
+        small_cfg(view_transform={"kind": "ipm"}, rsu_image_size=s) for s in (None, (128, 192))
+    )
+    small_view, big_view = build_model(small_cfg_).rsu_view, build_model(big_cfg).rsu_view
+    x = inputs(b=1, n=1)
+    k, pose, mask = x["rsu_intrinsics"], x["rsu_cam_from_grid"], torch.ones(1, 1, dtype=torch.bool)
+    k2 = k.clone()
+    k2[..., :2, :] *= 2.0  # the same camera at twice the pixels
+    c = small_cfg_.backbone.channels
+    small = small_view.sample(ramp_features(8, 12, c), k, pose, mask)[0, :2]  # stride 8 of 64 x 96
+    big = big_view.sample(ramp_features(16, 24, c), k2, pose, mask)[0, :2]  # stride 8 of 128 x 192
+    # compare where the ground point falls away from the small map's border (zero padding blends
+    # in there): both views then read its image position u / W, v / H
+    uv, seen = project_points(small_view.sample_points(), k, pose, (64, 96))
+    pos = (uv[0, 0] / torch.tensor([96.0, 64.0])).T.reshape(2, *small.shape[1:])
+    inside = seen[0, 0].reshape(small.shape[1:]) & (pos[0] > 1 / 12) & (pos[0] < 11 / 12)
+    inside &= (pos[1] > 1 / 8) & (pos[1] < 7 / 8)
+    torch.testing.assert_close(small[:, inside], pos[:, inside], atol=1e-4, rtol=0)
+    assert inside.sum() > 20
+    torch.testing.assert_close(big[:, inside], small[:, inside], atol=1e-4, rtol=0)
+
+
 def test_absent_rsu_equals_vehicle_only() -> None:
     """The same model serves both: a message marked absent changes nothing."""
     torch.manual_seed(0)
@@ -127,14 +158,19 @@ def test_rsu_warp_puts_world_features_where_the_ego_sees_them() -> None:
 def test_rsu_warp_is_the_geometry_warp_batched() -> None:
     ego, rsu = BevGrid(15, 5, 6, 6, 0.25), BevGrid(20, 20, 20, 20, 0.5)
     world_from_grid = Pose.planar(250.0, -40.0, 0.7)
-    poses = [Pose.planar(262.0, -31.0, 2.1), Pose.planar(240.0, -45.0, -0.4)]
+    # the first ego grid reaches past the RSU grid's front edge, the second lies inside it
+    poses = [world_from_grid @ Pose.planar(15.0, 3.0, 0.2), Pose.planar(240.0, -45.0, -0.4)]
     grid_from_ego = torch.tensor(
         np.stack([(world_from_grid.inverse() @ p).as_matrix() for p in poses]), dtype=torch.float32
     )
-    got = RsuWarp(ego, rsu).coords(grid_from_ego).double().numpy()
+    warp = RsuWarp(ego, rsu)
+    got = warp.coords(grid_from_ego).double().numpy()
+    _, valid = warp(torch.zeros(2, 1, *rsu.shape), grid_from_ego)
     for b, world_from_ego in enumerate(poses):
-        want, _ = warp_grid(rsu, world_from_grid, ego, world_from_ego)
+        want, inside = warp_grid(rsu, world_from_grid, ego, world_from_ego)
         np.testing.assert_allclose(got[b], want, atol=1e-5)
+        np.testing.assert_array_equal(valid[b, 0].numpy() > 0.5, inside)
+    assert 0 < valid[0].sum() < valid[0].numel()
 
 
 def test_projection_matches_the_camera_model() -> None:

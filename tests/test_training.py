@@ -14,7 +14,7 @@ from shared.metrics.score import score_files
 from shared.model.config import load_model_config
 from shared.model.inputs import collate, upsampling_note
 from shared.model.v2i_hd import build_model
-from shared.training.checkpoint import CheckpointError, load_model, read
+from shared.training.checkpoint import FORMAT, CheckpointError, load_model, read
 from shared.training.data import MapDataset
 from shared.training.evaluate import run_evaluation
 from shared.training.train import build_criterion, forward_batch, sparse_link, total_loss, train
@@ -74,6 +74,13 @@ def test_bad_checkpoints_are_named(tmp_path: Path) -> None:
     torch.save({"hello": 1}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not a V2I-HD checkpoint"):
         load_model(tmp_path / "other.pt")
+    # a config this code cannot read (a newer writer's key): one line naming the file and the key
+    newer = tmp_path / "newer.pt"
+    config = {**tiny_cfg().model_dump(), "future_knob": 1}
+    torch.save({"format": FORMAT, "config": config, "model": {}}, newer)
+    with pytest.raises(CheckpointError, match=r"newer.pt: checkpoint config: future_knob: Extra") as caught:
+        load_model(newer)
+    assert "\n" not in str(caught.value)
 
 
 def test_init_starts_from_another_runs_weights(small_dataset: Path, tmp_path: Path) -> None:

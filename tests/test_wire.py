@@ -288,6 +288,15 @@ def test_malformed_envelopes() -> None:
     assert reason_of(decode_message, "a string") == "not_msgpack"
 
 
+def test_unknown_header_keys_are_ignored_even_inside_the_grid() -> None:
+    """v1's additive-change rule: a newer sender's extra keys decode (the grid schema is the
+    config's, which forbids them, so this pins the wire's own reading of it)."""
+    header = msgpack.unpackb(msgpack.unpackb(bev_message(), raw=False)["header"], raw=False)
+    newer = {**header, "future": 1, "grid": {**header["grid"], "future": 2}}
+    msg = decode_message(envelope(header=msgpack.packb(newer, use_bin_type=True)))
+    assert msg.header.grid.to_grid() == decode_message(bev_message()).header.grid.to_grid()
+
+
 def test_malformed_payloads() -> None:
     x = smooth_features()
     for threshold, quant in itertools.product((None, 0.5), QUANTS):

@@ -87,7 +87,10 @@ class TrainConfig(Strict):
 
 
 class ModelConfig(Strict):
-    image_size: ImageSize = Field((1080, 1920), description="(H, W) the network sees")
+    image_size: ImageSize = Field(
+        (1080, 1920),
+        description="(H, W) the network sees: the vehicle camera, and the RSU's unless rsu_image_size",
+    )
     # an RSU's cameras may run at another input size than the vehicle's (the RSU box has its own
     # compute budget); None: the same as image_size
     rsu_image_size: ImageSize | None = Field(None, description="(H, W) of the RSU cameras")

@@ -106,7 +106,7 @@ class Encoded:
     front: Tensor  # (3, H, W)
     front_intrinsics: Tensor  # (3, 3)
     cam_from_ego: Tensor  # (4, 4)
-    rsu_images: Tensor  # (Nr, 3, Hr, Wr), padded; (Hr, Wr) = cfg.rsu_input_size
+    rsu_images: Tensor  # (Nr, 3, Hi, Wi), padded; (Hi, Wi) = cfg.rsu_input_size
     rsu_intrinsics: Tensor  # (Nr, 3, 3)
     rsu_cam_from_grid: Tensor  # (Nr, 4, 4)
     rsu_mask: Tensor  # (Nr,) bool
@@ -128,7 +128,8 @@ def front_inputs(sample: Sample, image: np.ndarray, cfg: ModelConfig) -> dict[st
 def rsu_inputs(
     views: list[CameraView], images: list[np.ndarray], world_from_grid: Pose | None, cfg: ModelConfig
 ) -> dict[str, Tensor]:
-    """Roadside cameras, padded to max_rsu_cameras: rsu_images (Nr, 3, Hr, Wr), rsu_intrinsics (Nr, 3, 3),
+    """Roadside cameras, padded to max_rsu_cameras: rsu_images (Nr, 3, Hi, Wi) with (Hi, Wi) =
+    cfg.rsu_input_size, rsu_intrinsics (Nr, 3, 3),
     rsu_cam_from_grid (Nr, 4, 4), rsu_mask (Nr,) bool."""
     n_max, size = cfg.max_rsu_cameras, cfg.rsu_input_size
     h, w = size

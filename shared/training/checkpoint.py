@@ -12,7 +12,9 @@ import tempfile
 from pathlib import Path
 
 import torch
+from pydantic import ValidationError
 
+from shared.io import validation_message
 from shared.model.config import ModelConfig
 from shared.model.v2i_hd import V2IHD, build_model
 
@@ -49,10 +51,21 @@ def read(path: str | Path) -> dict:
     return payload
 
 
+def config_of(path: str | Path, payload: dict) -> ModelConfig:
+    """The network config a checkpoint was written with; a one-line CheckpointError if this
+    code cannot read it (a newer or hand-edited file)."""
+    try:
+        return ModelConfig(**payload["config"])
+    except ValidationError as exc:
+        raise CheckpointError(validation_message(exc, f"{path}: checkpoint config")) from None
+    except (TypeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: checkpoint has no readable config ({type(exc).__name__})") from None
+
+
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[V2IHD, dict]:
     """Rebuild the network from a checkpoint's own config; returns (model in eval mode, metadata)."""
     payload = read(path)
-    cfg = ModelConfig(**payload["config"])
+    cfg = config_of(path, payload)
     # never reach for pretrained backbone files at load time: the weights are in the checkpoint
     cfg = cfg.model_copy(update={"backbone": cfg.backbone.model_copy(update={"pretrained": None})})
     model = build_model(cfg)

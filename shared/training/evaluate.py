@@ -61,7 +61,9 @@ def run_evaluation(
     cfg = model.cfg
     ds = V2IDataset(data_dir, split=split)
     view = MapDataset(ds, cfg, "v" if mode == "v" else "vi", augment=False)
-    note = upsampling_note(ds[0], cfg, rsu=mode != "v") if len(ds) else None
+    # the first sample with RSU cameras (if any) shows every camera kind the split holds
+    first = next((s for s in ds if s.roadside), ds[0]) if len(ds) else None
+    note = upsampling_note(first, cfg, rsu=mode != "v") if first is not None else None
     if note:
         print(note, file=sys.stderr)
     indices = list(range(len(view)))[:limit]

@@ -28,7 +28,7 @@ from shared.model.inputs import BATCH_TENSORS, collate
 from shared.model.losses import SetCriterion
 from shared.model.matcher import HungarianMatcher
 from shared.model.v2i_hd import V2IHD, build_model
-from shared.training.checkpoint import FORMAT, CheckpointError, export, read, save_atomic
+from shared.training.checkpoint import FORMAT, CheckpointError, config_of, export, read, save_atomic
 from shared.training.data import MapDataset
 from shared.wire.codec import DROPPED_LOGIT
 
@@ -156,7 +156,7 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     """Load another run's weights; returns the lineage to record (that run's metadata first)."""
     payload = read(path)
     skip = {"train": True, "loss": True, "backbone": {"pretrained"}}  # how it learns, not what it is
-    their_cfg = ModelConfig(**payload["config"])
+    their_cfg = config_of(path, payload)
     theirs, ours = their_cfg.model_dump(exclude=skip), cfg.model_dump(exclude=skip)
     differ = sorted(k for k in ours if ours[k] != theirs.get(k))
     added = [k for k in differ if k in GROWABLE and GROWABLE[k](their_cfg)]
