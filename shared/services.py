@@ -122,10 +122,11 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     rsu = sub.add_parser("rsu", help="roadside unit: replay RSU cameras, encode BEV, publish")
     _common(rsu)
     rsu.add_argument("--rsu-id")
-    rsu.add_argument("--quant", choices=["fp32", "fp16", "int8"], default="fp16")
+    codec = CodecSpec()  # the options' defaults are the codec's own
+    rsu.add_argument("--quant", choices=["fp32", "fp16", "int8"], default=codec.quant)
     rsu.add_argument("--sparse", type=float, help="send only cells with confidence >= this (0-1)")
-    rsu.add_argument("--compression", choices=["none", "zstd", "lz4"], default="zstd")
-    rsu.add_argument("--level", type=int, default=3, help="compression level (zstd 1-22, lz4 0-16)")
+    rsu.add_argument("--compression", choices=["none", "zstd", "lz4"], default=codec.compression)
+    rsu.add_argument("--level", type=int, default=codec.level, help="compression level (zstd 1-22, lz4 0-16)")
     rsu.add_argument(
         "--link", default="ideal", help="link profile: ideal, dsrc-6mbps, dsrc-27mbps, cv2x, lte, 5g"
     )
