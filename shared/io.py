@@ -57,17 +57,23 @@ def read_yaml_mapping(path: Path, what: str) -> dict:
     return loaded
 
 
+def first_error(exc: ValidationError) -> tuple[str, str, dict]:
+    """A pydantic error's first problem: its dotted field path ("<root>" for the value as a
+    whole), its message, and pydantic's error dict (type, loc, input) for callers that say more."""
+    err = exc.errors()[0]
+    where = ".".join(str(part) for part in err["loc"]) or "<root>"
+    return where, err["msg"].removeprefix("Value error, "), err
+
+
 def validation_message(exc: ValidationError, what: str, names: dict[str, str] | None = None) -> str:
     """One line for a pydantic error: ``what``, the first bad field (renamed through ``names``,
     e.g. to the command-line option that set it), what was wrong, and the value given."""
-    errors = exc.errors()
-    err = errors[0]
+    field, msg, err = first_error(exc)
     loc = [str(part) for part in err["loc"]]
-    field = ".".join(loc)
     if names and loc and loc[0] in names:
         field = ".".join([names[loc[0]], *loc[1:]])
-    msg = err["msg"].removeprefix("Value error, ")
     value = err.get("input")
     given = f" (got {value!r})" if err["type"] != "missing" and len(repr(value)) <= 40 else ""
-    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+    count = len(exc.errors())
+    more = f" (+{count - 1} more)" if count > 1 else ""
     return f"{what}: {field}: {msg}{given}{more}" if loc else f"{what}: {msg}{more}"

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared.geometry import PinholeCamera, Pose
 from shared.geometry.bev import BevGridModel
-from shared.io import read_text
+from shared.io import first_error, read_text
 from shared.map_elements import MapClass, MapElement
 
 FORMAT_NAME = "v2i-hd-dataset"
@@ -133,8 +133,7 @@ def read_model(path: Path, schema: type[M]) -> M:
     try:
         return schema.model_validate_json(text)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "<root>"
+        where, msg, err = first_error(exc)
         if err["type"] == "json_invalid":
-            raise DatasetError(f"{path}: corrupt JSON ({err['msg']})") from None
-        raise DatasetError(f"{path}: field '{where}': {err['msg']} ({schema.__name__} expected)") from None
+            raise DatasetError(f"{path}: corrupt JSON ({msg})") from None
+        raise DatasetError(f"{path}: field '{where}': {msg} ({schema.__name__} expected)") from None

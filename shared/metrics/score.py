@@ -18,7 +18,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError, field_validator
 
-from shared.io import read_text, write_json_atomic
+from shared.io import first_error, read_text, write_json_atomic
 from shared.map_elements import CLASSES, MapElement
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
 
@@ -85,16 +85,16 @@ def _where(loc: tuple[int | str, ...]) -> str:
 
 
 def _validation_message(exc: ValidationError, kind: Kind) -> str:
-    errors = exc.errors()
-    err = errors[0]
+    _, first, err = first_error(exc)
     loc = tuple(err["loc"])
     if err["type"] == "missing" and loc and loc[-1] == "score" and kind == "prediction":
         msg = "missing 'score' (every prediction needs a confidence)"
     elif err["type"] == "missing":
         msg = f"missing required field {str(loc[-1])!r}" if loc else "missing required field"
     else:
-        msg = err["msg"].removeprefix("Value error, ")
-    more = f" (+{len(errors) - 1} more errors)" if len(errors) > 1 else ""
+        msg = first
+    count = len(exc.errors())
+    more = f" (+{count - 1} more errors)" if count > 1 else ""
     return f"{_where(loc)}: {msg}{more}"
 
 

@@ -21,6 +21,8 @@ import numpy as np
 import zstandard
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from shared.io import first_error
+
 DROPPED_LOGIT = -20.0  # confidence logit given to cells the sender dropped (sigmoid ~ 2e-9)
 MAX_ELEMENTS = 1 << 24  # C * H * W a decoder accepts by default (64 MiB as float32)
 FP16_MAX = 65504.0
@@ -211,9 +213,8 @@ def _check_spec(spec: CodecSpec | Mapping) -> CodecSpec:
     try:
         return CodecSpec.model_validate(spec, strict=True)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "<root>"
-        raise WireError("bad_payload", f"codec field '{where}': {err['msg']}") from None
+        where, msg, _ = first_error(exc)
+        raise WireError("bad_payload", f"codec field '{where}': {msg}") from None
 
 
 def decode_tensor(

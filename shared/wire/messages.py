@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from shared.geometry import Pose
 from shared.geometry.bev import BevGridModel
+from shared.io import first_error
 from shared.wire.codec import CodecSpec, WireError
 
 VERSION = 1
@@ -202,9 +203,8 @@ def _validate(schema: type[WireModel], obj: object, reason: str, what: str) -> W
     try:
         return schema.model_validate(obj, strict=True)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "<root>"
-        raise WireError(reason, f"{what} field '{where}': {_one_line(err['msg'])}") from None
+        where, msg, _ = first_error(exc)
+        raise WireError(reason, f"{what} field '{where}': {_one_line(msg)}") from None
     except Exception as exc:  # a validator tripping on hostile input
         raise WireError(reason, f"{what} is invalid ({_one_line(exc)})") from None
 
