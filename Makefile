@@ -30,7 +30,7 @@ test-all: $(STAMP)
 # (tens of minutes on 2 cores).
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_generator
-	$(BIN)/python -m benchmarks.bench_fps --device cpu
+	$(BIN)/python -m benchmarks.bench_fps --device cpu --precisions fp32 bf16
 	$(BIN)/python -m benchmarks.bench_codec
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_coverage
@@ -41,7 +41,7 @@ bench: $(STAMP)
 # On a machine with a CUDA GPU (about 5 minutes): paper-r18 and tiny FPS, and the attention
 # comparison, recorded as benchmarks/results/fps_gpu.json and attention_gpu.json.
 bench-gpu: $(STAMP)
-	$(BIN)/python -m benchmarks.bench_fps --device cuda --presets tiny paper-r18 --iters 50
+	$(BIN)/python -m benchmarks.bench_fps --device cuda --presets tiny paper-r18 --iters 50 --precisions fp32 bf16
 	$(BIN)/python -m benchmarks.bench_attention --device cuda --repeats 20
 
 clean:

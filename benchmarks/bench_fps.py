@@ -2,10 +2,11 @@
 -> vector map, batch 1, and the RSU side (cameras -> message) next to it.
 
     python -m benchmarks.bench_fps [--presets tiny paper-r18] [--checkpoints checkpoints/tiny-vi.pt]
-                                   [--device cuda] [--iters 30]
+                                   [--device cuda] [--iters 30] [--precisions fp32 bf16]
 
 A preset is timed as the preset builds it (random weights); a checkpoint as it was shipped
-(its own configuration, e.g. IPM instead of the preset's GKT, and its weights).
+(its own configuration, e.g. IPM instead of the preset's GKT, and its weights). Each model is
+timed in every precision asked for (V2IHD.set_precision), side by side in one run.
 """
 
 from __future__ import annotations
@@ -72,9 +73,10 @@ def timed(fn: Callable[[], None], device: torch.device, iters: int) -> list[floa
     return times
 
 
-def bench(name: str, model: V2IHD, device: torch.device, iters: int) -> dict:
+def bench(name: str, model: V2IHD, device: torch.device, iters: int, precision: str = "fp32") -> dict:
     cfg = model.cfg
     model = model.to(device).eval()
+    model.set_precision(precision)
     x = inputs(cfg, device)
     grid = cfg.ego_bev.to_grid()
     with torch.no_grad():
@@ -97,6 +99,7 @@ def bench(name: str, model: V2IHD, device: torch.device, iters: int) -> dict:
             "rsu_cells": cfg.rsu_bev.to_grid().shape[0] * cfg.rsu_bev.to_grid().shape[1],
             "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
             "threads": torch.get_num_threads(),
+            "precision": precision,
             "image_size": list(cfg.image_size),
             "rsu_image_size": list(cfg.rsu_input_size),
         }
@@ -112,14 +115,15 @@ def main() -> None:
     parser.add_argument("--checkpoints", nargs="*", type=Path, default=[Path("checkpoints/tiny-vi.pt")])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--iters", type=int, default=30)
+    parser.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=["fp32"])
     args = parser.parse_args()
     device = torch.device(args.device)
     models = [(p, build_model(load_model_config(p))) for p in args.presets]
     models += [(str(c), load_model(c)[0]) for c in args.checkpoints]
-    rows = [bench(name, model, device, args.iters) for name, model in models]
+    rows = [bench(name, model, device, args.iters, p) for name, model in models for p in args.precisions]
     for r in rows:
         print(
-            f"{r['model']:<24} {r['view_transform']:<4} {r['device']:<6} "
+            f"{r['model']:<24} {r['view_transform']:<4} {r['device']:<6} {r['precision']:<4} "
             f"vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
             f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
             f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"

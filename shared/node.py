@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -33,6 +34,9 @@ class NodeConfig(BaseModel):
     speed: float = Field(1.0, ge=0, description="1 = recorded rate, 0 = as fast as possible")
     start_wall_us: int | None = Field(None, description="shared replay start; default: now")
     threads: int = Field(1, ge=1, description="torch threads")
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32", description="bf16: backbone and BEV encoder under bf16 autocast (CPUs with AMX, GPUs)"
+    )
 
 
 def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], V2IHD]:
@@ -42,4 +46,5 @@ def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], V2IHD]:
     ds = V2IDataset(cfg.data, split=cfg.split)
     sequence = cfg.sequence or default_sequence(ds)
     model, _ = load_model(cfg.checkpoint)
+    model.set_precision(cfg.precision)
     return ds, sequence, sequence_samples(ds, sequence), model

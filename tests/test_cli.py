@@ -5,13 +5,16 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 from pydantic import BaseModel, Field, ValidationError
 
 from shared.cli import build_parser, main
 from shared.io import validation_message
 from shared.launch import codec_options
-from shared.services import codec_from
+from shared.node import load_node
+from shared.services import codec_from, config_from
 from shared.wire import CodecSpec
+from vehicle_client.config import VehicleConfig
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 
@@ -57,6 +60,12 @@ def test_bad_model_and_scenario_files_are_named(
     )
     assert f"({model})" in line and "image_size.1" in line and "greater than 0" in line
     assert not (tmp_path / "run").exists()  # refused before anything is written
+    # a bad flag is named as the flag, not as the file or preset it overrides
+    line = one_error_line(
+        capsys, ["train", "--data", str(small_dataset), "--out", str(tmp_path / "run"), "--epochs", "0"]
+    )
+    assert line.startswith("error: v2i train: --epochs: Input should be greater than or equal to 1 (got 0)")
+    assert not (tmp_path / "run").exists()
     scenario = tmp_path / "scenario.yaml"
     scenario.write_text("name: x\nport: 7447\n")
     line = one_error_line(capsys, ["launch", str(scenario)])
@@ -74,3 +83,13 @@ def test_bad_model_and_scenario_files_are_named(
 def test_a_scenarios_codec_reaches_the_rsu_command_line_whole(codec: CodecSpec) -> None:
     argv = ["rsu", "--data", "d", "--checkpoint", "c", *map(str, codec_options(codec))]
     assert codec_from(build_parser().parse_args(argv)) == codec
+
+
+def test_precision_option_reaches_the_services_model(small_dataset: Path) -> None:
+    common = ["--data", str(small_dataset), "--checkpoint", str(CHECKPOINT)]
+    args = build_parser().parse_args(["vehicle", *common, "--precision", "bf16"])
+    cfg = config_from(VehicleConfig, args, use_rsu=True, link_stamps=True)
+    assert cfg.precision == "bf16"
+    assert load_node(cfg)[3].dense_dtype == torch.bfloat16
+    default = config_from(VehicleConfig, build_parser().parse_args(["vehicle", *common]))
+    assert default.precision == "fp32"

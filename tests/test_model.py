@@ -267,3 +267,26 @@ def test_relevance_mask_marks_the_map_in_the_rsu_grid() -> None:
     on_line, inside_zebra, far = (mask[r, c] for r, c in at)
     assert on_line == 1 and inside_zebra == 1 and far == 0  # the crossing is filled, not just outlined
     assert mask.mean() < 0.2
+
+
+def test_bf16_convolutions_keep_the_points_in_fp32() -> None:
+    torch.manual_seed(0)
+    model = build_model(small_cfg(view_transform={"kind": "ipm"})).eval()
+    for head in model.decoder.reg_heads:  # zero at init: the points would not depend on the BEV yet
+        torch.nn.init.normal_(head[-1].weight, std=0.1)
+    x = inputs()
+    args = (x["front"], x["front_intrinsics"], x["cam_from_ego"])
+    rsu = (x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
+    with torch.no_grad():
+        exact = model(*args, model.encode_rsu(*rsu), x["grid_from_ego"])[-1]
+        model.set_precision("bf16")
+        message = model.encode_rsu(*rsu)
+        fast = model(*args, message, x["grid_from_ego"])[-1]
+    assert message.dtype == torch.float32 and fast["pred_points"].dtype == torch.float32
+    assert fast["bev_seg"].dtype == torch.float32
+    # bf16 keeps ~3 significant digits: close to the fp32 network, not equal to it
+    diff = (fast["pred_points"] - exact["pred_points"]).abs().max().item()
+    assert 0 < diff < 0.02
+    torch.testing.assert_close(fast["pred_logits"], exact["pred_logits"], atol=0.1, rtol=0.05)
+    with pytest.raises(ValueError, match="precision: 'fp16', expected one of"):
+        model.set_precision("fp16")

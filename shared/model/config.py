@@ -84,6 +84,11 @@ class TrainConfig(Strict):
     rsu_sparse_threshold: float = Field(0.5, gt=0, lt=1, description="confidence the sparsified cells pass")
     seed: int = 0
     workers: int = 0
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="bf16: backbone and BEV encoder under bf16 autocast (fast with AMX/AVX512-BF16 "
+        "CPUs and recent GPUs); geometry, decoder and losses stay fp32",
+    )
 
 
 class ModelConfig(Strict):

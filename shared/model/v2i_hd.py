@@ -11,6 +11,7 @@ Data path (shapes for batch B, RSU cameras Nr):
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
@@ -35,10 +36,15 @@ def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int,
     return LSSTransform(c, grid, image_size, stride)
 
 
+# what TrainConfig.precision / --precision name -> the autocast dtype of the convolution stacks
+PRECISIONS: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16}
+
+
 class V2IHD(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
+        self.dense_dtype: torch.dtype | None = None  # set_precision
         c = cfg.backbone.channels
         self.backbone = Backbone(
             cfg.backbone.name, c, cfg.backbone.pretrained, cfg.backbone.stages
@@ -55,9 +61,25 @@ class V2IHD(nn.Module):
         # dense auxiliary supervision of the fused BEV (as MapTRv2): where each class's lines are
         self.seg_head = nn.Conv2d(c, 3, 1)
 
+    def set_precision(self, precision: str) -> None:
+        """Run the convolution stacks (backbone, BEV encoder: most of the compute) in ``precision``,
+        "fp32" or "bf16" (autocast; the weights stay fp32). Camera geometry, fusion, the decoder's
+        points and the losses always stay fp32: bf16 keeps 8 bits of mantissa, 0.2 m of a 60 m range.
+        """
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision: '{precision}', expected one of {sorted(PRECISIONS)}")
+        self.dense_dtype = PRECISIONS[precision]
+
+    def dense(self, module: nn.Module, x: Tensor) -> Tensor:
+        """module(x) in the precision set_precision chose, returned as fp32."""
+        if self.dense_dtype is None:
+            return module(x)
+        with torch.autocast(x.device.type, dtype=self.dense_dtype):
+            return module(x).float()
+
     def features(self, images: Tensor) -> Tensor:
         """(B, N, 3, H, W) -> (B, N, C, H/s, W/s), s the backbone stride."""
-        return self.backbone(images.flatten(0, 1)).unflatten(0, images.shape[:2])
+        return self.dense(self.backbone, images.flatten(0, 1)).unflatten(0, images.shape[:2])
 
     def encode_rsu(
         self, images: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor
@@ -97,7 +119,7 @@ class V2IHD(nn.Module):
             if rsu_present is not None:
                 valid = valid * rsu_present.to(valid.dtype)[:, None, None, None]
             fused = self.fusion(ego, warped, conf, valid)
-        fused = self.bev_encoder(fused)
+        fused = self.dense(self.bev_encoder, fused)
         outputs = self.decoder(fused)
         outputs[-1]["bev_seg"] = self.seg_head(fused)
         return outputs

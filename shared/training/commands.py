@@ -13,7 +13,7 @@ from shared.data.format import DatasetError
 from shared.io import validation_message
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
 from shared.metrics.score import format_table
-from shared.model.config import PRESETS, load_model_config
+from shared.model.config import PRESETS, TrainConfig, load_model_config
 from shared.training.checkpoint import CheckpointError
 
 
@@ -26,9 +26,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     from shared.training.train import train  # torch-heavy; keep `v2i --help` fast
 
     overrides: dict = {"train": {}}
-    for key in ("mode", "epochs", "batch_size", "lr", "seed"):
+    for key in ("mode", "epochs", "batch_size", "lr", "seed", "precision"):
         if getattr(args, key) is not None:
             overrides["train"][key] = getattr(args, key)
+    try:  # the flags alone first, so that an error in one names the flag, not the preset or file
+        TrainConfig(**overrides["train"])
+    except ValidationError as exc:
+        flags = {key: "--" + key.replace("_", "-") for key in overrides["train"]}
+        return fail(validation_message(exc, "v2i train", flags))
     try:
         cfg = load_model_config(args.preset, args.config, overrides)
     except ValidationError as exc:
@@ -68,6 +73,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             pictures=args.pictures,
             device=args.device,
             limit=args.limit,
+            precision=args.precision,
         )
     except (DatasetError, CheckpointError) as exc:
         return fail(str(exc))
@@ -91,6 +97,9 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--batch-size", type=int)
     tr.add_argument("--lr", type=float)
     tr.add_argument("--seed", type=int)
+    tr.add_argument(
+        "--precision", choices=["fp32", "bf16"], help="bf16: convolution stacks under bf16 autocast"
+    )
     tr.add_argument("--max-steps", type=int, help="stop early (smoke runs)")
     tr.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA when present)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/last.pt where it stopped")
@@ -109,4 +118,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--pictures", type=int, default=4)
     ev.add_argument("--limit", type=int, help="only the first N samples")
     ev.add_argument("--device")
+    ev.add_argument(
+        "--precision", choices=["fp32", "bf16"], default="fp32", help="bf16: convolutions in bf16"
+    )
     ev.set_defaults(func=cmd_evaluate)

@@ -49,15 +49,18 @@ def run_evaluation(
     limit: int | None = None,
     progress: bool = True,
     codec: CodecSpec | None = None,
+    precision: str = "fp32",
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).
 
     codec: send every RSU message through this wire codec (encode -> bytes -> decode), as the
     deployed system does; the metrics then carry the measured bytes per message.
+    precision: "fp32" or "bf16" (V2IHD.set_precision).
     """
     dev = pick_device(device)
     model, meta = load_model(checkpoint, dev)
+    model.set_precision(precision)
     cfg = model.cfg
     ds = V2IDataset(data_dir, split=split)
     view = MapDataset(ds, cfg, "v" if mode == "v" else "vi", augment=False)
@@ -96,6 +99,7 @@ def run_evaluation(
     metrics = evaluate(preds, gts, thresholds)
     metrics["mode"] = mode
     metrics["checkpoint"] = str(checkpoint)
+    metrics["precision"] = precision
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
     if codec is not None:
         metrics["codec"] = codec.model_dump(mode="json")

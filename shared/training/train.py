@@ -215,7 +215,9 @@ def train(
             f"{data_dir}: {len(dataset)} train samples is fewer than one batch of {t.batch_size}"
         )
     total = t.epochs * steps_per_epoch if max_steps is None else min(max_steps, t.epochs * steps_per_epoch)
-    model = build_model(cfg).to(dev)
+    # channels-last convolutions run faster on oneDNN (CPU) and cuDNN alike; the weights are the same
+    model = build_model(cfg).to(dev, memory_format=torch.channels_last)
+    model.set_precision(t.precision)
     lineage = warm_start(model, cfg, init) if init is not None else []
     criterion = build_criterion(cfg)
     optimizer, scheduler = build_optimizer(model, cfg, total)
