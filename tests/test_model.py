@@ -14,7 +14,7 @@ from shared.model.backbone import Backbone
 from shared.model.bev_encoder import BevEncoder
 from shared.model.config import load_model_config
 from shared.model.fusion import RsuWarp
-from shared.model.inputs import rasterize, relevance_mask
+from shared.model.inputs import rasterize, relevance_mask, rsu_line_masks
 from shared.model.predict import decode_predictions
 from shared.model.projection import project_points
 from shared.model.v2i_hd import build_model
@@ -267,6 +267,23 @@ def test_relevance_mask_marks_the_map_in_the_rsu_grid() -> None:
     on_line, inside_zebra, far = (mask[r, c] for r, c in at)
     assert on_line == 1 and inside_zebra == 1 and far == 0  # the crossing is filled, not just outlined
     assert mask.mean() < 0.2
+
+
+def test_rsu_line_masks_draw_each_class_in_the_rsu_grid() -> None:
+    grid = BevGrid(front=20, rear=20, left=20, right=20, resolution=1.0)
+    world_from_grid = Pose.planar(100.0, 50.0, 0.0)
+    divider = MapElement(MapClass.DIVIDER, np.array([[90.0, 44.5], [110.0, 44.5]]))  # grid y = -5.5, mid-cell
+    zebra = np.array([[105.0, 58.0], [109.0, 58.0], [109.0, 62.0], [105.0, 62.0]])
+    crossing = MapElement(MapClass.PED_CROSSING, zebra)
+    masks = rsu_line_masks([divider, crossing], grid, world_from_grid)
+    assert masks.shape == (3, *grid.shape) and masks[MapClass.STOP_LINE.index].sum() == 0
+    # the same cells as rasterizing the elements moved into the grid frame by hand
+    moved = [
+        MapElement(e.cls, world_from_grid.inverse().transform_points(e.points)) for e in (divider, crossing)
+    ]
+    np.testing.assert_array_equal(masks, rasterize(moved, grid))
+    cols = np.nonzero(masks[MapClass.DIVIDER.index])[1]
+    assert np.all(np.abs(cols - grid.metric_to_grid(np.array([0.0, -5.5]))[1]) <= 1)  # at grid y = -5.5
 
 
 def test_bf16_convolutions_keep_the_points_in_fp32() -> None:

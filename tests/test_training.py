@@ -187,3 +187,39 @@ def test_relevance_loss_teaches_the_rsu_confidence(small_dataset: Path) -> None:
     assert losses["loss_rsu"].item() > 0
     losses["loss"].backward()
     assert model.compressor.confidence.weight.grad.abs().sum() > 0
+
+
+def test_rsu_line_head_learns_the_whole_rsu_grid(small_dataset: Path) -> None:
+    cfg = load_model_config("tiny", overrides={**TINY, "rsu_line_head": True})
+    view = MapDataset(V2IDataset(small_dataset, split="train"), cfg, "vi", augment=False)
+    items = [view[0], view[1]]
+    lines = items[0].target["rsu_lines"]
+    assert lines.shape == (3, *cfg.rsu_bev.to_grid().shape) and 0 < float(lines.mean()) < 1
+    model = build_model(cfg)
+    outputs = forward_batch(model, collate(items))
+    assert outputs[-1]["rsu_lines"].shape == (2, *lines.shape)
+    losses = total_loss(cfg, build_criterion(cfg), outputs, [i.target for i in items])
+    assert losses["loss_rsu_lines"].item() > 0
+    losses["loss"].backward()
+    assert model.rsu_line_head.weight.grad.abs().sum() > 0
+    assert model.compressor.squeeze.weight.grad.abs().sum() > 0  # it reaches the RSU half
+    # weight 0 turns the loss off; a network without the head has no such output
+    off = cfg.model_copy(update={"loss": cfg.loss.model_copy(update={"rsu_lines": 0.0})})
+    assert "loss_rsu_lines" not in total_loss(off, build_criterion(off), outputs, [i.target for i in items])
+    assert "rsu_lines" not in forward_batch(build_model(tiny_cfg()), collate(items))[-1]
+
+
+def test_init_may_add_the_rsu_line_head_and_train_in_bf16(small_dataset: Path, tmp_path: Path) -> None:
+    first = train(tiny_cfg(), small_dataset, tmp_path / "a", max_steps=1, progress=False)
+    grown = load_model_config(
+        "tiny", overrides={**TINY, "rsu_line_head": True, "train": {**TINY["train"], "precision": "bf16"}}
+    )
+    second = train(grown, small_dataset, tmp_path / "b", max_steps=2, init=first, progress=False)
+    payload = read(second)
+    assert payload["meta"]["init_from"][-1]["added_modules"] == ["rsu_line_head"]
+    assert any(k.startswith("rsu_line_head.") for k in payload["model"])
+    assert all(v.dtype == torch.float32 for v in payload["model"].values() if v.is_floating_point())
+    model, _ = load_model(second)  # the shipped form loads as any other
+    assert model.rsu_line_head is not None and model.dense_dtype is None  # evaluation defaults to fp32
+    with pytest.raises(CheckpointError, match=r"different network.*rsu_line_head"):
+        train(tiny_cfg(), small_dataset, tmp_path / "c", max_steps=1, init=second, progress=False)

@@ -63,6 +63,9 @@ class LossConfig(Strict):
     rsu_relevance: float = Field(
         0.5, ge=0, description="BCE teaching the RSU confidence channel where map elements are (0: off)"
     )
+    rsu_lines: float = Field(
+        1.0, ge=0, description="BCE of the RSU line head (model.rsu_line_head) over the RSU grid (0: off)"
+    )
 
 
 class TrainConfig(Strict):
@@ -107,6 +110,9 @@ class ModelConfig(Strict):
     bottleneck_channels: int = Field(16, ge=1, description="channels the RSU sends (C -> C')")
     # default off so that checkpoints made before it existed load unchanged; every preset turns it on
     bev_encoder: BevEncoderConfig = BevEncoderConfig()
+    # an auxiliary per-class line head on the decompressed RSU BEV, over the whole RSU grid (training
+    # only: the vehicle never runs it); off by default so that older checkpoints load unchanged
+    rsu_line_head: bool = False
     decoder: DecoderConfig = DecoderConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()

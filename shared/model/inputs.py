@@ -84,14 +84,28 @@ def rasterize(elements: list[MapElement], grid: BevGrid) -> np.ndarray:
     return mask.astype(np.float32)
 
 
+def rsu_map(world_map: list[MapElement], grid: BevGrid, world_from_grid: Pose) -> list[MapElement]:
+    """An intersection's map elements (world frame) in an RSU grid's frame, clipped to the grid."""
+    in_grid = transform_elements(world_map, world_from_grid.inverse())
+    return clip_elements(in_grid, grid.x_range, grid.y_range)
+
+
+def rsu_line_masks(world_map: list[MapElement], grid: BevGrid, world_from_grid: Pose) -> np.ndarray:
+    """(K, H, W) float32 over the RSU grid: each class's lines, as ``rasterize`` draws them.
+
+    The target of the auxiliary line head on the RSU's decompressed BEV: it teaches the RSU half
+    the whole intersection at once, not only the part inside the ego grid of the moment.
+    """
+    return rasterize(rsu_map(world_map, grid, world_from_grid), grid)
+
+
 def relevance_mask(world_map: list[MapElement], grid: BevGrid, world_from_grid: Pose) -> np.ndarray:
     """(H, W) float32 over the RSU grid: 1 on and next to map elements (crossings filled).
 
     The target of the RSU's confidence channel, so that the codec's sparsification
     (send only confident cells) keeps the cells the map is made of.
     """
-    in_grid = transform_elements(world_map, world_from_grid.inverse())
-    inside = clip_elements(in_grid, grid.x_range, grid.y_range)
+    inside = rsu_map(world_map, grid, world_from_grid)
     lines = rasterize(inside, grid).max(axis=0).astype(np.uint8)
     for e in inside:
         if e.closed:
@@ -157,10 +171,12 @@ def encode(
     cfg: ModelConfig,
     rsu_views: list[CameraView] | None = None,
     rsu_relevance: np.ndarray | None = None,
+    rsu_lines: np.ndarray | None = None,
 ) -> Encoded:
     """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones).
     rsu_relevance: the RSU grid's relevance_mask (Hr, Wr), the target of the RSU confidence
-    (target["rsu_relevance"]; zeros without it)."""
+    (target["rsu_relevance"]; zeros without it). rsu_lines: its rsu_line_masks (K, Hr, Wr), the
+    target of the RSU line head (target["rsu_lines"]; zeros without it)."""
     views = [r.view for r in sample.roadside] if rsu_views is None else rsu_views
     world_from_grid = sample.rsu_grids[0].world_from_grid if sample.rsu_grids else None
     rsu = rsu_inputs(views, rsu_images, world_from_grid, cfg)
@@ -168,6 +184,9 @@ def encode(
     if rsu_relevance is None:
         rsu_relevance = np.zeros(cfg.rsu_bev.to_grid().shape, np.float32)
     target["rsu_relevance"] = torch.from_numpy(rsu_relevance)
+    if rsu_lines is None:
+        rsu_lines = np.zeros((len(CLASSES), *cfg.rsu_bev.to_grid().shape), np.float32)
+    target["rsu_lines"] = torch.from_numpy(rsu_lines)
     grid_from_ego = (
         (world_from_grid.inverse() @ sample.ego_pose).as_matrix() if world_from_grid else np.eye(4)
     )

@@ -60,6 +60,8 @@ class V2IHD(nn.Module):
         self.decoder = MapDecoder(cfg.decoder, c)
         # dense auxiliary supervision of the fused BEV (as MapTRv2): where each class's lines are
         self.seg_head = nn.Conv2d(c, 3, 1)
+        # the same for the RSU's own BEV over its whole grid, read from what crossed the link
+        self.rsu_line_head = nn.Conv2d(c, 3, 1) if cfg.rsu_line_head else None
 
     def set_precision(self, precision: str) -> None:
         """Run the convolution stacks (backbone, BEV encoder: most of the compute) in ``precision``,
@@ -87,6 +89,13 @@ class V2IHD(nn.Module):
         """The roadside half: RSU cameras -> message (B, C' + 1, Hr, Wr); the last channel is confidence."""
         bev = self.rsu_view(self.features(images), intrinsics, cam_from_grid, cam_mask)
         return self.compressor(bev)
+
+    def rsu_lines(self, message: Tensor) -> Tensor:
+        """RSU message (B, C' + 1, Hr, Wr) -> per-class line logits (B, K, Hr, Wr) in the RSU grid
+        (the auxiliary head; needs cfg.rsu_line_head)."""
+        if self.rsu_line_head is None:
+            raise ValueError("rsu_lines: this network has no RSU line head (model.rsu_line_head: false)")
+        return self.rsu_line_head(self.decompressor(message[:, :-1]))
 
     def encode_ego(self, front: Tensor, front_intrinsics: Tensor, cam_from_ego: Tensor) -> Tensor:
         """The vehicle's own camera: front (B, 3, H, W), front_intrinsics (B, 3, 3), cam_from_ego

@@ -9,7 +9,7 @@ from torch.utils.data import Dataset
 from shared.data.loader import V2IDataset
 from shared.data.sample import Sample
 from shared.model.config import ModelConfig
-from shared.model.inputs import Encoded, encode, relevance_mask
+from shared.model.inputs import Encoded, encode, relevance_mask, rsu_line_masks
 
 
 class MapDataset(Dataset):
@@ -22,7 +22,7 @@ class MapDataset(Dataset):
     def __init__(self, ds: V2IDataset, cfg: ModelConfig, mode: str, augment: bool, seed: int = 0) -> None:
         self.ds, self.cfg, self.mode, self.augment, self.seed = ds, cfg, mode, augment, seed
         self.epoch = 0
-        self._relevance: dict[str, np.ndarray] = {}
+        self._rsu_targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.ds)
@@ -48,15 +48,22 @@ class MapDataset(Dataset):
         source = self.rsu_source(i, sample)
         views = [r.view for r in source.roadside] if source is not None else []
         images = [self.ds.load_image(v) for v in views]
-        relevance = self.relevance(sample) if views and sample.rsu_grids else None
+        relevance, lines = self.rsu_targets(sample) if views and sample.rsu_grids else (None, None)
         front = self.ds.load_image(sample.front)
-        return encode(sample, front, images, self.cfg, rsu_views=views, rsu_relevance=relevance)
+        return encode(
+            sample, front, images, self.cfg, rsu_views=views, rsu_relevance=relevance, rsu_lines=lines
+        )
 
-    def relevance(self, sample: Sample) -> np.ndarray:
-        """The RSU relevance target of the sample's intersection: fixed in the world, made once."""
+    def rsu_targets(self, sample: Sample) -> tuple[np.ndarray, np.ndarray]:
+        """The RSU targets of the sample's intersection, fixed in the world and made once:
+        relevance_mask (Hr, Wr) and rsu_line_masks (K, Hr, Wr)."""
         key = sample.intersection
-        if key not in self._relevance:
+        if key not in self._rsu_targets:
             grid = self.cfg.rsu_bev.to_grid()
             world_map = self.ds.world_map(key)
-            self._relevance[key] = relevance_mask(world_map, grid, sample.rsu_grids[0].world_from_grid)
-        return self._relevance[key]
+            world_from_grid = sample.rsu_grids[0].world_from_grid
+            self._rsu_targets[key] = (
+                relevance_mask(world_map, grid, world_from_grid),
+                rsu_line_masks(world_map, grid, world_from_grid),
+            )
+        return self._rsu_targets[key]

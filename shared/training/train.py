@@ -70,6 +70,8 @@ def forward_batch(
     message[idx] = sent
     outputs = model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
     outputs[-1]["rsu_logit"], outputs[-1]["rsu_index"] = part[:, -1], idx  # (Bp, Hr, Wr), (Bp,)
+    if model.rsu_line_head is not None:
+        outputs[-1]["rsu_lines"] = model.rsu_lines(part)  # (Bp, K, Hr, Wr), from the message as sent
     return outputs
 
 
@@ -102,6 +104,13 @@ def rsu_relevance_loss(out: dict, targets: list[dict]) -> Tensor:
     return F.binary_cross_entropy_with_logits(out["rsu_logit"], mask)
 
 
+def rsu_lines_loss(out: dict, targets: list[dict], pos_weight: float) -> Tensor:
+    """BCE of the RSU line head (Bp, K, Hr, Wr) against each class's lines in the RSU grid."""
+    mask = torch.stack([targets[int(i)]["rsu_lines"] for i in out["rsu_index"]])
+    weight = torch.tensor(pos_weight, device=mask.device)
+    return F.binary_cross_entropy_with_logits(out["rsu_lines"], mask, pos_weight=weight)
+
+
 def total_loss(cfg: ModelConfig, criterion: SetCriterion, outputs: list[dict], targets: list[dict]) -> dict:
     last = outputs[-1]
     losses = criterion({**last, "aux_outputs": outputs[:-1]}, targets)
@@ -111,6 +120,9 @@ def total_loss(cfg: ModelConfig, criterion: SetCriterion, outputs: list[dict], t
     if cfg.loss.rsu_relevance > 0 and "rsu_logit" in last:
         losses["loss_rsu"] = cfg.loss.rsu_relevance * rsu_relevance_loss(last, targets)
         losses["loss"] = losses["loss"] + losses["loss_rsu"]
+    if cfg.loss.rsu_lines > 0 and "rsu_lines" in last:
+        losses["loss_rsu_lines"] = cfg.loss.rsu_lines * rsu_lines_loss(last, targets, cfg.loss.seg_pos_weight)
+        losses["loss"] = losses["loss"] + losses["loss_rsu_lines"]
     return losses
 
 
@@ -141,7 +153,10 @@ def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
 
 # Modules an --init may add to a checkpoint trained without them (their config there: off).
 # They start from scratch; every tensor the checkpoint has must still fit the new network.
-GROWABLE: dict[str, Callable[[ModelConfig], bool]] = {"bev_encoder": lambda c: c.bev_encoder.blocks == 0}
+GROWABLE: dict[str, Callable[[ModelConfig], bool]] = {
+    "bev_encoder": lambda c: c.bev_encoder.blocks == 0,
+    "rsu_line_head": lambda c: not c.rsu_line_head,
+}
 # Settings an --init may change where no weight depends on them: IPM and LSS sample the RSU
 # grid cell by cell, so its extent and resolution are free (the convolutions after it then
 # learn the new cell size); GKT's per-cell queries do not fit another grid and are refused.
@@ -280,7 +295,15 @@ def train(
             step, step_in_epoch = step + 1, step_in_epoch + 1
             shown = {
                 k: round(float(losses[k].detach()), 3)
-                for k in ("loss", "loss_cls", "loss_pts", "loss_dir", "loss_seg", "loss_rsu")
+                for k in (
+                    "loss",
+                    "loss_cls",
+                    "loss_pts",
+                    "loss_dir",
+                    "loss_seg",
+                    "loss_rsu",
+                    "loss_rsu_lines",
+                )
                 if k in losses
             }
             bar.set_postfix(shown)
