@@ -254,6 +254,10 @@ def test_rasterized_lines_land_on_their_cells() -> None:
     centers = grid.grid_to_metric(np.stack([rows, cols], axis=1))
     assert np.all(np.abs(centers[:, 1] - 2.5) <= 1.0)
     assert centers[:, 0].min() <= -9 and centers[:, 0].max() >= 19
+    # a line through cell centres marks exactly those cells, none beside them
+    mid = MapElement(MapClass.DIVIDER, np.array([[-9.5, 2.5], [19.5, 2.5]]))  # centres of col 12, rows 39..10
+    rows, cols = np.nonzero(rasterize([mid], grid)[MapClass.DIVIDER.index])
+    assert set(cols.tolist()) == {12} and (rows.min(), rows.max()) == (10, 39)
 
 
 def test_relevance_mask_marks_the_map_in_the_rsu_grid() -> None:

@@ -71,7 +71,8 @@ SHIFT = 2  # OpenCV fixed-point drawing: 2 bits of sub-cell precision
 
 def subpixels(element: MapElement, grid: BevGrid) -> np.ndarray:
     """An element's vertices as OpenCV fixed-point (col, row) pixels of ``grid`` (shift SHIFT)."""
-    rc = grid.metric_to_grid(element.points[:, :2]) + 0.5  # continuous (row, col), cell edges at integers
+    # metric_to_grid and OpenCV agree: integer coordinates are cell (pixel) centres
+    rc = grid.metric_to_grid(element.points[:, :2])  # continuous (row, col)
     return np.round(rc[:, ::-1] * (1 << SHIFT)).astype(np.int32)
 
 
