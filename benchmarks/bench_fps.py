@@ -22,7 +22,7 @@ import torch
 from benchmarks.common import record
 from shared.geometry import Pose
 from shared.geometry.pose import camera_from_body_mount
-from shared.model.config import ModelConfig, load_model_config
+from shared.model.config import PRECISION_NAMES, ModelConfig, Precision, load_model_config
 from shared.model.predict import decode_predictions
 from shared.model.v2i_hd import V2IHD, build_model
 from shared.training.checkpoint import load_model
@@ -73,7 +73,7 @@ def timed(fn: Callable[[], None], device: torch.device, iters: int) -> list[floa
     return times
 
 
-def bench(name: str, model: V2IHD, device: torch.device, iters: int, precision: str = "fp32") -> dict:
+def bench(name: str, model: V2IHD, device: torch.device, iters: int, precision: Precision = "fp32") -> dict:
     cfg = model.cfg
     model = model.to(device).eval()
     model.set_precision(precision)
@@ -115,7 +115,7 @@ def main() -> None:
     parser.add_argument("--checkpoints", nargs="*", type=Path, default=[Path("checkpoints/tiny-vi.pt")])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--iters", type=int, default=30)
-    parser.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=["fp32"])
+    parser.add_argument("--precisions", nargs="+", choices=PRECISION_NAMES, default=["fp32"])
     args = parser.parse_args()
     device = torch.device(args.device)
     models = [(p, build_model(load_model_config(p))) for p in args.presets]

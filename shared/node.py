@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -12,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared.data.loader import V2IDataset
 from shared.data.replay import default_sequence, sequence_samples
 from shared.data.sample import Sample
+from shared.model.config import Precision
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import load_model
 
@@ -34,7 +34,7 @@ class NodeConfig(BaseModel):
     speed: float = Field(1.0, ge=0, description="1 = recorded rate, 0 = as fast as possible")
     start_wall_us: int | None = Field(None, description="shared replay start; default: now")
     threads: int = Field(1, ge=1, description="torch threads")
-    precision: Literal["fp32", "bf16"] = Field(
+    precision: Precision = Field(
         "fp32", description="bf16: backbone and BEV encoder under bf16 autocast (CPUs with AMX, GPUs)"
     )
 

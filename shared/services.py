@@ -13,6 +13,7 @@ from pydantic import BaseModel, ValidationError
 
 from shared.data.format import DatasetError
 from shared.io import validation_message
+from shared.model.config import PRECISION_NAMES
 from shared.wire import CodecSpec
 
 
@@ -111,7 +112,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="1 = recorded rate, 0 = as fast as possible")
     p.add_argument("--start-wall-us", type=int, help="shared replay start (the launcher sets it)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--precision", choices=["fp32", "bf16"], help="bf16: convolutions under bf16 autocast")
+    p.add_argument("--precision", choices=PRECISION_NAMES, help="bf16: convolutions under bf16 autocast")
 
 
 def add_service_parsers(sub: argparse._SubParsersAction) -> None:

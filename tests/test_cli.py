@@ -13,6 +13,7 @@ from shared.io import validation_message
 from shared.launch import codec_options
 from shared.node import load_node
 from shared.services import codec_from, config_from
+from shared.training.checkpoint import read
 from shared.wire import CodecSpec
 from vehicle_client.config import VehicleConfig
 
@@ -93,3 +94,15 @@ def test_precision_option_reaches_the_services_model(small_dataset: Path) -> Non
     assert load_node(cfg)[3].dense_dtype == torch.bfloat16
     default = config_from(VehicleConfig, build_parser().parse_args(["vehicle", *common]))
     assert default.precision == "fp32"
+
+
+def test_train_precision_flag_reaches_the_run(small_dataset: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    small = ["--config", str(tmp_path / "small.yaml")]
+    (tmp_path / "small.yaml").write_text(
+        "image_size: [64, 96]\nbackbone: {channels: 16}\n"
+        "decoder: {instances: 4, points: 4, layers: 1, ffn: 32, heads: 2}\n"
+    )
+    argv = ["train", "--data", str(small_dataset), "--out", str(run), *small, "--max-steps", "1"]
+    assert main([*argv, "--precision", "bf16"]) == 0
+    assert read(run / "model.pt")["config"]["train"]["precision"] == "bf16"

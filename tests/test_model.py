@@ -276,7 +276,8 @@ def test_relevance_mask_marks_the_map_in_the_rsu_grid() -> None:
 def test_rsu_line_masks_draw_each_class_in_the_rsu_grid() -> None:
     grid = BevGrid(front=20, rear=20, left=20, right=20, resolution=1.0)
     world_from_grid = Pose.planar(100.0, 50.0, 0.0)
-    divider = MapElement(MapClass.DIVIDER, np.array([[90.0, 44.5], [110.0, 44.5]]))  # grid y = -5.5, mid-cell
+    # grid y = -5.5 (mid-cell), from beyond the rear edge to beyond the front edge
+    divider = MapElement(MapClass.DIVIDER, np.array([[70.0, 44.5], [130.0, 44.5]]))
     zebra = np.array([[105.0, 58.0], [109.0, 58.0], [109.0, 62.0], [105.0, 62.0]])
     crossing = MapElement(MapClass.PED_CROSSING, zebra)
     masks = rsu_line_masks([divider, crossing], grid, world_from_grid)
@@ -286,8 +287,8 @@ def test_rsu_line_masks_draw_each_class_in_the_rsu_grid() -> None:
         MapElement(e.cls, world_from_grid.inverse().transform_points(e.points)) for e in (divider, crossing)
     ]
     np.testing.assert_array_equal(masks, rasterize(moved, grid))
-    cols = np.nonzero(masks[MapClass.DIVIDER.index])[1]
-    assert np.all(np.abs(cols - grid.metric_to_grid(np.array([0.0, -5.5]))[1]) <= 1)  # at grid y = -5.5
+    rows, cols = np.nonzero(masks[MapClass.DIVIDER.index])
+    assert set(cols.tolist()) == {25} and (rows.min(), rows.max()) == (0, 39)  # clipped at both edges
 
 
 def test_bf16_convolutions_keep_the_points_in_fp32() -> None:

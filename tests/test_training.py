@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from shared.data.loader import V2IDataset
 from shared.metrics.score import score_files
@@ -63,6 +64,10 @@ def test_evaluate_writes_scoreable_predictions(small_dataset: Path, tmp_path: Pa
     rescored = score_files(tmp_path / "eval" / "predictions.json", tmp_path / "eval" / "gt.json")
     assert rescored["mAP"] == pytest.approx(metrics["mAP"])
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["mode"] == "vi"
+    fast = run_evaluation(
+        ckpt, small_dataset, "vi", tmp_path / "bf16", pictures=0, progress=False, precision="bf16"
+    )
+    assert fast["precision"] == "bf16" and metrics["precision"] == "fp32"
 
 
 def test_bad_checkpoints_are_named(tmp_path: Path) -> None:
@@ -207,6 +212,22 @@ def test_rsu_line_head_learns_the_whole_rsu_grid(small_dataset: Path) -> None:
     off = cfg.model_copy(update={"loss": cfg.loss.model_copy(update={"rsu_lines": 0.0})})
     assert "loss_rsu_lines" not in total_loss(off, build_criterion(off), outputs, [i.target for i in items])
     assert "rsu_lines" not in forward_batch(build_model(tiny_cfg()), collate(items))[-1]
+    assert "rsu_lines" not in forward_batch(model.eval(), collate(items))[-1]  # the vehicle never runs it
+
+
+def test_rsu_line_loss_reads_the_items_that_have_the_rsu(small_dataset: Path) -> None:
+    cfg = load_model_config("tiny", overrides={**TINY, "rsu_line_head": True})
+    train_split = V2IDataset(small_dataset, split="train")
+    alone = MapDataset(train_split, cfg, "v", augment=False)[0]  # no RSU
+    helped = MapDataset(train_split, cfg, "vi", augment=False)[1]
+    assert float(helped.target["rsu_lines"].sum()) > 0
+    outputs = forward_batch(build_model(cfg), collate([alone, helped]))
+    lines = outputs[-1]["rsu_lines"]
+    assert lines.shape[0] == 1  # only the item with roadside images
+    losses = total_loss(cfg, build_criterion(cfg), outputs, [alone.target, helped.target])
+    weight = torch.tensor(cfg.loss.seg_pos_weight)
+    expected = F.binary_cross_entropy_with_logits(lines, helped.target["rsu_lines"][None], pos_weight=weight)
+    torch.testing.assert_close(losses["loss_rsu_lines"], cfg.loss.rsu_lines * expected)
 
 
 def test_init_may_add_the_rsu_line_head_and_train_in_bf16(small_dataset: Path, tmp_path: Path) -> None:

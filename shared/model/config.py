@@ -7,7 +7,7 @@ passed around as plain pydantic objects.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
@@ -15,6 +15,9 @@ from shared.geometry.bev import BevGridModel
 from shared.io import read_yaml_mapping
 
 ImageSize = tuple[PositiveInt, PositiveInt]  # (H, W) pixels
+# how the convolution stacks run (V2IHD.set_precision); one list for every config and flag
+Precision = Literal["fp32", "bf16"]
+PRECISION_NAMES: tuple[str, ...] = get_args(Precision)
 
 
 class Strict(BaseModel):
@@ -64,7 +67,10 @@ class LossConfig(Strict):
         0.5, ge=0, description="BCE teaching the RSU confidence channel where map elements are (0: off)"
     )
     rsu_lines: float = Field(
-        1.0, ge=0, description="BCE of the RSU line head (model.rsu_line_head) over the RSU grid (0: off)"
+        1.0,
+        ge=0,
+        description="BCE of the RSU line head (model.rsu_line_head) over the RSU grid, with "
+        "seg_pos_weight (0: off)",
     )
 
 
@@ -87,7 +93,7 @@ class TrainConfig(Strict):
     rsu_sparse_threshold: float = Field(0.5, gt=0, lt=1, description="confidence the sparsified cells pass")
     seed: int = 0
     workers: int = 0
-    precision: Literal["fp32", "bf16"] = Field(
+    precision: Precision = Field(
         "fp32",
         description="bf16: backbone and BEV encoder under bf16 autocast (fast with AMX/AVX512-BF16 "
         "CPUs and recent GPUs); geometry, decoder and losses stay fp32",

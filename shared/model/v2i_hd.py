@@ -18,7 +18,7 @@ from shared.geometry import BevGrid
 from shared.model.backbone import Backbone, feature_stride
 from shared.model.bev_encoder import BevEncoder
 from shared.model.bottleneck import Compressor, Decompressor
-from shared.model.config import ModelConfig
+from shared.model.config import ModelConfig, Precision
 from shared.model.decoder import MapDecoder
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.gkt import GKTTransform
@@ -36,7 +36,7 @@ def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int,
     return LSSTransform(c, grid, image_size, stride)
 
 
-# what TrainConfig.precision / --precision name -> the autocast dtype of the convolution stacks
+# Precision -> the autocast dtype of the convolution stacks (None: no autocast)
 PRECISIONS: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16}
 
 
@@ -60,10 +60,10 @@ class V2IHD(nn.Module):
         self.decoder = MapDecoder(cfg.decoder, c)
         # dense auxiliary supervision of the fused BEV (as MapTRv2): where each class's lines are
         self.seg_head = nn.Conv2d(c, 3, 1)
-        # the same for the RSU's own BEV over its whole grid, read from what crossed the link
+        # the same for the RSU's own BEV over its whole grid, read from the message (training only)
         self.rsu_line_head = nn.Conv2d(c, 3, 1) if cfg.rsu_line_head else None
 
-    def set_precision(self, precision: str) -> None:
+    def set_precision(self, precision: Precision) -> None:
         """Run the convolution stacks (backbone, BEV encoder: most of the compute) in ``precision``,
         "fp32" or "bf16" (autocast; the weights stay fp32). Camera geometry, fusion, the decoder's
         points and the losses always stay fp32: bf16 keeps 8 bits of mantissa, 0.2 m of a 60 m range.

@@ -13,7 +13,7 @@ from shared.data.format import DatasetError
 from shared.io import validation_message
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
 from shared.metrics.score import format_table
-from shared.model.config import PRESETS, TrainConfig, load_model_config
+from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
 from shared.training.checkpoint import CheckpointError
 
 
@@ -98,7 +98,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--lr", type=float)
     tr.add_argument("--seed", type=int)
     tr.add_argument(
-        "--precision", choices=["fp32", "bf16"], help="bf16: convolution stacks under bf16 autocast"
+        "--precision", choices=PRECISION_NAMES, help="bf16: convolution stacks under bf16 autocast"
     )
     tr.add_argument("--max-steps", type=int, help="stop early (smoke runs)")
     tr.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA when present)")
@@ -118,7 +118,5 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--pictures", type=int, default=4)
     ev.add_argument("--limit", type=int, help="only the first N samples")
     ev.add_argument("--device")
-    ev.add_argument(
-        "--precision", choices=["fp32", "bf16"], default="fp32", help="bf16: convolutions in bf16"
-    )
+    ev.add_argument("--precision", choices=PRECISION_NAMES, default="fp32", help="bf16: convolutions in bf16")
     ev.set_defaults(func=cmd_evaluate)

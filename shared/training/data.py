@@ -54,16 +54,14 @@ class MapDataset(Dataset):
             sample, front, images, self.cfg, rsu_views=views, rsu_relevance=relevance, rsu_lines=lines
         )
 
-    def rsu_targets(self, sample: Sample) -> tuple[np.ndarray, np.ndarray]:
+    def rsu_targets(self, sample: Sample) -> tuple[np.ndarray, np.ndarray | None]:
         """The RSU targets of the sample's intersection, fixed in the world and made once:
-        relevance_mask (Hr, Wr) and rsu_line_masks (K, Hr, Wr)."""
+        relevance_mask (Hr, Wr) and, for a network with the RSU line head, rsu_line_masks (K, Hr, Wr)."""
         key = sample.intersection
         if key not in self._rsu_targets:
             grid = self.cfg.rsu_bev.to_grid()
             world_map = self.ds.world_map(key)
             world_from_grid = sample.rsu_grids[0].world_from_grid
-            self._rsu_targets[key] = (
-                relevance_mask(world_map, grid, world_from_grid),
-                rsu_line_masks(world_map, grid, world_from_grid),
-            )
+            lines = rsu_line_masks(world_map, grid, world_from_grid) if self.cfg.rsu_line_head else None
+            self._rsu_targets[key] = (relevance_mask(world_map, grid, world_from_grid), lines)
         return self._rsu_targets[key]

@@ -15,6 +15,7 @@ from tqdm import tqdm
 from shared.data.loader import V2IDataset
 from shared.io import write_json_atomic
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
+from shared.model.config import Precision
 from shared.model.inputs import collate, upsampling_note
 from shared.model.predict import decode_predictions
 from shared.training.checkpoint import load_model
@@ -49,7 +50,7 @@ def run_evaluation(
     limit: int | None = None,
     progress: bool = True,
     codec: CodecSpec | None = None,
-    precision: str = "fp32",
+    precision: Precision = "fp32",
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).

@@ -4,8 +4,8 @@ AdamW, lr 2e-4 (backbone x0.1), weight decay 1e-4, multi-step decay by 1/3 at 70
 90% of the steps, gradient clipping. A resumable checkpoint (``last.pt``) is written
 atomically every ``save_every`` steps and at each epoch end; ``--resume`` continues from
 the exact batch where a killed run stopped. ``--init`` starts a new schedule from another
-run's weights (a next stage; it may add the BEV encoder or change the RSU grid, see
-``warm_start``), and the exported metadata records that lineage.
+run's weights (a next stage; it may add the BEV encoder or the RSU line head, or change the
+RSU grid, see ``warm_start``), and the exported metadata records that lineage.
 """
 
 from __future__ import annotations
@@ -70,8 +70,9 @@ def forward_batch(
     message[idx] = sent
     outputs = model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
     outputs[-1]["rsu_logit"], outputs[-1]["rsu_index"] = part[:, -1], idx  # (Bp, Hr, Wr), (Bp,)
-    if model.rsu_line_head is not None:
-        outputs[-1]["rsu_lines"] = model.rsu_lines(part)  # (Bp, K, Hr, Wr), from the message as sent
+    if model.training and model.rsu_line_head is not None:  # a training-only head: evaluation skips it
+        # from the message before the link, so that the cells a sparse link drops are taught too
+        outputs[-1]["rsu_lines"] = model.rsu_lines(part)  # (Bp, K, Hr, Wr)
     return outputs
 
 
@@ -152,7 +153,8 @@ def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
 
 
 # Modules an --init may add to a checkpoint trained without them (their config there: off).
-# They start from scratch; every tensor the checkpoint has must still fit the new network.
+# They start from scratch; every tensor the checkpoint has must still fit the new network. The
+# way back is refused, even for the training-only RSU line head: an --init never drops weights.
 GROWABLE: dict[str, Callable[[ModelConfig], bool]] = {
     "bev_encoder": lambda c: c.bev_encoder.blocks == 0,
     "rsu_line_head": lambda c: not c.rsu_line_head,
