@@ -177,7 +177,8 @@ def encode(
     """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones).
     rsu_relevance: the RSU grid's relevance_mask (Hr, Wr), the target of the RSU confidence
     (target["rsu_relevance"]; zeros without it). rsu_lines: its rsu_line_masks (K, Hr, Wr), the
-    target of the RSU line head (target["rsu_lines"]; zeros without it)."""
+    target of the RSU line head (target["rsu_lines"], only when given: a network without the head
+    carries no such target)."""
     views = [r.view for r in sample.roadside] if rsu_views is None else rsu_views
     world_from_grid = sample.rsu_grids[0].world_from_grid if sample.rsu_grids else None
     rsu = rsu_inputs(views, rsu_images, world_from_grid, cfg)
@@ -185,9 +186,8 @@ def encode(
     if rsu_relevance is None:
         rsu_relevance = np.zeros(cfg.rsu_bev.to_grid().shape, np.float32)
     target["rsu_relevance"] = torch.from_numpy(rsu_relevance)
-    if rsu_lines is None:
-        rsu_lines = np.zeros((len(CLASSES), *cfg.rsu_bev.to_grid().shape), np.float32)
-    target["rsu_lines"] = torch.from_numpy(rsu_lines)
+    if rsu_lines is not None:
+        target["rsu_lines"] = torch.from_numpy(rsu_lines)
     grid_from_ego = (
         (world_from_grid.inverse() @ sample.ego_pose).as_matrix() if world_from_grid else np.eye(4)
     )

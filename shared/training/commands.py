@@ -14,6 +14,7 @@ from shared.io import validation_message
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
 from shared.metrics.score import format_table
 from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
+from shared.services import options
 from shared.training.checkpoint import CheckpointError
 
 
@@ -32,8 +33,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:  # the flags alone first, so that an error in one names the flag, not the preset or file
         TrainConfig(**overrides["train"])
     except ValidationError as exc:
-        flags = {key: "--" + key.replace("_", "-") for key in overrides["train"]}
-        return fail(validation_message(exc, "v2i train", flags))
+        return fail(validation_message(exc, "v2i train", options(TrainConfig)))
     try:
         cfg = load_model_config(args.preset, args.config, overrides)
     except ValidationError as exc:
