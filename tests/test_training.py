@@ -244,3 +244,18 @@ def test_init_may_add_the_rsu_line_head_and_train_in_bf16(small_dataset: Path, t
     assert model.rsu_line_head is not None and model.dense_dtype is None  # evaluation defaults to fp32
     with pytest.raises(CheckpointError, match=r"different network.*rsu_line_head"):
         train(tiny_cfg(), small_dataset, tmp_path / "c", max_steps=1, init=second, progress=False)
+
+
+def test_init_may_add_the_ground_detail_and_training_reaches_it(small_dataset: Path, tmp_path: Path) -> None:
+    first = train(tiny_cfg(), small_dataset, tmp_path / "a", max_steps=1, progress=False)
+    grown = load_model_config("tiny", overrides={**TINY, "ground_detail": {"width": 8}})
+    second = train(grown, small_dataset, tmp_path / "b", max_steps=3, init=first, progress=False)
+    payload = read(second)
+    assert payload["meta"]["init_from"][-1]["added_modules"] == ["ground_detail"]
+    state = payload["model"]
+    for side in ("rsu_detail", "ego_detail"):
+        assert state[f"{side}.out.weight"].abs().sum() > 0  # started at zero, then learned
+    model, _ = load_model(second)
+    assert model.ego_detail is not None and model.rsu_detail is not None
+    with pytest.raises(CheckpointError, match=r"different network.*ground_detail"):
+        train(tiny_cfg(), small_dataset, tmp_path / "c", max_steps=1, init=second, progress=False)

@@ -40,6 +40,14 @@ class ViewTransformConfig(Strict):
     heads: int = 4
 
 
+class GroundDetailConfig(Strict):
+    """The normalized pixels sampled on a grid finer than the BEV, added to each side's BEV
+    (shared/model/ground_detail.py); off by default so that older checkpoints load unchanged."""
+
+    width: int = Field(0, ge=0, description="channels of the ground-detail CNN (0: off)")
+    oversample: int = Field(2, ge=1, description="fine ground cells per BEV cell along each axis")
+
+
 class BevEncoderConfig(Strict):
     blocks: int = Field(
         0, ge=0, description="ResNet basic blocks per stage of the BEV encoder after fusion (0: none)"
@@ -110,6 +118,7 @@ class ModelConfig(Strict):
     rsu_image_size: ImageSize | None = Field(None, description="(H, W) of the RSU cameras")
     backbone: BackboneConfig = BackboneConfig()
     view_transform: ViewTransformConfig = ViewTransformConfig()
+    ground_detail: GroundDetailConfig = GroundDetailConfig()
     ego_bev: GridConfig = GridConfig(front=30, rear=30, left=15, right=15, resolution=0.3)
     rsu_bev: GridConfig = GridConfig(front=50, rear=50, left=50, right=50, resolution=0.5)
     max_rsu_cameras: int = 4

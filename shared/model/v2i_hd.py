@@ -22,6 +22,7 @@ from shared.model.config import ModelConfig, Precision
 from shared.model.decoder import MapDecoder
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.gkt import GKTTransform
+from shared.model.ground_detail import GroundDetail
 from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
 
@@ -34,6 +35,13 @@ def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int,
     if vt.kind == "ipm":
         return IPMTransform(c, grid, image_size, stride)
     return LSSTransform(c, grid, image_size, stride)
+
+
+def build_ground_detail(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int, int]) -> GroundDetail | None:
+    gd = cfg.ground_detail
+    if gd.width == 0:
+        return None
+    return GroundDetail(cfg.backbone.channels, grid, image_size, gd.width, gd.oversample)
 
 
 # Precision -> the autocast dtype of the convolution stacks (None: no autocast)
@@ -50,8 +58,10 @@ class V2IHD(nn.Module):
             cfg.backbone.name, c, cfg.backbone.pretrained, cfg.backbone.stages
         )  # one CNN for both sides
         self.rsu_view = build_view_transform(cfg, cfg.rsu_bev.to_grid(), cfg.rsu_input_size)
+        self.rsu_detail = build_ground_detail(cfg, cfg.rsu_bev.to_grid(), cfg.rsu_input_size)
         self.compressor = Compressor(c, cfg.bottleneck_channels)
         self.ego_view = build_view_transform(cfg, cfg.ego_bev.to_grid(), cfg.image_size)
+        self.ego_detail = build_ground_detail(cfg, cfg.ego_bev.to_grid(), cfg.image_size)
         self.decompressor = Decompressor(cfg.bottleneck_channels, c)
         self.warp = RsuWarp(cfg.ego_bev.to_grid(), cfg.rsu_bev.to_grid())
         self.fusion = UncertaintyFusion(c)
@@ -72,12 +82,28 @@ class V2IHD(nn.Module):
             raise ValueError(f"precision: '{precision}', expected one of {sorted(PRECISIONS)}")
         self.dense_dtype = PRECISIONS[precision]
 
-    def dense(self, module: nn.Module, x: Tensor) -> Tensor:
-        """module(x) in the precision set_precision chose, returned as fp32."""
+    def dense(self, module: nn.Module, x: Tensor, *more: Tensor) -> Tensor:
+        """module(x, *more) in the precision set_precision chose, returned as fp32."""
         if self.dense_dtype is None:
-            return module(x)
+            return module(x, *more)
         with torch.autocast(x.device.type, dtype=self.dense_dtype):
-            return module(x).float()
+            return module(x, *more).float()
+
+    def view(
+        self,
+        transform: nn.Module,
+        detail: GroundDetail | None,
+        images: Tensor,
+        intrinsics: Tensor,
+        cam_from_grid: Tensor,
+        cam_mask: Tensor,
+    ) -> Tensor:
+        """Cameras (B, N, 3, H, W) -> BEV (B, C, Hb, Wb) on one side's grid: the view transform of
+        the backbone's features, plus the ground detail where the network has it."""
+        bev = transform(self.features(images), intrinsics, cam_from_grid, cam_mask)
+        if detail is not None:
+            bev = bev + self.dense(detail, images, intrinsics, cam_from_grid, cam_mask)
+        return bev
 
     def features(self, images: Tensor) -> Tensor:
         """(B, N, 3, H, W) -> (B, N, C, H/s, W/s), s the backbone stride."""
@@ -87,7 +113,7 @@ class V2IHD(nn.Module):
         self, images: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor
     ) -> Tensor:
         """The roadside half: RSU cameras -> message (B, C' + 1, Hr, Wr); the last channel is confidence."""
-        bev = self.rsu_view(self.features(images), intrinsics, cam_from_grid, cam_mask)
+        bev = self.view(self.rsu_view, self.rsu_detail, images, intrinsics, cam_from_grid, cam_mask)
         return self.compressor(bev)
 
     def rsu_lines(self, message: Tensor) -> Tensor:
@@ -102,8 +128,13 @@ class V2IHD(nn.Module):
         (B, 4, 4) -> ego BEV (B, C, He, We). Needs no RSU message, so the vehicle can run it while
         the message is still on its way."""
         ones = front.new_ones(front.shape[0], 1, dtype=bool)
-        return self.ego_view(
-            self.features(front[:, None]), front_intrinsics[:, None], cam_from_ego[:, None], ones
+        return self.view(
+            self.ego_view,
+            self.ego_detail,
+            front[:, None],
+            front_intrinsics[:, None],
+            cam_from_ego[:, None],
+            ones,
         )
 
     def decode_map(

@@ -158,7 +158,10 @@ def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
 GROWABLE: dict[str, Callable[[ModelConfig], bool]] = {
     "bev_encoder": lambda c: c.bev_encoder.blocks == 0,
     "rsu_line_head": lambda c: not c.rsu_line_head,
+    "ground_detail": lambda c: c.ground_detail.width == 0,
 }
+# the modules each growable setting adds, where they are not named as the setting is
+GROWN_MODULES: dict[str, tuple[str, ...]] = {"ground_detail": ("rsu_detail", "ego_detail")}
 # Settings an --init may change where no weight depends on them: IPM and LSS sample the RSU
 # grid cell by cell, so its extent and resolution are free (the convolutions after it then
 # learn the new cell size); GKT's per-cell queries do not fit another grid and are refused.
@@ -185,7 +188,8 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     if misfit:
         raise CheckpointError(f"{path}: --init checkpoint's {misfit[:3]} do not fit this network's shapes")
     missing, unexpected = model.load_state_dict(payload["model"], strict=False)  # judged just below
-    stray = [k for k in missing if k.split(".")[0] not in added] + list(unexpected)
+    grown = {m for k in added for m in GROWN_MODULES.get(k, (k,))}
+    stray = [k for k in missing if k.split(".")[0] not in grown] + list(unexpected)
     if stray:
         raise CheckpointError(f"{path}: --init checkpoint does not fit this network (e.g. {stray[:3]})")
     meta = payload.get("meta", {})

@@ -1,0 +1,89 @@
+"""Tests for the ground detail (shared.model.ground_detail): pixels sampled on a finer ground grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from shared.geometry import BevGrid
+from shared.model.config import load_model_config
+from shared.model.ground_detail import GroundDetail
+from shared.model.v2i_hd import build_model
+from tests.test_training import TINY
+from tests.test_view_transforms import GRID, IMAGE_HW, calib, pole_camera
+
+CHANNELS = 8
+
+
+def full_res_blob(center_uv: np.ndarray, sigma: float = 1.0) -> torch.Tensor:
+    """(H, W) blob peaking at input pixel center_uv (pixel (i, j) sits at (j + 0.5, i + 0.5))."""
+    jj, ii = np.meshgrid(np.arange(IMAGE_HW[1]), np.arange(IMAGE_HW[0]))
+    d2 = (jj + 0.5 - center_uv[0]) ** 2 + (ii + 0.5 - center_uv[1]) ** 2
+    return torch.tensor(np.exp(-d2 / (2 * sigma**2)), dtype=torch.float32)
+
+
+def test_a_ground_point_lands_in_its_fine_cell_not_only_its_bev_cell() -> None:
+    detail = GroundDetail(CHANNELS, GRID, IMAGE_HW, width=4, oversample=2)
+    assert detail.fine.shape == (2 * GRID.shape[0], 2 * GRID.shape[1])
+    cam = pole_camera()
+    point = np.array([10.25, 1.75])  # the front-right quarter of the 1 m cell centred on (10, 2)
+    uv, visible = cam.project(np.array([*point, 0.0]))
+    assert visible
+    images = torch.zeros(1, 1, 3, *IMAGE_HW)
+    images[0, 0, 0] = full_res_blob(uv)
+    k, pose = calib(cam)
+    fine = detail.sample(images, k, pose, torch.ones(1, 1, dtype=torch.bool))
+    assert fine.shape == (1, 4, *detail.fine.shape)
+    flat = int(fine[0, 0].flatten().argmax())
+    expected = np.rint(detail.fine.metric_to_grid(point)).astype(int)
+    assert (flat // fine.shape[-1], flat % fine.shape[-1]) == tuple(expected)
+    assert fine[0, 1:3].abs().max() == 0  # the other colour channels stay dark
+    seen = fine[0, 3]
+    assert set(seen.unique().tolist()) == {0.0, 1.0}
+    below = np.rint(detail.fine.metric_to_grid(np.array([0.0, 0.0]))).astype(int)
+    assert seen[tuple(below)] == 0 and seen[tuple(expected)] == 1  # 8 m up, the foot of the pole is unseen
+
+
+def test_padding_cameras_and_their_nan_pixels_are_ignored() -> None:
+    detail = GroundDetail(CHANNELS, GRID, IMAGE_HW, width=4, oversample=2)
+    cam = pole_camera()
+    k, pose = calib(cam, cam)
+    images = torch.rand(1, 2, 3, *IMAGE_HW)
+    images[0, 1] = float("nan")
+    both = detail(images, k, pose, torch.tensor([[True, False]]))
+    alone = detail(images[:, :1], k[:, :1], pose[:, :1], torch.tensor([[True]]))
+    assert torch.isfinite(both).all()
+    torch.testing.assert_close(both, alone)
+
+
+def test_a_grid_that_does_not_split_evenly_is_refused() -> None:
+    odd = BevGrid(front=10.25, rear=0.0, left=5.0, right=5.0, resolution=0.5)
+    with pytest.raises(ValueError, match="does not split into 2x finer cells"):
+        GroundDetail(CHANNELS, odd, IMAGE_HW, width=4, oversample=2)
+
+
+def test_a_network_grown_with_it_starts_out_computing_what_it_did() -> None:
+    overrides = {k: v for k, v in TINY.items() if k != "train"}
+    torch.manual_seed(0)
+    plain = build_model(load_model_config("tiny", overrides=overrides)).eval()
+    grown = build_model(
+        load_model_config("tiny", overrides={**overrides, "ground_detail": {"width": 8}})
+    ).eval()
+    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and {k.split(".")[0] for k in missing} == {"rsu_detail", "ego_detail"}
+    images = torch.randn(1, 2, 3, 64, 96)
+    k = torch.tensor([[80.0, 0, 48], [0, 80.0, 32], [0, 0, 1]]).expand(1, 2, 3, 3)
+    pose = torch.eye(4).expand(1, 2, 4, 4).clone()
+    pose[..., :3, :3] = torch.tensor([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])  # looking along x
+    pose[..., 1, 3] = 1.5  # 1.5 m above the ground
+    mask = torch.ones(1, 2, dtype=torch.bool)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            grown.encode_rsu(images, k, pose, mask), plain.encode_rsu(images, k, pose, mask)
+        )
+        torch.testing.assert_close(
+            grown.encode_ego(images[:, 0], k[:, 0], pose[:, 0]),
+            plain.encode_ego(images[:, 0], k[:, 0], pose[:, 0]),
+        )
+        assert grown.ego_detail(images[:, :1], k[:, :1], pose[:, :1], mask[:, :1]).abs().max() == 0
