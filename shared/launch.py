@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.data.replay import now_us
 from shared.io import read_yaml_mapping, write_json_atomic
+from shared.model.config import Precision
 from shared.wire import CodecSpec
 
 
@@ -24,13 +25,23 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class RsuSpec(Strict):
+class NodeSpec(Strict):
+    """What every RSU and vehicle process of a scenario may set for its own compute."""
+
+    threads: int = Field(1, ge=1, description="torch threads of this process")
+    precision: Precision = Field("fp32", description="bf16: the convolution stacks under bf16 autocast")
+
+    def compute_options(self) -> list[object]:
+        return ["--threads", self.threads, "--precision", self.precision]
+
+
+class RsuSpec(NodeSpec):
     sequence: str
     link: str = "ideal"
     codec: CodecSpec = CodecSpec()
 
 
-class VehicleSpec(Strict):
+class VehicleSpec(NodeSpec):
     sequence: str
     sync: Literal["sync", "async"] = "sync"
     use_rsu: bool = True
@@ -122,6 +133,7 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
                         "--link",
                         r.link,
                         *codec,
+                        *r.compute_options(),
                         "--stats",
                         out / f"rsu{i}.json",
                     ),
@@ -131,6 +143,7 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
             flags = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
             if not v.use_rsu:
                 flags.append("--no-rsu")
+            flags += v.compute_options()
             vehicles.append(
                 start(
                     f"vehicle{i}",

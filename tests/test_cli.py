@@ -8,9 +8,10 @@ import pytest
 import torch
 from pydantic import BaseModel, Field, ValidationError
 
+from roadside_unit.config import RsuConfig
 from shared.cli import build_parser, main
 from shared.io import validation_message
-from shared.launch import codec_options
+from shared.launch import RsuSpec, VehicleSpec, codec_options
 from shared.node import load_node
 from shared.services import codec_from, config_from
 from shared.training.checkpoint import read
@@ -94,6 +95,16 @@ def test_precision_option_reaches_the_services_model(small_dataset: Path) -> Non
     assert load_node(cfg)[3].dense_dtype == torch.bfloat16
     default = config_from(VehicleConfig, build_parser().parse_args(["vehicle", *common]))
     assert default.precision == "fp32"
+
+
+@pytest.mark.parametrize(
+    "spec", [RsuSpec(sequence="s", threads=2, precision="bf16"), VehicleSpec(sequence="s")]
+)
+def test_a_scenarios_threads_and_precision_reach_the_node_config(spec: RsuSpec | VehicleSpec) -> None:
+    side, config = ("rsu", RsuConfig) if isinstance(spec, RsuSpec) else ("vehicle", VehicleConfig)
+    argv = [side, "--data", "d", "--checkpoint", "c", *map(str, spec.compute_options())]
+    cfg = config_from(config, build_parser().parse_args(argv))
+    assert (cfg.threads, cfg.precision) == (spec.threads, spec.precision)
 
 
 def test_train_precision_flag_reaches_the_run(small_dataset: Path, tmp_path: Path) -> None:
