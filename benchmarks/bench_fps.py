@@ -116,6 +116,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--precisions", nargs="+", choices=PRECISION_NAMES, default=["fp32"])
+    parser.add_argument("--record", help="results/<name>.json to write (default fps, or fps_gpu on a GPU)")
     args = parser.parse_args()
     device = torch.device(args.device)
     models = [(p, build_model(load_model_config(p))) for p in args.presets]
@@ -128,7 +129,7 @@ def main() -> None:
             f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
             f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"
         )
-    name = "fps" if device.type == "cpu" else "fps_gpu"
+    name = args.record or ("fps" if device.type == "cpu" else "fps_gpu")
     print(f"recorded {record(name, {'rows': rows, 'paper': 'V&I R18 18.8 FPS on an RTX 3090'})}")
 
 
