@@ -1,5 +1,7 @@
 # One RSU and one vehicle on the same drive, through one router on loopback.
 # Needs demo_out/data (made by `make demo`) or --data DIR; override the port with --port.
+# Every RSU and vehicle entry may also set its process's compute: threads (torch threads,
+# default 1) and precision (fp32 or bf16, default fp32).
 name: one-intersection
 data: demo_out/data
 checkpoint: checkpoints/tiny-vi.pt
@@ -10,6 +12,7 @@ rsus:
   - sequence: int000_d000
     link: dsrc-6mbps
     codec: {quant: int8, compression: zstd}
+    threads: 1
 vehicles:
   - sequence: int000_d000
     sync: sync
