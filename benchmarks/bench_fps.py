@@ -3,6 +3,7 @@
 
     python -m benchmarks.bench_fps [--presets tiny paper-r18] [--checkpoints checkpoints/tiny-vi.pt]
                                    [--device cuda] [--iters 30] [--precisions fp32 bf16]
+                                   [--record fps-NAME]
 
 A preset is timed as the preset builds it (random weights); a checkpoint as it was shipped
 (its own configuration, e.g. IPM instead of the preset's GKT, and its weights). Each model is

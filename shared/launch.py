@@ -26,13 +26,20 @@ class Strict(BaseModel):
 
 
 class NodeSpec(Strict):
-    """What every RSU and vehicle process of a scenario may set for its own compute."""
+    """What every RSU and vehicle process of a scenario may set for its own compute; unset, the
+    process's own defaults (shared/node.py: one thread, fp32) apply."""
 
-    threads: int = Field(1, ge=1, description="torch threads of this process")
-    precision: Precision = Field("fp32", description="bf16: the convolution stacks under bf16 autocast")
+    threads: int | None = Field(None, ge=1, description="torch threads of this process")
+    precision: Precision | None = Field(None, description="bf16: the convolution stacks under bf16 autocast")
 
     def compute_options(self) -> list[object]:
-        return ["--threads", self.threads, "--precision", self.precision]
+        """The ``v2i rsu`` / ``v2i vehicle`` options for what this entry sets."""
+        out: list[object] = []
+        if self.threads is not None:
+            out += ["--threads", self.threads]
+        if self.precision is not None:
+            out += ["--precision", self.precision]
+        return out
 
 
 class RsuSpec(NodeSpec):
@@ -88,6 +95,30 @@ def codec_options(codec: CodecSpec) -> list[object]:
     return out
 
 
+def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
+    """The argv of one scenario RSU; ``common`` holds the options every process shares."""
+    return cli(
+        "rsu",
+        *common,
+        "--sequence",
+        r.sequence,
+        "--link",
+        r.link,
+        *codec_options(r.codec),
+        *r.compute_options(),
+        "--stats",
+        stats,
+    )
+
+
+def vehicle_command(v: VehicleSpec, common: list[object], out: Path) -> list[str]:
+    """The argv of one scenario vehicle, writing its outputs under ``out``."""
+    flags: list[object] = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
+    if not v.use_rsu:
+        flags.append("--no-rsu")
+    return cli("vehicle", *common, "--sequence", v.sequence, *flags, *v.compute_options(), "--out", out)
+
+
 def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     """Run the scenario; returns the summary (also written to out/summary.json)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -121,35 +152,9 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
             sc.speed,
         ]
         for i, r in enumerate(sc.rsus):
-            codec = codec_options(r.codec)
-            rsus.append(
-                start(
-                    f"rsu{i}",
-                    cli(
-                        "rsu",
-                        *common,
-                        "--sequence",
-                        r.sequence,
-                        "--link",
-                        r.link,
-                        *codec,
-                        *r.compute_options(),
-                        "--stats",
-                        out / f"rsu{i}.json",
-                    ),
-                )
-            )
+            rsus.append(start(f"rsu{i}", rsu_command(r, common, out / f"rsu{i}.json")))
         for i, v in enumerate(sc.vehicles):
-            flags = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
-            if not v.use_rsu:
-                flags.append("--no-rsu")
-            flags += v.compute_options()
-            vehicles.append(
-                start(
-                    f"vehicle{i}",
-                    cli("vehicle", *common, "--sequence", v.sequence, *flags, "--out", out / f"vehicle{i}"),
-                )
-            )
+            vehicles.append(start(f"vehicle{i}", vehicle_command(v, common, out / f"vehicle{i}")))
         deadline = time.time() + sc.timeout_s + sc.start_delay_s
         for p in [*vehicles, *rsus]:  # vehicles first: the RSUs finish their drive about when they do
             codes.append(p.wait(timeout=max(1.0, deadline - time.time())))

@@ -35,7 +35,9 @@ class NodeConfig(BaseModel):
     start_wall_us: int | None = Field(None, description="shared replay start; default: now")
     threads: int = Field(1, ge=1, description="torch threads")
     precision: Precision = Field(
-        "fp32", description="bf16: backbone and BEV encoder under bf16 autocast (CPUs with AMX, GPUs)"
+        "fp32",
+        description="bf16: backbone, ground-detail CNN and BEV encoder under bf16 autocast "
+        "(CPUs with AMX, GPUs)",
     )
 
 

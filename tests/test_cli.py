@@ -11,7 +11,7 @@ from pydantic import BaseModel, Field, ValidationError
 from roadside_unit.config import RsuConfig
 from shared.cli import build_parser, main
 from shared.io import validation_message
-from shared.launch import RsuSpec, VehicleSpec, codec_options
+from shared.launch import RsuSpec, VehicleSpec, codec_options, rsu_command, vehicle_command
 from shared.node import load_node
 from shared.services import codec_from, config_from
 from shared.training.checkpoint import read
@@ -98,13 +98,25 @@ def test_precision_option_reaches_the_services_model(small_dataset: Path) -> Non
 
 
 @pytest.mark.parametrize(
-    "spec", [RsuSpec(sequence="s", threads=2, precision="bf16"), VehicleSpec(sequence="s")]
+    "spec",
+    [
+        RsuSpec(sequence="s", threads=2, precision="bf16"),
+        VehicleSpec(sequence="s", precision="bf16"),
+        RsuSpec(sequence="s"),
+    ],
 )
-def test_a_scenarios_threads_and_precision_reach_the_node_config(spec: RsuSpec | VehicleSpec) -> None:
-    side, config = ("rsu", RsuConfig) if isinstance(spec, RsuSpec) else ("vehicle", VehicleConfig)
-    argv = [side, "--data", "d", "--checkpoint", "c", *map(str, spec.compute_options())]
-    cfg = config_from(config, build_parser().parse_args(argv))
-    assert (cfg.threads, cfg.precision) == (spec.threads, spec.precision)
+def test_a_scenarios_threads_and_precision_reach_the_node_config(
+    spec: RsuSpec | VehicleSpec, tmp_path: Path
+) -> None:
+    common: list[object] = ["--data", "d", "--checkpoint", "c"]
+    if isinstance(spec, RsuSpec):
+        argv, schema = rsu_command(spec, common, tmp_path / "rsu.json"), RsuConfig
+    else:
+        argv, schema = vehicle_command(spec, common, tmp_path / "vehicle"), VehicleConfig
+    assert argv[1:3] == ["-m", "shared.cli"]
+    cfg = config_from(schema, build_parser().parse_args(argv[3:]))
+    # what the entry leaves unset is the process's own default
+    assert (cfg.threads, cfg.precision) == (spec.threads or 1, spec.precision or "fp32")
 
 
 def test_train_precision_flag_reaches_the_run(small_dataset: Path, tmp_path: Path) -> None:

@@ -51,10 +51,25 @@ def test_padding_cameras_and_their_nan_pixels_are_ignored() -> None:
     k, pose = calib(cam, cam)
     images = torch.rand(1, 2, 3, *IMAGE_HW)
     images[0, 1] = float("nan")
-    both = detail(images, k, pose, torch.tensor([[True, False]]))
-    alone = detail(images[:, :1], k[:, :1], pose[:, :1], torch.tensor([[True]]))
-    assert torch.isfinite(both).all()
+    both = detail.sample(images, k, pose, torch.tensor([[True, False]]))
+    alone = detail.sample(images[:, :1], k[:, :1], pose[:, :1], torch.tensor([[True]]))
+    assert torch.isfinite(both).all() and both[:, :3].abs().sum() > 0
     torch.testing.assert_close(both, alone)
+
+
+def test_each_bev_cell_reads_exactly_its_own_block_of_fine_cells() -> None:
+    o = 2
+    detail = GroundDetail(CHANNELS, GRID, IMAGE_HW, width=4, oversample=o)
+    hb, wb = GRID.shape
+    fine = torch.as_tensor(detail.fine.cell_centers()).view(hb, o, wb, o, 2)
+    torch.testing.assert_close(fine.mean(dim=(1, 3)), torch.as_tensor(GRID.cell_centers()))
+    # the strided convolution: a change in one fine cell moves only the BEV cell it lies in
+    stride = detail.cnn[1]
+    x = torch.zeros(1, 4, *detail.fine.shape)
+    base = stride(x)
+    x[0, :, 7, 4] = 1.0  # fine (7, 4) lies in BEV cell (3, 2)
+    changed = (stride(x) - base).abs().sum(dim=1)[0].nonzero().tolist()
+    assert changed == [[3, 2]]
 
 
 def test_a_grid_that_does_not_split_evenly_is_refused() -> None:
@@ -63,21 +78,26 @@ def test_a_grid_that_does_not_split_evenly_is_refused() -> None:
         GroundDetail(CHANNELS, odd, IMAGE_HW, width=4, oversample=2)
 
 
+MODEL = {k: v for k, v in TINY.items() if k != "train"}  # the small network of the training tests
+
+
+def front_cameras(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """n cameras 1.5 m above the ground looking along x, with random 64 x 96 images:
+    images (1, n, 3, 64, 96), intrinsics (1, n, 3, 3), cam_from_grid (1, n, 4, 4), mask (1, n)."""
+    k = torch.tensor([[80.0, 0, 48], [0, 80.0, 32], [0, 0, 1]]).expand(1, n, 3, 3)
+    pose = torch.eye(4).expand(1, n, 4, 4).clone()
+    pose[..., :3, :3] = torch.tensor([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])  # OpenCV axes, looking along x
+    pose[..., 1, 3] = 1.5
+    return torch.randn(1, n, 3, 64, 96), k, pose, torch.ones(1, n, dtype=torch.bool)
+
+
 def test_a_network_grown_with_it_starts_out_computing_what_it_did() -> None:
-    overrides = {k: v for k, v in TINY.items() if k != "train"}
     torch.manual_seed(0)
-    plain = build_model(load_model_config("tiny", overrides=overrides)).eval()
-    grown = build_model(
-        load_model_config("tiny", overrides={**overrides, "ground_detail": {"width": 8}})
-    ).eval()
+    plain = build_model(load_model_config("tiny", overrides=MODEL)).eval()
+    grown = build_model(load_model_config("tiny", overrides={**MODEL, "ground_detail": {"width": 8}})).eval()
     missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and {k.split(".")[0] for k in missing} == {"rsu_detail", "ego_detail"}
-    images = torch.randn(1, 2, 3, 64, 96)
-    k = torch.tensor([[80.0, 0, 48], [0, 80.0, 32], [0, 0, 1]]).expand(1, 2, 3, 3)
-    pose = torch.eye(4).expand(1, 2, 4, 4).clone()
-    pose[..., :3, :3] = torch.tensor([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])  # looking along x
-    pose[..., 1, 3] = 1.5  # 1.5 m above the ground
-    mask = torch.ones(1, 2, dtype=torch.bool)
+    images, k, pose, mask = front_cameras(2)
     with torch.no_grad():
         torch.testing.assert_close(
             grown.encode_rsu(images, k, pose, mask), plain.encode_rsu(images, k, pose, mask)
@@ -87,3 +107,16 @@ def test_a_network_grown_with_it_starts_out_computing_what_it_did() -> None:
             plain.encode_ego(images[:, 0], k[:, 0], pose[:, 0]),
         )
         assert grown.ego_detail(images[:, :1], k[:, :1], pose[:, :1], mask[:, :1]).abs().max() == 0
+
+
+def test_the_detail_runs_in_bf16_and_returns_fp32() -> None:
+    torch.manual_seed(0)
+    model = build_model(load_model_config("tiny", overrides={**MODEL, "ground_detail": {"width": 8}})).eval()
+    torch.nn.init.normal_(model.ego_detail.out.weight, std=0.1)  # not the zero start, so the CNN counts
+    images, k, pose, mask = front_cameras(1)
+    with torch.no_grad():
+        fp32 = model.dense(model.ego_detail, images, k, pose, mask)
+        model.set_precision("bf16")
+        bf16 = model.dense(model.ego_detail, images, k, pose, mask)
+    assert fp32.abs().max() > 0 and bf16.dtype == torch.float32 and torch.isfinite(bf16).all()
+    torch.testing.assert_close(bf16, fp32, atol=0.05 * float(fp32.abs().max()), rtol=0.05)

@@ -103,8 +103,8 @@ class TrainConfig(Strict):
     workers: int = 0
     precision: Precision = Field(
         "fp32",
-        description="bf16: backbone and BEV encoder under bf16 autocast (fast with AMX/AVX512-BF16 "
-        "CPUs and recent GPUs); geometry, decoder and losses stay fp32",
+        description="bf16: backbone, ground-detail CNN and BEV encoder under bf16 autocast (fast with "
+        "AMX/AVX512-BF16 CPUs and recent GPUs); geometry, decoder and losses stay fp32",
     )
 
 

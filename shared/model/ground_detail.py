@@ -1,7 +1,7 @@
 """Ground detail: the input pixels themselves, mapped onto a finer copy of the BEV grid.
 
 Map elements are paint on the ground, where inverse perspective mapping is exact. The
-backbone's stride-8 features give one sample per 1-2.5 m across a marking at the tiny input
+backbone's stride-8 features give one sample per 0.8-2.6 m across a marking at the tiny input
 (``bench_resolution``), so a stripe's place inside a BEV cell is lost before any view transform
 sees it. Here the normalized image is sampled on a grid ``oversample`` times finer than the BEV
 (with a channel saying which fine cells a camera sees), and a small CNN brings that down to the
@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from shared.geometry import BevGrid
 from shared.model.blocks import conv_bn_relu
-from shared.model.ipm import sample_cameras
+from shared.model.projection import sample_cameras
 
 
 class GroundDetail(nn.Module):
@@ -69,6 +69,8 @@ class GroundDetail(nn.Module):
         """images (B, N, 3, H, W) normalized, (H, W) = image_size; intrinsics (B, N, 3, 3);
         cam_from_grid (B, N, 4, 4): OpenCV camera from the grid frame; cam_mask (B, N) bool.
         Returns (B, C, Hb, Wb), to be added to the view transform's BEV on the same grid."""
-        with torch.autocast(device_type=images.device.type, enabled=False):  # pixels and geometry in fp32
+        # the pixels' sampling stays fp32 on every device (autocast's op lists differ between CPU
+        # and CUDA): bf16 would round the colours, and so a faint stripe's contrast, to 8 bits
+        with torch.autocast(device_type=images.device.type, enabled=False):
             fine = self.sample(images.float(), intrinsics, cam_from_grid, cam_mask)
         return self.out(self.cnn(fine))

@@ -12,12 +12,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
 from shared.model.blocks import conv_bn_relu
-from shared.model.projection import project_points, sanitize_cameras, to_sample_grid
+from shared.model.projection import sample_cameras
 
 
 class IPMTransform(nn.Module):
@@ -76,38 +75,3 @@ class IPMTransform(nn.Module):
         cam_mask (B, N) bool: which cameras exist.
         Returns (B, C, Hb, Wb), (Hb, Wb) = grid.shape, row 0 the front edge, col 0 the left edge."""
         return self.refine(self.sample(feats, intrinsics, cam_from_grid, cam_mask))
-
-
-def sample_cameras(
-    feats: Tensor,
-    points: Tensor,
-    intrinsics: Tensor,
-    cam_from_grid: Tensor,
-    cam_mask: Tensor,
-    image_size: tuple[int, int],
-) -> tuple[Tensor, Tensor]:
-    """Bilinear samples of every camera's features at grid-frame points, summed over the cameras.
-
-    feats (B, N, C, Hf, Wf) at any stride of the (H, W) = image_size input; points (P, 3) metric
-    grid-frame (x, y, z); intrinsics (B, N, 3, 3); cam_from_grid (B, N, 4, 4); cam_mask (B, N) bool.
-    Returns (sum (B, C, P) over the cameras that see each point, count (B, P) of those cameras).
-    """
-    b, n, c, hf, wf = feats.shape
-    cam_mask = cam_mask.to(device=feats.device, dtype=torch.bool)
-    with torch.autocast(device_type=feats.device.type, enabled=False):  # geometry in fp32
-        k, pose = sanitize_cameras(intrinsics.float(), cam_from_grid.float(), cam_mask)
-        uv, valid = project_points(points, k, pose, image_size)  # (B, N, P, 2)
-    valid = valid & cam_mask[:, :, None]
-    coords = to_sample_grid(uv, image_size).to(feats.dtype)
-    sampled = F.grid_sample(
-        feats.reshape(b * n, c, hf, wf),
-        coords.reshape(b * n, 1, -1, 2),
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=False,
-    ).view(b, n, c, -1)  # (B, N, C, P)
-    # where, not multiply: padding cameras may hold NaN features
-    sampled = torch.where(
-        valid[:, :, None, :], sampled, torch.zeros((), dtype=sampled.dtype, device=feats.device)
-    )
-    return sampled.sum(dim=1), valid.sum(dim=1)

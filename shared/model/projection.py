@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 MIN_DEPTH_M = 0.1
@@ -51,3 +52,38 @@ def to_sample_grid(uv: Tensor, image_size: tuple[int, int]) -> Tensor:
     h, w = image_size
     scale = torch.tensor([2.0 / w, 2.0 / h], dtype=uv.dtype, device=uv.device)
     return uv * scale - 1.0
+
+
+def sample_cameras(
+    feats: Tensor,
+    points: Tensor,
+    intrinsics: Tensor,
+    cam_from_grid: Tensor,
+    cam_mask: Tensor,
+    image_size: tuple[int, int],
+) -> tuple[Tensor, Tensor]:
+    """Bilinear samples of every camera's features at grid-frame points, summed over the cameras.
+
+    feats (B, N, C, Hf, Wf) at any stride of the (H, W) = image_size input; points (P, 3) metric
+    grid-frame (x, y, z); intrinsics (B, N, 3, 3); cam_from_grid (B, N, 4, 4); cam_mask (B, N) bool.
+    Returns (sum (B, C, P) over the cameras that see each point, count (B, P) of those cameras).
+    """
+    b, n, c, hf, wf = feats.shape
+    cam_mask = cam_mask.to(device=feats.device, dtype=torch.bool)
+    with torch.autocast(device_type=feats.device.type, enabled=False):  # geometry in fp32
+        k, pose = sanitize_cameras(intrinsics.float(), cam_from_grid.float(), cam_mask)
+        uv, valid = project_points(points, k, pose, image_size)  # (B, N, P, 2)
+    valid = valid & cam_mask[:, :, None]
+    coords = to_sample_grid(uv, image_size).to(feats.dtype)
+    sampled = F.grid_sample(
+        feats.reshape(b * n, c, hf, wf),
+        coords.reshape(b * n, 1, -1, 2),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=False,
+    ).view(b, n, c, -1)  # (B, N, C, P)
+    # where, not multiply: padding cameras may hold NaN features
+    sampled = torch.where(
+        valid[:, :, None, :], sampled, torch.zeros((), dtype=sampled.dtype, device=feats.device)
+    )
+    return sampled.sum(dim=1), valid.sum(dim=1)

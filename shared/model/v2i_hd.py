@@ -2,8 +2,10 @@
 
 Data path (shapes for batch B, RSU cameras Nr):
     RSU:     images (B, Nr, 3, H, W) -> backbone -> view transform on the RSU grid (B, C, Hr, Wr)
+             (+ ground detail of the same images, where configured)
              -> compressor -> message (B, C' + 1, Hr, Wr)            [encode_rsu: runs on the RSU]
     vehicle: front image (B, 3, H, W) -> backbone -> view transform on the ego grid (B, C, He, We)
+             (+ ground detail, where configured)
              message -> decompressor -> warp into the ego grid -> uncertainty fusion
              -> BEV encoder -> map decoder -> class logits (B, N, K), points (B, N, Nv, 2)
                                                                          [forward: on the vehicle]
@@ -74,9 +76,10 @@ class V2IHD(nn.Module):
         self.rsu_line_head = nn.Conv2d(c, 3, 1) if cfg.rsu_line_head else None
 
     def set_precision(self, precision: Precision) -> None:
-        """Run the convolution stacks (backbone, BEV encoder: most of the compute) in ``precision``,
-        "fp32" or "bf16" (autocast; the weights stay fp32). Camera geometry, fusion, the decoder's
-        points and the losses always stay fp32: bf16 keeps 8 bits of mantissa, 0.2 m of a 60 m range.
+        """Run the convolution stacks (backbone, ground-detail CNN, BEV encoder: most of the compute)
+        in ``precision``, "fp32" or "bf16" (autocast; the weights stay fp32). Camera geometry, pixel
+        sampling, fusion, the decoder's points and the losses always stay fp32: bf16 keeps 8 bits of
+        mantissa, 0.2 m of a 60 m range.
         """
         if precision not in PRECISIONS:
             raise ValueError(f"precision: '{precision}', expected one of {sorted(PRECISIONS)}")
@@ -89,7 +92,7 @@ class V2IHD(nn.Module):
         with torch.autocast(x.device.type, dtype=self.dense_dtype):
             return module(x, *more).float()
 
-    def view(
+    def side_bev(
         self,
         transform: nn.Module,
         detail: GroundDetail | None,
@@ -113,7 +116,7 @@ class V2IHD(nn.Module):
         self, images: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor
     ) -> Tensor:
         """The roadside half: RSU cameras -> message (B, C' + 1, Hr, Wr); the last channel is confidence."""
-        bev = self.view(self.rsu_view, self.rsu_detail, images, intrinsics, cam_from_grid, cam_mask)
+        bev = self.side_bev(self.rsu_view, self.rsu_detail, images, intrinsics, cam_from_grid, cam_mask)
         return self.compressor(bev)
 
     def rsu_lines(self, message: Tensor) -> Tensor:
@@ -128,7 +131,7 @@ class V2IHD(nn.Module):
         (B, 4, 4) -> ego BEV (B, C, He, We). Needs no RSU message, so the vehicle can run it while
         the message is still on its way."""
         ones = front.new_ones(front.shape[0], 1, dtype=bool)
-        return self.view(
+        return self.side_bev(
             self.ego_view,
             self.ego_detail,
             front[:, None],

@@ -152,13 +152,14 @@ def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
-# Modules an --init may add to a checkpoint trained without them (their config there: off).
-# They start from scratch; every tensor the checkpoint has must still fit the new network. The
-# way back is refused, even for the training-only RSU line head: an --init never drops weights.
-GROWABLE: dict[str, Callable[[ModelConfig], bool]] = {
-    "bev_encoder": lambda c: c.bev_encoder.blocks == 0,
-    "rsu_line_head": lambda c: not c.rsu_line_head,
-    "ground_detail": lambda c: c.ground_detail.width == 0,
+# Modules an --init may add to a checkpoint trained without them: (theirs, ours) -> whether the
+# checkpoint's config has the module off and ours has it on. They start from scratch; every
+# tensor the checkpoint has must still fit the new network. The way back is refused, even for
+# the training-only RSU line head: an --init never drops weights.
+GROWABLE: dict[str, Callable[[ModelConfig, ModelConfig], bool]] = {
+    "bev_encoder": lambda theirs, ours: theirs.bev_encoder.blocks == 0 < ours.bev_encoder.blocks,
+    "rsu_line_head": lambda theirs, ours: not theirs.rsu_line_head and ours.rsu_line_head,
+    "ground_detail": lambda theirs, ours: theirs.ground_detail.width == 0 < ours.ground_detail.width,
 }
 # the modules each growable setting adds, where they are not named as the setting is
 GROWN_MODULES: dict[str, tuple[str, ...]] = {"ground_detail": ("rsu_detail", "ego_detail")}
@@ -179,7 +180,7 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     their_cfg = config_of(path, payload)
     theirs, ours = their_cfg.model_dump(exclude=skip), cfg.model_dump(exclude=skip)
     differ = sorted(k for k in ours if ours[k] != theirs.get(k))
-    added = [k for k in differ if k in GROWABLE and GROWABLE[k](their_cfg)]
+    added = [k for k in differ if k in GROWABLE and GROWABLE[k](their_cfg, cfg)]
     changed = [k for k in differ if k in FREE_SETTINGS and FREE_SETTINGS[k](cfg)]
     if len(added) + len(changed) < len(differ):
         raise CheckpointError(f"{path}: --init checkpoint is a different network (differs in {differ})")
