@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from shared.geometry import BevGrid
 from shared.model.blocks import conv_bn_relu
-from shared.model.projection import sample_cameras
+from shared.model.projection import lift_to_heights, sample_cameras
 
 
 class GroundDetail(nn.Module):
@@ -34,14 +34,13 @@ class GroundDetail(nn.Module):
         super().__init__()
         if oversample < 1:
             raise ValueError(f"GroundDetail oversample must be >= 1, got {oversample}")
-        self.grid, self.oversample = grid, oversample
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.fine = dataclasses.replace(grid, resolution=grid.resolution / oversample)
         hb, wb = grid.shape
         if self.fine.shape != (hb * oversample, wb * oversample):
             raise ValueError(f"GroundDetail: grid {grid.shape} does not split into {oversample}x finer cells")
         xy = torch.as_tensor(self.fine.cell_centers(), dtype=torch.float32).reshape(-1, 2)
-        self.register_buffer("points", torch.cat([xy, torch.zeros(len(xy), 1)], dim=1), persistent=False)
+        self.register_buffer("points", lift_to_heights(xy), persistent=False)  # (P, 3) on the ground
         self.cnn = nn.Sequential(
             conv_bn_relu(4, width),  # RGB + seen, on the fine grid
             nn.Conv2d(width, width, oversample, stride=oversample, bias=False),  # fine -> BEV cells

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from shared.geometry import BevGrid
 from shared.model.blocks import conv_bn_relu
-from shared.model.projection import sample_cameras
+from shared.model.projection import lift_to_heights, sample_cameras
 
 
 class IPMTransform(nn.Module):
@@ -48,10 +48,7 @@ class IPMTransform(nn.Module):
 
     def sample_points(self) -> Tensor:
         """(Z * Hb * Wb, 3) grid-frame points: every cell centre at every height, height-major."""
-        xy = self.cell_centers.reshape(-1, 2)
-        zs = torch.tensor(self.heights, dtype=xy.dtype, device=xy.device)
-        xyz = torch.cat([xy.expand(len(zs), -1, -1), zs[:, None, None].expand(-1, len(xy), 1)], dim=-1)
-        return xyz.reshape(-1, 3)
+        return lift_to_heights(self.cell_centers.reshape(-1, 2), self.heights)
 
     def sample(self, feats: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor) -> Tensor:
         """The raw IPM BEV before refinement: (B, C, Hb, Wb), mean over seeing cameras and heights.

@@ -9,6 +9,13 @@ from torch import Tensor
 MIN_DEPTH_M = 0.1
 
 
+def lift_to_heights(xy: Tensor, heights: tuple[float, ...] = (0.0,)) -> Tensor:
+    """(L, 2) grid-frame cell centres -> (Z * L, 3) points: every centre at every height, height-major."""
+    zs = torch.tensor(heights, dtype=xy.dtype, device=xy.device)
+    xyz = torch.cat([xy.expand(len(zs), -1, -1), zs[:, None, None].expand(-1, len(xy), 1)], dim=-1)
+    return xyz.reshape(-1, 3)
+
+
 def sanitize_cameras(intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor) -> tuple[Tensor, Tensor]:
     """Replace the calibration of padding cameras with identities.
 
