@@ -84,6 +84,23 @@ def test_rsu_cameras_may_run_at_their_own_input_size() -> None:
     assert outs[-1]["pred_points"].shape == (2, 6, 5, 2)
 
 
+@pytest.mark.parametrize("kind", ["gkt", "ipm", "lss"])
+def test_padding_cameras_skip_the_backbone_and_change_nothing(kind: str) -> None:
+    model = build_model(small_cfg(view_transform={"kind": kind}, ground_detail={"width": 8})).eval()
+    x = inputs()  # item 0 has 3 cameras, item 1 one camera and two padding ones
+    seen: list[int] = []
+    model.backbone.register_forward_hook(lambda _m, args, _out: seen.append(args[0].shape[0]))
+    rsu = (x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
+    with torch.no_grad():
+        message = model.encode_rsu(*rsu)
+        assert seen == [4]  # 3 + 1 real cameras, not 2 x 3
+        # what the full batch gives, padding cameras included: the same message
+        every = model.backbone(x["rsu_images"].flatten(0, 1)).unflatten(0, (2, 3))
+        bev = model.rsu_view(every, *rsu[1:]) + model.rsu_detail(*rsu)
+        torch.testing.assert_close(message, model.compressor(bev))
+        assert float(message[1].abs().sum()) > 0
+
+
 def ramp_features(hf: int, wf: int, channels: int) -> torch.Tensor:
     """(1, 1, C, Hf, Wf) features holding each cell centre's normalized image position (u, v)."""
     feats = torch.zeros(1, 1, channels, hf, wf)

@@ -103,14 +103,26 @@ class V2IHD(nn.Module):
     ) -> Tensor:
         """Cameras (B, N, 3, H, W) -> BEV (B, C, Hb, Wb) on one side's grid: the view transform of
         the backbone's features, plus the ground detail where the network has it."""
-        bev = transform(self.features(images), intrinsics, cam_from_grid, cam_mask)
+        bev = transform(self.features(images, cam_mask), intrinsics, cam_from_grid, cam_mask)
         if detail is not None:
             bev = bev + self.dense(detail, images, intrinsics, cam_from_grid, cam_mask)
         return bev
 
-    def features(self, images: Tensor) -> Tensor:
-        """(B, N, 3, H, W) -> (B, N, C, H/s, W/s), s the backbone stride."""
-        return self.dense(self.backbone, images.flatten(0, 1)).unflatten(0, images.shape[:2])
+    def features(self, images: Tensor, cam_mask: Tensor) -> Tensor:
+        """(B, N, 3, H, W), cam_mask (B, N) bool -> (B, N, C, H/s, W/s), s the backbone stride.
+
+        Only the cameras that exist go through the backbone; padding cameras get zero features
+        (every view transform masks them out anyway). An RSU is padded to max_rsu_cameras, and the
+        synthetic ones have 1-4 cameras, so this spares a good part of the RSU's compute and keeps
+        blank images out of the backbone's batch statistics in training.
+        """
+        mask = cam_mask.to(device=images.device, dtype=torch.bool)
+        if bool(mask.all()) or not bool(mask.any()):
+            return self.dense(self.backbone, images.flatten(0, 1)).unflatten(0, images.shape[:2])
+        real = self.dense(self.backbone, images[mask])  # (M, C, H/s, W/s), M real cameras
+        out = real.new_zeros((*images.shape[:2], *real.shape[1:]))
+        out[mask] = real
+        return out
 
     def encode_rsu(
         self, images: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor
