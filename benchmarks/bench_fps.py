@@ -3,11 +3,12 @@
 
     python -m benchmarks.bench_fps [--presets tiny paper-r18] [--checkpoints checkpoints/tiny-vi.pt]
                                    [--device cuda] [--iters 30] [--precisions fp32 bf16]
-                                   [--record fps-NAME]
+                                   [--memory-formats channels_last contiguous] [--record fps-NAME]
 
 A preset is timed as the preset builds it (random weights); a checkpoint as it was shipped
 (its own configuration, e.g. IPM instead of the preset's GKT, and its weights). Each model is
-timed in every precision asked for (V2IHD.set_precision), side by side in one run.
+timed in every precision and weight memory format asked for (V2IHD.set_precision; build_model
+makes channels-last, the default), side by side in one run.
 """
 
 from __future__ import annotations
@@ -74,9 +75,20 @@ def timed(fn: Callable[[], None], device: torch.device, iters: int) -> list[floa
     return times
 
 
-def bench(name: str, model: V2IHD, device: torch.device, iters: int, precision: Precision = "fp32") -> dict:
+# --memory-formats name -> the weights' torch memory format
+MEMORY_FORMATS = {"channels_last": torch.channels_last, "contiguous": torch.contiguous_format}
+
+
+def bench(
+    name: str,
+    model: V2IHD,
+    device: torch.device,
+    iters: int,
+    precision: Precision = "fp32",
+    memory_format: str = "channels_last",
+) -> dict:
     cfg = model.cfg
-    model = model.to(device).eval()
+    model = model.to(device, memory_format=MEMORY_FORMATS[memory_format]).eval()
     model.set_precision(precision)
     x = inputs(cfg, device)
     grid = cfg.ego_bev.to_grid()
@@ -101,6 +113,7 @@ def bench(name: str, model: V2IHD, device: torch.device, iters: int, precision: 
             "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
             "threads": torch.get_num_threads(),
             "precision": precision,
+            "memory_format": memory_format,
             "image_size": list(cfg.image_size),
             "rsu_image_size": list(cfg.rsu_input_size),
         }
@@ -117,15 +130,24 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--precisions", nargs="+", choices=PRECISION_NAMES, default=["fp32"])
+    parser.add_argument(
+        "--memory-formats", nargs="+", choices=list(MEMORY_FORMATS), default=["channels_last"]
+    )
     parser.add_argument("--record", help="results/<name>.json to write (default fps, or fps_gpu on a GPU)")
     args = parser.parse_args()
     device = torch.device(args.device)
     models = [(p, build_model(load_model_config(p))) for p in args.presets]
     models += [(str(c), load_model(c)[0]) for c in args.checkpoints]
-    rows = [bench(name, model, device, args.iters, p) for name, model in models for p in args.precisions]
+    rows = [
+        bench(name, model, device, args.iters, p, f)
+        for name, model in models
+        for p in args.precisions
+        for f in args.memory_formats
+    ]
     for r in rows:
         print(
             f"{r['model']:<24} {r['view_transform']:<4} {r['device']:<6} {r['precision']:<4} "
+            f"{r['memory_format']:<13} "
             f"vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
             f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
             f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"

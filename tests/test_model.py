@@ -308,14 +308,20 @@ def test_rsu_line_masks_draw_each_class_in_the_rsu_grid() -> None:
     assert set(cols.tolist()) == {25} and (rows.min(), rows.max()) == (0, 39)  # clipped at both edges
 
 
-def test_bf16_convolutions_keep_the_points_in_fp32() -> None:
+def live_model(**extra: object) -> tuple:
+    """(model in eval mode with point heads that depend on the BEV, x, vehicle args, RSU args)."""
     torch.manual_seed(0)
-    model = build_model(small_cfg(view_transform={"kind": "ipm"})).eval()
+    model = build_model(small_cfg(**extra)).eval()
     for head in model.decoder.reg_heads:  # zero at init: the points would not depend on the BEV yet
         torch.nn.init.normal_(head[-1].weight, std=0.1)
     x = inputs()
     args = (x["front"], x["front_intrinsics"], x["cam_from_ego"])
     rsu = (x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
+    return model, x, args, rsu
+
+
+def test_bf16_convolutions_keep_the_points_in_fp32() -> None:
+    model, x, args, rsu = live_model(view_transform={"kind": "ipm"})
     with torch.no_grad():
         exact = model(*args, model.encode_rsu(*rsu), x["grid_from_ego"])[-1]
         model.set_precision("bf16")
@@ -329,3 +335,16 @@ def test_bf16_convolutions_keep_the_points_in_fp32() -> None:
     torch.testing.assert_close(fast["pred_logits"], exact["pred_logits"], atol=0.1, rtol=0.05)
     with pytest.raises(ValueError, match="precision: 'fp16', expected one of"):
         model.set_precision("fp16")
+
+
+@pytest.mark.parametrize("kind", ["gkt", "ipm", "lss"])
+def test_channels_last_weights_compute_what_contiguous_ones_do(kind: str) -> None:
+    model, x, args, rsu = live_model(view_transform={"kind": kind}, ground_detail={"width": 8})
+    assert model.backbone.mix[0].weight.is_contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        fast = model(*args, model.encode_rsu(*rsu), x["grid_from_ego"])[-1]
+        model.to(memory_format=torch.contiguous_format)
+        assert model.backbone.mix[0].weight.is_contiguous()
+        plain = model(*args, model.encode_rsu(*rsu), x["grid_from_ego"])[-1]
+    for key in ("pred_logits", "pred_points", "bev_seg"):
+        torch.testing.assert_close(fast[key], plain[key], atol=1e-4, rtol=1e-4)

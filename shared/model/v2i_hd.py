@@ -194,4 +194,7 @@ class V2IHD(nn.Module):
 
 
 def build_model(cfg: ModelConfig) -> V2IHD:
-    return V2IHD(cfg)
+    # channels-last weights make every convolution run channels-last (oneDNN on CPU, cuDNN on
+    # GPU): the same numbers, and on the 2-core CPU about 1.7x faster in bf16 (bench_fps
+    # --memory-formats); state dicts load into it unchanged
+    return V2IHD(cfg).to(memory_format=torch.channels_last)

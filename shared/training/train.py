@@ -237,8 +237,7 @@ def train(
             f"{data_dir}: {len(dataset)} train samples is fewer than one batch of {t.batch_size}"
         )
     total = t.epochs * steps_per_epoch if max_steps is None else min(max_steps, t.epochs * steps_per_epoch)
-    # channels-last convolutions run faster on oneDNN (CPU) and cuDNN alike; the weights are the same
-    model = build_model(cfg).to(dev, memory_format=torch.channels_last)
+    model = build_model(cfg).to(dev)
     model.set_precision(t.precision)
     lineage = warm_start(model, cfg, init) if init is not None else []
     criterion = build_criterion(cfg)
