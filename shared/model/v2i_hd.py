@@ -195,6 +195,6 @@ class V2IHD(nn.Module):
 
 def build_model(cfg: ModelConfig) -> V2IHD:
     # channels-last weights make every convolution run channels-last (oneDNN on CPU, cuDNN on
-    # GPU): the same numbers, and on the 2-core CPU about 1.7x faster in bf16 (bench_fps
-    # --memory-formats); state dicts load into it unchanged
+    # GPU): the same numbers, and on the 2-core CPU 1.2-1.4x faster in fp32 and 1.3-1.5x in bf16
+    # at batch 1 (bench_fps --memory-formats); state dicts load into it unchanged
     return V2IHD(cfg).to(memory_format=torch.channels_last)

@@ -1,0 +1,138 @@
+"""Where a vector map's AP goes: how far each GT element is from the nearest prediction of its
+class, and whether the error is point noise or misplacement.
+
+    python -m benchmarks.bench_errors PRED.json GT.json [--record errors]
+
+PRED / GT are the files `v2i evaluate` writes (predictions.json, gt.json; the `v2i score`
+format). It prints and records, per class:
+- the symmetric chamfer distance from each GT element to its nearest prediction of that class
+  (any confidence), as percentiles, by how far ahead of the vehicle the element lies;
+- for crossings, that nearest prediction's centroid offset and its area over the GT's;
+- the AP after fitting every prediction to its class's ideal shape (stop line: a straight
+  segment, crossing: its minimum-area rectangle; dividers unchanged), next to the raw AP. If the
+  fits raise AP the error is point noise; if not, it is place and extent.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import cv2
+import numpy as np
+
+from benchmarks.common import record
+from shared.map_elements import MapClass, MapElement
+from shared.metrics.chamfer_ap import FrameVectors, chamfer_scores, evaluate, resample_elements
+from shared.metrics.score import load_frames
+
+AHEAD_BANDS_M = ((-30.0, -10.0), (-10.0, 10.0), (10.0, 30.0))  # ego x of an element's centroid
+
+
+def nearest_distances(preds: list[FrameVectors], gts: list[FrameVectors], cls: MapClass) -> list[tuple]:
+    """For each GT element of ``cls``: (chamfer m to the nearest prediction of cls, GT element,
+    that prediction or None)."""
+    by_token = {f.token: f for f in preds}
+    rows = []
+    for frame in gts:
+        gt = [e for e in frame.elements if e.cls == cls]
+        pred = by_token.get(frame.token)
+        cand = [e for e in pred.elements if e.cls == cls] if pred else []
+        if not gt:
+            continue
+        if not cand:
+            rows += [(np.inf, g, None) for g in gt]
+            continue
+        dist = -chamfer_scores(resample_elements(cand), resample_elements(gt))  # (P, G)
+        for j, g in enumerate(gt):
+            i = int(dist[:, j].argmin())
+            rows.append((float(dist[i, j]), g, cand[i]))
+    return rows
+
+
+def distance_summary(rows: list[tuple]) -> dict:
+    d = np.array([r[0] for r in rows])
+    ahead = np.array([r[1].points[:, 0].mean() for r in rows])
+    out = {
+        "gt": len(rows),
+        "nearest_chamfer_m": {f"p{q}": round(float(np.percentile(d, q)), 3) for q in (10, 25, 50, 75)},
+        "share_within_m": {str(t): round(float((d < t).mean()), 3) for t in (0.2, 0.5, 1.0)},
+        "by_ahead_m": {},
+    }
+    for lo, hi in AHEAD_BANDS_M:
+        m = (ahead >= lo) & (ahead < hi)
+        if m.any():
+            out["by_ahead_m"][f"{lo:g}..{hi:g}"] = {
+                "gt": int(m.sum()),
+                "median_m": round(float(np.median(d[m])), 3),
+                "within_1m": round(float((d[m] < 1.0).mean()), 3),
+            }
+    return out
+
+
+def crossing_shape(rows: list[tuple]) -> dict:
+    """Centroid offset (m) and area ratio of the nearest predicted crossing to each GT crossing."""
+    found = [(g, p) for _, g, p in rows if p is not None]
+    offset = [np.linalg.norm(p.points[:, :2].mean(0) - g.points[:, :2].mean(0)) for g, p in found]
+    ratio = [area(p) / max(area(g), 1e-6) for g, p in found]
+    return {
+        "centroid_offset_m_median": round(float(np.median(offset)), 3),
+        "area_ratio_median": round(float(np.median(ratio)), 3),
+    }
+
+
+def area(e: MapElement) -> float:
+    return float(cv2.contourArea(e.points[:, :2].astype(np.float32)))
+
+
+def fitted(e: MapElement) -> MapElement:
+    """The element fitted to its class's ideal shape: a stop line to the straight segment along
+    its principal axis, a crossing to its minimum-area rectangle; a divider as it is."""
+    pts = e.points[:, :2]
+    if e.cls == MapClass.STOP_LINE:
+        centre = pts.mean(0)
+        axis = np.linalg.svd(pts - centre)[2][0]
+        t = (pts - centre) @ axis
+        return MapElement(e.cls, centre + np.linspace(t[0], t[-1], len(pts))[:, None] * axis)
+    if e.cls == MapClass.PED_CROSSING:
+        return MapElement(e.cls, cv2.boxPoints(cv2.minAreaRect(pts.astype(np.float32))).astype(np.float64))
+    return e
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("pred", help="predictions JSON (v2i evaluate's predictions.json)")
+    parser.add_argument("gt", help="ground-truth JSON (v2i evaluate's gt.json)")
+    parser.add_argument("--record", default="errors", help="results/<name>.json to write")
+    args = parser.parse_args()
+    preds, gts = load_frames(args.pred, "prediction"), load_frames(args.gt, "gt")
+    raw = evaluate(preds, gts)
+    fits = evaluate([FrameVectors(f.token, [fitted(e) for e in f.elements], f.scores) for f in preds], gts)
+    classes = {}
+    for cls in MapClass:
+        rows = nearest_distances(preds, gts, cls)
+        if not rows:
+            continue
+        entry = distance_summary(rows)
+        if cls == MapClass.PED_CROSSING:
+            entry["nearest_prediction_shape"] = crossing_shape(rows)
+        entry["AP_raw"] = round(raw["classes"][cls.value]["AP"], 2)
+        entry["AP_shape_fitted"] = round(fits["classes"][cls.value]["AP"], 2)
+        classes[cls.value] = entry
+        print(
+            f"{cls.value:<13} GT {entry['gt']:5d}  nearest prediction p50 "
+            f"{entry['nearest_chamfer_m']['p50']:.2f} m, within 1 m {entry['share_within_m']['1.0']:.0%}  "
+            f"AP raw {entry['AP_raw']:.2f} / shape-fitted {entry['AP_shape_fitted']:.2f}"
+        )
+    print(f"mAP raw {raw['mAP']:.2f} / shape-fitted {fits['mAP']:.2f}")
+    result = {
+        "predictions": args.pred,
+        "gt": args.gt,
+        "mAP_raw": round(raw["mAP"], 2),
+        "mAP_shape_fitted": round(fits["mAP"], 2),
+        "classes": classes,
+    }
+    print(f"recorded {record(args.record, result)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,42 @@
+"""The error benchmark: nearest-prediction distances and the ideal-shape fits."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from benchmarks.bench_errors import area, crossing_shape, fitted, nearest_distances
+from shared.map_elements import MapClass, MapElement
+from shared.metrics.chamfer_ap import FrameVectors
+
+RECT = np.array([[20.0, -5.0], [20.0, 5.0], [23.0, 5.0], [23.0, -5.0]])
+
+
+def test_nearest_distance_is_zero_for_an_exact_prediction_and_counts_misses() -> None:
+    line = MapElement(MapClass.STOP_LINE, [[15.0, -3.0], [15.0, 3.0]])
+    far = MapElement(MapClass.STOP_LINE, [[15.0, -3.0 + 10.0], [15.0, 3.0 + 10.0]])
+    gt = [FrameVectors("a", [line]), FrameVectors("b", [line])]
+    preds = [FrameVectors("a", [far, line], np.array([0.9, 0.1]))]  # "b" has no prediction
+    rows = nearest_distances(preds, gt, MapClass.STOP_LINE)
+    assert rows[0][0] < 1e-9 and rows[0][2] is line  # the nearest, whatever its confidence
+    assert rows[1][0] == np.inf and rows[1][2] is None
+
+
+def test_fits_straighten_stop_lines_and_square_off_crossings() -> None:
+    rng = np.random.default_rng(0)
+    x = np.full(10, 15.0) + rng.normal(0, 0.3, 10)
+    bent = MapElement(MapClass.STOP_LINE, np.stack([x, np.linspace(-3, 3, 10)], 1))
+    straight = fitted(bent).points
+    assert np.allclose(straight[:, 0], straight[0, 0], atol=0.2)  # one line along y
+    assert np.ptp(straight[:, 0]) < 0.2 < np.ptp(x)
+    wobbly = MapElement(MapClass.PED_CROSSING, np.r_[RECT, [[21.5, 5.3]]])
+    box = fitted(wobbly)
+    assert len(box.points) == 4 and np.isclose(area(box), 3.0 * 10.3, atol=0.05)  # the box around it
+    divider = MapElement(MapClass.DIVIDER, [[0.0, 0.0], [5.0, 1.0], [10.0, 0.0]])
+    assert fitted(divider) is divider
+
+
+def test_crossing_shape_reports_offset_and_area_ratio() -> None:
+    gt = MapElement(MapClass.PED_CROSSING, RECT)
+    half = MapElement(MapClass.PED_CROSSING, RECT * [1.0, 0.5] + [2.0, 0.0])  # half as wide, 2 m on
+    shape = crossing_shape([(1.0, gt, half)])
+    assert shape["centroid_offset_m_median"] == 2.0 and shape["area_ratio_median"] == 0.5
