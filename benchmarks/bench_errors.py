@@ -23,7 +23,7 @@ import numpy as np
 from benchmarks.common import record
 from shared.map_elements import MapClass, MapElement
 from shared.metrics.chamfer_ap import FrameVectors, chamfer_scores, evaluate, resample_elements
-from shared.metrics.score import load_frames
+from shared.metrics.score import ScoreError, load_frames
 
 AHEAD_BANDS_M = ((-30.0, -10.0), (-10.0, 10.0), (10.0, 30.0))  # ego x of an element's centroid
 
@@ -104,7 +104,10 @@ def main() -> None:
     parser.add_argument("gt", help="ground-truth JSON (v2i evaluate's gt.json)")
     parser.add_argument("--record", default="errors", help="results/<name>.json to write")
     args = parser.parse_args()
-    preds, gts = load_frames(args.pred, "prediction"), load_frames(args.gt, "gt")
+    try:
+        preds, gts = load_frames(args.pred, "prediction"), load_frames(args.gt, "gt")
+    except ScoreError as exc:
+        raise SystemExit(f"error: {exc}") from None
     raw = evaluate(preds, gts)
     fits = evaluate([FrameVectors(f.token, [fitted(e) for e in f.elements], f.scores) for f in preds], gts)
     classes = {}

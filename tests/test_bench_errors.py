@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
+import json
 
-from benchmarks.bench_errors import area, crossing_shape, fitted, nearest_distances
+import numpy as np
+import pytest
+
+from benchmarks.bench_errors import area, crossing_shape, fitted, main, nearest_distances
 from shared.map_elements import MapClass, MapElement
 from shared.metrics.chamfer_ap import FrameVectors
 
@@ -40,3 +43,15 @@ def test_crossing_shape_reports_offset_and_area_ratio() -> None:
     half = MapElement(MapClass.PED_CROSSING, RECT * [1.0, 0.5] + [2.0, 0.0])  # half as wide, 2 m on
     shape = crossing_shape([(1.0, gt, half)])
     assert shape["centroid_offset_m_median"] == 2.0 and shape["area_ratio_median"] == 0.5
+
+
+def test_a_bad_file_gets_one_line_naming_it(tmp_path, monkeypatch) -> None:
+    bad = tmp_path / "pred.json"
+    vector = {"cls": "lane", "pts": [[0, 0], [1, 1]], "score": 1}
+    bad.write_text(json.dumps({"frames": [{"token": "a", "vectors": [vector]}]}))
+    gt = tmp_path / "gt.json"
+    gt.write_text('{"frames": [{"token": "a", "vectors": []}]}')
+    monkeypatch.setattr("sys.argv", ["bench_errors", str(bad), str(gt)])
+    where = r"pred.json: frames\[0\].vectors\[0\].cls: unknown class 'lane'"
+    with pytest.raises(SystemExit, match=where):
+        main()
