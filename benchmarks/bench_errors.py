@@ -52,9 +52,13 @@ def nearest_distances(preds: list[FrameVectors], gts: list[FrameVectors], cls: M
 def distance_summary(rows: list[tuple]) -> dict:
     d = np.array([r[0] for r in rows])
     ahead = np.array([r[1].points[:, 0].mean() for r in rows])
+    seen = d[np.isfinite(d)]  # a GT element in a frame without a prediction of its class has none
     out = {
         "gt": len(rows),
-        "nearest_chamfer_m": {f"p{q}": round(float(np.percentile(d, q)), 3) for q in (10, 25, 50, 75)},
+        "gt_without_prediction": int(len(d) - len(seen)),
+        "nearest_chamfer_m": {
+            f"p{q}": round(float(np.percentile(seen, q)), 3) if len(seen) else None for q in (10, 25, 50, 75)
+        },
         "share_within_m": {str(t): round(float((d < t).mean()), 3) for t in (0.2, 0.5, 1.0)},
         "by_ahead_m": {},
     }
@@ -63,7 +67,7 @@ def distance_summary(rows: list[tuple]) -> dict:
         if m.any():
             out["by_ahead_m"][f"{lo:g}..{hi:g}"] = {
                 "gt": int(m.sum()),
-                "median_m": round(float(np.median(d[m])), 3),
+                "median_m": round(float(np.median(d[m])), 3) if np.isfinite(d[m]).all() else None,
                 "within_1m": round(float((d[m] < 1.0).mean()), 3),
             }
     return out

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.bench_errors import area, crossing_shape, fitted, main, nearest_distances
+from benchmarks.bench_errors import area, crossing_shape, distance_summary, fitted, main, nearest_distances
 from shared.map_elements import MapClass, MapElement
 from shared.metrics.chamfer_ap import FrameVectors
 
@@ -22,6 +22,9 @@ def test_nearest_distance_is_zero_for_an_exact_prediction_and_counts_misses() ->
     rows = nearest_distances(preds, gt, MapClass.STOP_LINE)
     assert rows[0][0] < 1e-9 and rows[0][2] is line  # the nearest, whatever its confidence
     assert rows[1][0] == np.inf and rows[1][2] is None
+    summary = distance_summary(rows)  # the miss is counted, not averaged in as infinity
+    assert summary["gt_without_prediction"] == 1 and summary["nearest_chamfer_m"]["p50"] == 0.0
+    assert summary["share_within_m"]["0.2"] == 0.5
 
 
 def test_fits_straighten_stop_lines_and_square_off_crossings() -> None:
