@@ -67,8 +67,8 @@ class GKTTransform(nn.Module):
         maps (B, N, C', Hf, Wf) -> (samples (B, N, C', L, K), valid (B, N, L) bool).
         """
         b, n, c = maps.shape[:3]
-        uv, valid = project_points(self.cells, intrinsics, cam_from_grid, self.image_size)  # (B, N, L, 2)
-        valid = valid & cam_mask[:, :, None]
+        # (B, N, L, 2), (B, N, L)
+        uv, valid = project_points(self.cells, intrinsics, cam_from_grid, self.image_size, cam_mask)
         uvk = uv[:, :, :, None, :] + self.offsets  # (B, N, L, K, 2)
         grid = to_sample_grid(uvk, self.image_size)
         sampled = F.grid_sample(

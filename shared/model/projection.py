@@ -30,13 +30,19 @@ def sanitize_cameras(intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor
 
 
 def project_points(
-    points: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, image_size: tuple[int, int]
+    points: Tensor,
+    intrinsics: Tensor,
+    cam_from_grid: Tensor,
+    image_size: tuple[int, int],
+    cam_mask: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Grid-frame points -> input-image pixels in every camera.
 
     points (P, 3) metric (x, y, z) in the grid frame; intrinsics (B, N, 3, 3) for the input image;
-    cam_from_grid (B, N, 4, 4); image_size (H, W). Returns (uv (B, N, P, 2) pixels, valid (B, N, P)
-    bool: depth > MIN_DEPTH_M and the pixel inside [0, W) x [0, H)). Invalid pixels are finite.
+    cam_from_grid (B, N, 4, 4); image_size (H, W); cam_mask (B, N) bool, False for padding cameras,
+    which then see nothing. Returns (uv (B, N, P, 2) pixels, valid (B, N, P) bool: a real camera,
+    depth > MIN_DEPTH_M and the pixel inside [0, W) x [0, H)). Invalid pixels are finite and far
+    outside the image.
     """
     h, w = image_size
     rot, trans = cam_from_grid[..., :3, :3], cam_from_grid[..., :3, 3]
@@ -47,6 +53,8 @@ def project_points(
     uv = pix[..., :2] / depth.clamp(min=MIN_DEPTH_M)[..., None]
     u, v = uv[..., 0], uv[..., 1]
     valid = in_front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    if cam_mask is not None:
+        valid = valid & cam_mask[:, :, None].to(torch.bool)
     uv = torch.where(valid[..., None], uv, torch.full_like(uv, -1.0e4))  # far outside: samples zeros
     return uv, valid
 
@@ -79,8 +87,10 @@ def sample_cameras(
     cam_mask = cam_mask.to(device=feats.device, dtype=torch.bool)
     with torch.autocast(device_type=feats.device.type, enabled=False):  # geometry in fp32
         k, pose = sanitize_cameras(intrinsics.float(), cam_from_grid.float(), cam_mask)
-        uv, valid = project_points(points, k, pose, image_size)  # (B, N, P, 2)
-    valid = valid & cam_mask[:, :, None]
+        uv, valid = project_points(points, k, pose, image_size, cam_mask)  # (B, N, P, 2)
+    # Every unseen point (padding camera included) sits far outside the image, where grid_sample
+    # with zero padding reads no feature at all: it samples 0 even from a padding camera's NaN
+    # features, so the (B, N, C, P) result needs no mask of its own.
     coords = to_sample_grid(uv, image_size).to(feats.dtype)
     sampled = F.grid_sample(
         feats.reshape(b * n, c, hf, wf),
@@ -89,8 +99,4 @@ def sample_cameras(
         padding_mode="zeros",
         align_corners=False,
     ).view(b, n, c, -1)  # (B, N, C, P)
-    # where, not multiply: padding cameras may hold NaN features
-    sampled = torch.where(
-        valid[:, :, None, :], sampled, torch.zeros((), dtype=sampled.dtype, device=feats.device)
-    )
     return sampled.sum(dim=1), valid.sum(dim=1)
