@@ -259,3 +259,21 @@ def test_init_may_add_the_ground_detail_and_training_reaches_it(small_dataset: P
     assert model.ego_detail is not None and model.rsu_detail is not None
     with pytest.raises(CheckpointError, match=r"different network.*ground_detail"):
         train(tiny_cfg(), small_dataset, tmp_path / "c", max_steps=1, init=second, progress=False)
+
+
+def test_quality_targets_measure_metres_on_the_ego_bev(small_dataset: Path) -> None:
+    cfg = load_model_config("tiny", overrides={**TINY, "loss": {"quality_m": 1.0}})
+    criterion = build_criterion(cfg)
+    ego = cfg.ego_bev
+    assert criterion.quality_m == 1.0 and criterion.extent_m == (ego.front + ego.rear, ego.left + ego.right)
+    view = MapDataset(V2IDataset(small_dataset, split="train"), cfg, "vi", augment=False)
+    items = [view[0], view[1]]
+    model = build_model(cfg)
+    outputs = forward_batch(model, collate(items))
+    losses = total_loss(cfg, criterion, outputs, [i.target for i in items])
+    plain = total_loss(tiny_cfg(), build_criterion(tiny_cfg()), outputs, [i.target for i in items])
+    # the same matches and geometry; only the class targets differ (softer, so a different loss)
+    torch.testing.assert_close(losses["loss_pts"], plain["loss_pts"])
+    assert torch.isfinite(losses["loss"]) and losses["loss_cls"] != plain["loss_cls"]
+    losses["loss"].backward()
+    assert model.decoder.cls_heads[-1].weight.grad.abs().sum() > 0

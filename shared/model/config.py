@@ -71,6 +71,12 @@ class LossConfig(Strict):
     dir: float = 0.005
     seg: float = Field(1.0, ge=0, description="auxiliary BEV line segmentation (0: off)")
     seg_pos_weight: float = 4.0
+    quality_m: float = Field(
+        0.0,
+        ge=0,
+        description="a matched query's class target is exp(-d / quality_m), d its mean point "
+        "distance (m) to its GT; 0: one-hot targets",
+    )
     rsu_relevance: float = Field(
         0.5, ge=0, description="BCE teaching the RSU confidence channel where map elements are (0: off)"
     )

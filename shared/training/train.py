@@ -130,7 +130,16 @@ def total_loss(cfg: ModelConfig, criterion: SetCriterion, outputs: list[dict], t
 def build_criterion(cfg: ModelConfig) -> SetCriterion:
     w = cfg.loss
     matcher = HungarianMatcher(cls_weight=w.cls, pts_weight=w.pts)
-    return SetCriterion(num_classes=3, matcher=matcher, cls_weight=w.cls, pts_weight=w.pts, dir_weight=w.dir)
+    ego = cfg.ego_bev
+    return SetCriterion(
+        num_classes=3,
+        matcher=matcher,
+        cls_weight=w.cls,
+        pts_weight=w.pts,
+        dir_weight=w.dir,
+        quality_m=w.quality_m,
+        extent_m=(ego.front + ego.rear, ego.left + ego.right),
+    )
 
 
 def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
