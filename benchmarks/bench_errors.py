@@ -10,7 +10,10 @@ format). It prints and records, per class:
 - for crossings, that nearest prediction's centroid offset and its area over the GT's;
 - the AP after fitting every prediction to its class's ideal shape (stop line: a straight
   segment, crossing: its minimum-area rectangle; dividers unchanged), next to the raw AP. If the
-  fits raise AP the error is point noise; if not, it is place and extent.
+  fits raise AP the error is point noise; if not, it is place and extent;
+- the AP with every prediction's confidence replaced by minus its chamfer distance to the
+  nearest GT of its class (the same shapes, ranked as a perfect score would rank them): how much
+  AP the confidences lose.
 """
 
 from __future__ import annotations
@@ -102,6 +105,26 @@ def fitted(e: MapElement) -> MapElement:
     return e
 
 
+def oracle_ranked(preds: list[FrameVectors], gts: list[FrameVectors]) -> list[FrameVectors]:
+    """The predictions with each confidence replaced by -(chamfer m to the nearest GT of its
+    class in its frame); -inf where the frame has no GT of that class."""
+    by_token = {f.token: f for f in gts}
+    out = []
+    for frame in preds:
+        scores = np.full(len(frame.elements), -np.inf)
+        gt = by_token.get(frame.token)
+        for cls in MapClass:
+            mine = [i for i, e in enumerate(frame.elements) if e.cls == cls]
+            theirs = [e for e in gt.elements if e.cls == cls] if gt else []
+            if mine and theirs:
+                pair = chamfer_scores(
+                    resample_elements([frame.elements[i] for i in mine]), resample_elements(theirs)
+                )
+                scores[mine] = pair.max(axis=1)  # pair scores are minus the chamfer distance
+        out.append(FrameVectors(frame.token, frame.elements, scores))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("pred", help="predictions JSON (v2i evaluate's predictions.json)")
@@ -114,6 +137,7 @@ def main() -> None:
         raise SystemExit(f"error: {exc}") from None
     raw = evaluate(preds, gts)
     fits = evaluate([FrameVectors(f.token, [fitted(e) for e in f.elements], f.scores) for f in preds], gts)
+    oracle = evaluate(oracle_ranked(preds, gts), gts)
     classes = {}
     for cls in MapClass:
         rows = nearest_distances(preds, gts, cls)
@@ -124,18 +148,21 @@ def main() -> None:
             entry["nearest_prediction_shape"] = crossing_shape(rows)
         entry["AP_raw"] = round(raw["classes"][cls.value]["AP"], 2)
         entry["AP_shape_fitted"] = round(fits["classes"][cls.value]["AP"], 2)
+        entry["AP_oracle_ranked"] = round(oracle["classes"][cls.value]["AP"], 2)
         classes[cls.value] = entry
         print(
             f"{cls.value:<13} GT {entry['gt']:5d}  nearest prediction p50 "
             f"{entry['nearest_chamfer_m']['p50']:.2f} m, within 1 m {entry['share_within_m']['1.0']:.0%}  "
-            f"AP raw {entry['AP_raw']:.2f} / shape-fitted {entry['AP_shape_fitted']:.2f}"
+            f"AP raw {entry['AP_raw']:.2f} / shape-fitted {entry['AP_shape_fitted']:.2f} / "
+            f"oracle-ranked {entry['AP_oracle_ranked']:.2f}"
         )
-    print(f"mAP raw {raw['mAP']:.2f} / shape-fitted {fits['mAP']:.2f}")
+    print(f"mAP raw {raw['mAP']:.2f} / shape-fitted {fits['mAP']:.2f} / oracle-ranked {oracle['mAP']:.2f}")
     result = {
         "predictions": args.pred,
         "gt": args.gt,
         "mAP_raw": round(raw["mAP"], 2),
         "mAP_shape_fitted": round(fits["mAP"], 2),
+        "mAP_oracle_ranked": round(oracle["mAP"], 2),
         "classes": classes,
     }
     print(f"recorded {record(args.record, result)}")

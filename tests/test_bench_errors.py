@@ -7,9 +7,17 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.bench_errors import area, crossing_shape, distance_summary, fitted, main, nearest_distances
+from benchmarks.bench_errors import (
+    area,
+    crossing_shape,
+    distance_summary,
+    fitted,
+    main,
+    nearest_distances,
+    oracle_ranked,
+)
 from shared.map_elements import MapClass, MapElement
-from shared.metrics.chamfer_ap import FrameVectors
+from shared.metrics.chamfer_ap import FrameVectors, evaluate
 
 RECT = np.array([[20.0, -5.0], [20.0, 5.0], [23.0, 5.0], [23.0, -5.0]])
 
@@ -46,6 +54,21 @@ def test_crossing_shape_reports_offset_and_area_ratio() -> None:
     half = MapElement(MapClass.PED_CROSSING, RECT * [1.0, 0.5] + [2.0, 0.0])  # half as wide, 2 m on
     shape = crossing_shape([(1.0, gt, half)])
     assert shape["centroid_offset_m_median"] == 2.0 and shape["area_ratio_median"] == 0.5
+
+
+def test_oracle_ranking_puts_the_closest_prediction_first() -> None:
+    line = MapElement(MapClass.STOP_LINE, [[15.0, -3.0], [15.0, 3.0]])
+    near = MapElement(MapClass.STOP_LINE, [[15.3, -3.0], [15.3, 3.0]])  # 0.3 m off
+    far = MapElement(MapClass.STOP_LINE, [[18.0, -3.0], [18.0, 3.0]])
+    stray = MapElement(MapClass.PED_CROSSING, RECT)  # no GT crossing in the frame
+    gt = [FrameVectors("a", [line])]
+    preds = [FrameVectors("a", [far, near, stray], np.array([0.9, 0.2, 0.5]))]
+    (ranked,) = oracle_ranked(preds, gt)
+    np.testing.assert_allclose(ranked.scores[:2], [-3.0, -0.3], atol=1e-6)
+    assert ranked.scores[2] == -np.inf
+    # the confident far line is a false positive ranked before the near one: AP 50 -> 100
+    assert evaluate(preds, gt, thresholds=[0.5])["classes"]["stop_line"]["AP"] == 50.0
+    assert evaluate([ranked], gt, thresholds=[0.5])["classes"]["stop_line"]["AP"] == 100.0
 
 
 def test_a_bad_file_gets_one_line_naming_it(tmp_path, monkeypatch) -> None:
