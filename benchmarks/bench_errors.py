@@ -13,7 +13,8 @@ format). It prints and records, per class:
   fits raise AP the error is point noise; if not, it is place and extent;
 - the AP with every prediction's confidence replaced by minus its chamfer distance to the
   nearest GT of its class (the same shapes, ranked as a perfect score would rank them): how much
-  AP the confidences lose.
+  AP the confidences lose; and the Spearman correlation between the confidences and those
+  distances' negatives (1: the scores rank exactly by placement).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import argparse
 
 import cv2
 import numpy as np
+from scipy.stats import spearmanr
 
 from benchmarks.common import record
 from shared.map_elements import MapClass, MapElement
@@ -125,6 +127,20 @@ def oracle_ranked(preds: list[FrameVectors], gts: list[FrameVectors]) -> list[Fr
     return out
 
 
+def score_rank_correlation(
+    preds: list[FrameVectors], ranked: list[FrameVectors], cls: MapClass
+) -> float | None:
+    """Spearman correlation of ``cls`` predictions' confidences with their oracle scores
+    (``oracle_ranked``), over predictions in frames with a GT of their class; None below 3."""
+    ours, truth = [], []
+    for frame, oracle in zip(preds, ranked, strict=True):
+        for e, s, o in zip(frame.elements, frame.scores, oracle.scores, strict=True):
+            if e.cls == cls and np.isfinite(o):
+                ours.append(s)
+                truth.append(o)
+    return round(float(spearmanr(ours, truth)[0]), 3) if len(ours) >= 3 else None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("pred", help="predictions JSON (v2i evaluate's predictions.json)")
@@ -137,7 +153,8 @@ def main() -> None:
         raise SystemExit(f"error: {exc}") from None
     raw = evaluate(preds, gts)
     fits = evaluate([FrameVectors(f.token, [fitted(e) for e in f.elements], f.scores) for f in preds], gts)
-    oracle = evaluate(oracle_ranked(preds, gts), gts)
+    ranked = oracle_ranked(preds, gts)
+    oracle = evaluate(ranked, gts)
     classes = {}
     for cls in MapClass:
         rows = nearest_distances(preds, gts, cls)
@@ -149,6 +166,7 @@ def main() -> None:
         entry["AP_raw"] = round(raw["classes"][cls.value]["AP"], 2)
         entry["AP_shape_fitted"] = round(fits["classes"][cls.value]["AP"], 2)
         entry["AP_oracle_ranked"] = round(oracle["classes"][cls.value]["AP"], 2)
+        entry["score_chamfer_spearman"] = score_rank_correlation(preds, ranked, cls)
         classes[cls.value] = entry
         print(
             f"{cls.value:<13} GT {entry['gt']:5d}  nearest prediction p50 "

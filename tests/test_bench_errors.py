@@ -15,6 +15,7 @@ from benchmarks.bench_errors import (
     main,
     nearest_distances,
     oracle_ranked,
+    score_rank_correlation,
 )
 from shared.map_elements import MapClass, MapElement
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
@@ -69,6 +70,14 @@ def test_oracle_ranking_puts_the_closest_prediction_first() -> None:
     # the confident far line is a false positive ranked before the near one: AP 50 -> 100
     assert evaluate(preds, gt, thresholds=[0.5])["classes"]["stop_line"]["AP"] == 50.0
     assert evaluate([ranked], gt, thresholds=[0.5])["classes"]["stop_line"]["AP"] == 100.0
+    # the confidences rank the two lines the wrong way round; the stray crossing has no GT
+    assert score_rank_correlation(preds, [ranked], MapClass.STOP_LINE) is None  # two is too few
+    third = MapElement(MapClass.STOP_LINE, [[16.0, -3.0], [16.0, 3.0]])  # 1 m off
+    more = [FrameVectors("a", [far, near, third], np.array([0.9, 0.2, 0.5]))]  # exactly reversed
+    assert score_rank_correlation(more, oracle_ranked(more, gt), MapClass.STOP_LINE) == -1.0
+    right = [FrameVectors("a", [far, near, third], np.array([0.1, 0.9, 0.5]))]
+    assert score_rank_correlation(right, oracle_ranked(right, gt), MapClass.STOP_LINE) == 1.0
+    assert score_rank_correlation(more, oracle_ranked(more, gt), MapClass.PED_CROSSING) is None
 
 
 def test_a_bad_file_gets_one_line_naming_it(tmp_path, monkeypatch) -> None:
