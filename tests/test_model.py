@@ -13,7 +13,7 @@ from shared.map_elements import MapClass, MapElement
 from shared.model.backbone import Backbone
 from shared.model.bev_encoder import BevEncoder
 from shared.model.config import load_model_config
-from shared.model.fusion import RsuWarp
+from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.inputs import rasterize, relevance_mask, rsu_line_masks
 from shared.model.predict import decode_predictions
 from shared.model.projection import project_points
@@ -188,6 +188,24 @@ def test_rsu_warp_is_the_geometry_warp_batched() -> None:
         np.testing.assert_allclose(got[b], want, atol=1e-5)
         np.testing.assert_array_equal(valid[b, 0].numpy() > 0.5, inside)
     assert 0 < valid[0].sum() < valid[0].numel()
+
+
+def test_fusion_weighs_each_cell_by_a_softmax_over_both_confidences() -> None:
+    torch.manual_seed(5)
+    fusion = UncertaintyFusion(8).eval()
+    ego, rsu, rsu_conf = torch.randn(2, 8, 12, 10), torch.randn(2, 8, 12, 10), torch.randn(2, 1, 12, 10)
+    valid = torch.ones(2, 1, 12, 10)
+    valid[:, :, :, :4] = 0.0  # the RSU does not cover the left columns
+    with torch.no_grad():
+        got = fusion(ego, rsu, rsu_conf, valid)
+        # the paper's form: a softmax over the (ego, RSU) confidence logits, -inf where uncovered
+        rsu_logit = fusion.rsu_conf(torch.cat([rsu, rsu_conf], 1)).masked_fill(valid < 0.5, float("-inf"))
+        w = torch.softmax(torch.cat([fusion.ego_conf(ego), rsu_logit], 1), dim=1)
+        torch.testing.assert_close(got, fusion.refine(w[:, :1] * ego + w[:, 1:] * rsu))
+        # no coverage anywhere: exactly the vehicle-only path
+        alone = fusion(ego, None, None, None)
+        torch.testing.assert_close(fusion(ego, rsu, rsu_conf, torch.zeros_like(valid)), alone, rtol=0, atol=0)
+        assert not torch.allclose(got, alone)
 
 
 def test_projection_matches_the_camera_model() -> None:

@@ -60,5 +60,7 @@ class UncertaintyFusion(nn.Module):
         if rsu is None:
             return self.refine(ego)
         rsu_logit = self.rsu_conf(torch.cat([rsu, rsu_conf], dim=1)).masked_fill(valid < 0.5, float("-inf"))
-        weights = torch.softmax(torch.cat([self.ego_conf(ego), rsu_logit], dim=1), dim=1)  # (B, 2, H, W)
-        return self.refine(weights[:, :1] * ego + weights[:, 1:] * rsu)
+        # the RSU's share of the per-cell softmax over (ego, RSU) confidences, written as the
+        # sigmoid of their difference: the same weights without building the (B, 2, H, W) pair
+        rsu_weight = torch.sigmoid(rsu_logit - self.ego_conf(ego))  # (B, 1, H, W), 0 where not covered
+        return self.refine(torch.lerp(ego, rsu, rsu_weight))
