@@ -31,6 +31,7 @@ test-all: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_generator
 	$(BIN)/python -m benchmarks.bench_fps --device cpu --precisions fp32 bf16
+	$(BIN)/python -m benchmarks.bench_fusion_cost
 	$(BIN)/python -m benchmarks.bench_codec
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_coverage
