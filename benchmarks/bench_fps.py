@@ -92,16 +92,21 @@ def bench(
     model.set_precision(precision)
     x = inputs(cfg, device)
     grid = cfg.ego_bev.to_grid()
+    power = cfg.decoder.seg_rescore
     with torch.no_grad():
         msg = model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
 
         def vehicle() -> None:
             out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], msg, x["grid_from_ego"])[-1]
-            decode_predictions(out["pred_logits"], out["pred_points"], grid)
+            decode_predictions(
+                out["pred_logits"], out["pred_points"], grid, seg_logits=out["bev_seg"], seg_power=power
+            )
 
         def vehicle_only() -> None:
             out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"])[-1]
-            decode_predictions(out["pred_logits"], out["pred_points"], grid)
+            decode_predictions(
+                out["pred_logits"], out["pred_points"], grid, seg_logits=out["bev_seg"], seg_power=power
+            )
 
         def rsu() -> None:
             model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])

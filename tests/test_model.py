@@ -15,7 +15,7 @@ from shared.model.bev_encoder import BevEncoder
 from shared.model.config import load_model_config
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.inputs import rasterize, relevance_mask, rsu_line_masks
-from shared.model.predict import decode_predictions
+from shared.model.predict import decode_predictions, line_support
 from shared.model.projection import project_points
 from shared.model.v2i_hd import build_model
 
@@ -278,6 +278,40 @@ def test_decode_predictions_top_k_in_metres() -> None:
     best, score = out[0]
     assert best.cls.value == "divider" and score == pytest.approx(torch.sigmoid(torch.tensor(3.0)).item())
     np.testing.assert_allclose(best.points[[0, -1]], [[0.0, 0.0], [30.0, 0.0]], atol=1e-5)
+
+
+def test_line_support_reads_the_bev_line_head_where_the_element_lies() -> None:
+    grid = BevGrid(resolution=0.5)  # 60 x 30 m, 120 x 60 cells
+    crossing = MapElement(
+        MapClass.PED_CROSSING, np.array([[10.0, -5.0], [10.0, 5.0], [13.0, 5.0], [13.0, -5.0]])
+    )
+    divider = MapElement(MapClass.DIVIDER, np.array([[-20.0, 2.5], [25.0, 2.5]]))
+    mask = torch.from_numpy(rasterize([crossing, divider], grid))[None]  # (1, K, H, W)
+    logits = mask * 20.0 - 10.0  # the line head certain of exactly these lines
+    on = [e.resampled(10) for e in (crossing, divider)]
+    off = [on[0] + [6.0, 0.0], on[1] + [0.0, -4.0]]  # the same shapes 6 m ahead / 4 m aside
+    points = torch.tensor(grid.normalize(np.stack(on + off)), dtype=torch.float32)[None]  # (1, 4, 10, 2)
+    support = line_support(logits, points)[0]  # (4, K)
+    cross, div = MapClass.PED_CROSSING.index, MapClass.DIVIDER.index
+    # a one-cell line read bilinearly: about half where the element runs on a cell edge
+    assert support[0, cross] > 0.4 and support[1, div] > 0.4
+    assert support[2, cross] < 0.05 and support[3, div] < 0.05
+    assert support[1, cross] < 0.2  # the divider's points are not on any crossing outline
+    # in the scores: with the same class logit the element on its line ranks first
+    cls = torch.full((1, 4, 3), -6.0)
+    cls[0, [1, 3], div] = 2.0
+    ranked = decode_predictions(cls, points, grid, top_k=2, seg_logits=logits, seg_power=0.5)[0]
+    np.testing.assert_allclose(ranked[0][0].points, on[1], atol=1e-4)
+    assert ranked[0][1] > ranked[1][1]
+    plain = decode_predictions(cls, points, grid, top_k=2)[0]
+    assert plain[0][1] == plain[1][1]  # without the evidence the two tie
+
+
+def test_seg_rescore_needs_a_trained_line_head() -> None:
+    with pytest.raises(ValueError, match="decoder.seg_rescore > 0 reads the BEV line head"):
+        load_model_config("tiny", overrides={"loss": {"seg": 0.0}})
+    off = load_model_config("tiny", overrides={"loss": {"seg": 0.0}, "decoder": {"seg_rescore": 0.0}})
+    assert off.decoder.seg_rescore == 0.0
 
 
 def test_rasterized_lines_land_on_their_cells() -> None:

@@ -66,7 +66,10 @@ class Vehicle:
                 ).float()
                 message = torch.from_numpy(rsu.tensor)[None]
                 out = self.model.decode_map(ego, message, grid_from_ego[None])[-1]
-        items = decode_predictions(out["pred_logits"], out["pred_points"], self.grid)[0]
+        power = self.model.cfg.decoder.seg_rescore
+        items = decode_predictions(
+            out["pred_logits"], out["pred_points"], self.grid, seg_logits=out["bev_seg"], seg_power=power
+        )[0]
         return items, (time.perf_counter() - start) * 1e3
 
     async def run(self) -> dict:

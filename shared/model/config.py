@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, PositiveInt
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, model_validator
 
 from shared.geometry.bev import BevGridModel
 from shared.io import read_yaml_mapping
@@ -63,6 +63,12 @@ class DecoderConfig(Strict):
     self_attn: Literal["decoupled", "vanilla"] = "decoupled"
     sampling_points: int = 4
     dropout: float = 0.1
+    seg_rescore: float = Field(
+        0.5,
+        ge=0,
+        description="scores times the BEV line head's mean probability of their class along the "
+        "element, to this power (shared.model.predict; 0: the class probability alone)",
+    )
 
 
 class LossConfig(Strict):
@@ -137,6 +143,15 @@ class ModelConfig(Strict):
     decoder: DecoderConfig = DecoderConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
+
+    @model_validator(mode="after")
+    def _rescore_needs_the_line_head_trained(self) -> ModelConfig:
+        if self.decoder.seg_rescore > 0 and self.loss.seg == 0:
+            raise ValueError(
+                "decoder.seg_rescore > 0 reads the BEV line head, which loss.seg = 0 leaves untrained: "
+                "set decoder.seg_rescore to 0 or loss.seg above 0"
+            )
+        return self
 
     @property
     def rsu_input_size(self) -> tuple[int, int]:

@@ -1,8 +1,16 @@
-"""Network outputs -> vector maps: the top-k (instance, class) pairs as metric ego-frame elements."""
+"""Network outputs -> vector maps: the top-k (instance, class) pairs as metric ego-frame elements.
+
+A pair's score is its class probability, optionally times the BEV evidence for it: the mean
+probability that the network's own BEV line head (``bev_seg``) gives the class along the
+element, to a power (``decoder.seg_rescore``). The decoder's class head sees one pooled feature
+per instance and knows little about where exactly its points lie; the line head sees every cell,
+so an element drawn off its line loses rank against one drawn on it.
+"""
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from shared.geometry import BevGrid
@@ -11,14 +19,37 @@ from shared.map_elements import CLASSES, MapElement
 TOP_K = 50  # MapTR keeps the 50 best query x class pairs, with no score threshold
 
 
+def line_support(seg_logits: Tensor, points: Tensor) -> Tensor:
+    """seg_logits (B, K, He, We) BEV line logits (row 0 at the front, column 0 at the left),
+    points (B, N, Nv, 2) normalized (x, y) -> (B, N, K): each class's mean line probability along
+    each element, sampled at its points and the midpoints of its edges (a polygon's closing
+    edge for the closed classes only)."""
+    mid = (points + points.roll(-1, dims=2)) / 2  # (B, N, Nv, 2); the last closes the ring
+    along = torch.cat([points, mid], dim=2)  # (B, N, 2 Nv, 2)
+    coords = torch.stack([1 - 2 * along[..., 1], 1 - 2 * along[..., 0]], dim=-1)  # (u, v)
+    prob = F.grid_sample(seg_logits.float().sigmoid(), coords.float(), align_corners=False)  # (B, K, N, 2 Nv)
+    weight = torch.ones(len(CLASSES), along.shape[2], device=prob.device)
+    weight[[not c.closed for c in CLASSES], -1] = 0.0  # an open line has no closing edge
+    support = (prob * weight[None, :, None]).sum(-1) / weight.sum(-1)[None, :, None]  # (B, K, N)
+    return support.transpose(1, 2)
+
+
 def decode_predictions(
-    logits: Tensor, points: Tensor, grid: BevGrid, top_k: int = TOP_K
+    logits: Tensor,
+    points: Tensor,
+    grid: BevGrid,
+    top_k: int = TOP_K,
+    seg_logits: Tensor | None = None,
+    seg_power: float = 0.0,
 ) -> list[list[tuple[MapElement, float]]]:
     """logits (B, N, K), points (B, N, Nv, 2) normalized -> per batch item [(element, score), ...],
-    best first, in the ego frame (metres)."""
+    best first, in the ego frame (metres). seg_logits (B, K, He, We) and seg_power > 0: scores
+    times ``line_support`` ** seg_power."""
     b, n, k = logits.shape
-    scores = logits.detach().sigmoid().flatten(1).float()  # (B, N*K)
-    best, flat = scores.topk(min(top_k, n * k), dim=1)
+    scores = logits.detach().float().sigmoid()  # (B, N, K)
+    if seg_logits is not None and seg_power > 0:
+        scores = scores * line_support(seg_logits.detach(), points.detach()).clamp_min(1e-6) ** seg_power
+    best, flat = scores.flatten(1).topk(min(top_k, n * k), dim=1)
     out = []
     for i in range(b):
         instance = torch.div(flat[i], k, rounding_mode="floor")

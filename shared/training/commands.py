@@ -74,8 +74,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             device=args.device,
             limit=args.limit,
             precision=args.precision,
+            seg_rescore=args.seg_rescore,
         )
-    except (DatasetError, CheckpointError) as exc:
+    except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
     if args.out.suffix == ".json":
         (out_dir / "metrics.json").replace(args.out)
@@ -119,4 +120,11 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--limit", type=int, help="only the first N samples")
     ev.add_argument("--device")
     ev.add_argument("--precision", choices=PRECISION_NAMES, default="fp32", help="bf16: convolutions in bf16")
+    ev.add_argument(
+        "--seg-rescore",
+        type=float,
+        metavar="POWER",
+        help="power of the BEV line evidence in the scores (0: class probability alone; "
+        "default: the checkpoint's decoder.seg_rescore)",
+    )
     ev.set_defaults(func=cmd_evaluate)

@@ -24,7 +24,10 @@ from shared.training.train import forward_batch, pick_device, to_device
 from shared.viz import sample_figure
 from shared.wire import CodecSpec, decode_tensor, encode_tensor
 
-SHOW_SCORE = 0.3  # pictures draw predictions above this confidence; metrics use all top-k
+# pictures draw predictions above this score; metrics use all top-k. Scores carry the BEV line
+# evidence (decoder.seg_rescore), which lowers them: on the shipped tiny-vi, 0.1 keeps 7 elements
+# a frame (GT: 7.6) at the best F1 within 1 m
+SHOW_SCORE = 0.1
 
 
 def frames_json(frames: list[FrameVectors]) -> dict:
@@ -51,6 +54,7 @@ def run_evaluation(
     progress: bool = True,
     codec: CodecSpec | None = None,
     precision: Precision = "fp32",
+    seg_rescore: float | None = None,
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).
@@ -58,11 +62,16 @@ def run_evaluation(
     codec: send every RSU message through this wire codec (encode -> bytes -> decode), as the
     deployed system does; the metrics then carry the measured bytes per message.
     precision: "fp32" or "bf16" (V2IHD.set_precision).
+    seg_rescore: the power of the BEV line evidence in the scores (shared.model.predict); None:
+    the checkpoint's ``decoder.seg_rescore``.
     """
     dev = pick_device(device)
     model, meta = load_model(checkpoint, dev)
     model.set_precision(precision)
     cfg = model.cfg
+    seg_power = cfg.decoder.seg_rescore if seg_rescore is None else seg_rescore
+    if seg_power < 0:
+        raise ValueError(f"seg_rescore must be >= 0, got {seg_power}")
     ds = V2IDataset(data_dir, split=split)
     view = MapDataset(ds, cfg, "v" if mode == "v" else "vi", augment=False)
     # the first sample with RSU cameras (if any) shows every camera kind the split holds
@@ -91,7 +100,15 @@ def run_evaluation(
             out = forward_batch(model, batch, through_codec if codec is not None else None)[-1]
             compute_s += time.perf_counter() - start
             for token, items in zip(
-                batch["tokens"], decode_predictions(out["pred_logits"], out["pred_points"], grid), strict=True
+                batch["tokens"],
+                decode_predictions(
+                    out["pred_logits"],
+                    out["pred_points"],
+                    grid,
+                    seg_logits=out["bev_seg"],
+                    seg_power=seg_power,
+                ),
+                strict=True,
             ):
                 preds.append(FrameVectors(token, [e for e, _ in items], np.array([s for _, s in items])))
     for i in indices:
@@ -101,6 +118,7 @@ def run_evaluation(
     metrics["mode"] = mode
     metrics["checkpoint"] = str(checkpoint)
     metrics["precision"] = precision
+    metrics["seg_rescore"] = seg_power
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
     if codec is not None:
         metrics["codec"] = codec.model_dump(mode="json")
