@@ -68,6 +68,24 @@ def test_evaluate_writes_scoreable_predictions(small_dataset: Path, tmp_path: Pa
         ckpt, small_dataset, "vi", tmp_path / "bf16", pictures=0, progress=False, precision="bf16"
     )
     assert fast["precision"] == "bf16" and metrics["precision"] == "fp32"
+    # the scores carry the BEV line evidence unless asked not to
+    plain = run_evaluation(
+        ckpt, small_dataset, "vi", tmp_path / "plain", pictures=0, progress=False, seg_rescore=0
+    )
+    assert metrics["seg_rescore"] == model.cfg.decoder.seg_rescore == 0.5 and plain["seg_rescore"] == 0
+    scores = [
+        [
+            v["score"]
+            for f in json.loads((tmp_path / d / "predictions.json").read_text())["frames"]
+            for v in f["vectors"]
+        ]
+        for d in ("eval", "plain")
+    ]
+    assert max(scores[0]) < max(scores[1])  # a probability times evidence below 1
+    with pytest.raises(ValueError, match="seg_rescore must be >= 0"):
+        run_evaluation(
+            ckpt, small_dataset, "vi", tmp_path / "bad", pictures=0, progress=False, seg_rescore=-1
+        )
 
 
 def test_bad_checkpoints_are_named(tmp_path: Path) -> None:
