@@ -19,7 +19,7 @@ from shared.data.synthetic.generate import generate
 from shared.launch import RsuSpec, Scenario, VehicleSpec, format_summary, launch
 from shared.map_elements import MapElement
 from shared.metrics.report import format_report
-from shared.viz import sample_figure
+from shared.viz import SHOW_SCORE, sample_figure
 from shared.wire import CodecSpec
 
 
@@ -58,7 +58,9 @@ def run_demo(out: Path, checkpoint: Path, seed: int, port: int) -> int:
     return 0 if all(c == 0 for c in summary["exit_codes"]) else 1
 
 
-def pictures(ds: V2IDataset, frames_jsonl: Path, out: Path, count: int = 3, min_score: float = 0.3) -> None:
+def pictures(
+    ds: V2IDataset, frames_jsonl: Path, out: Path, count: int = 3, min_score: float = SHOW_SCORE
+) -> None:
     """The vehicle's own predictions over the cameras and in BEV, next to the GT."""
     if not frames_jsonl.is_file():
         return

@@ -7,7 +7,7 @@ import numpy as np
 
 from shared.data.sample import Sample
 from shared.geometry import BevGrid, PinholeCamera
-from shared.map_elements import MapClass, MapElement
+from shared.map_elements import MapClass, MapElement, transform_elements
 
 # BGR; the paper's figures show dividers yellow, stop lines blue, crossings purple.
 COLORS = {
@@ -16,18 +16,31 @@ COLORS = {
     MapClass.PED_CROSSING: (200, 60, 170),
 }
 PANEL_WIDTH = 640
+PREDICTION_COLOR = (255, 255, 255)  # predictions are white lines (with class-coloured points in BEV)
+# Pictures draw predictions above this score; metrics use all top-k. Scores carry the BEV line
+# evidence (decoder.seg_rescore), which lowers them: 0.1 keeps about as many elements a frame as
+# the GT has (data/tiny val, GT 7.6: the stage-11 tiny-vi 8.2; stage 10 7.0 at an F1 within 1 m
+# of 0.41, 0.15 kept 5 at 0.42, and 0.3 before the rescoring gave 0.39).
+SHOW_SCORE = 0.1
 
 
 def draw_on_camera(
-    image: np.ndarray, camera: PinholeCamera, elements_world: list[MapElement], thickness: int = 2
+    image: np.ndarray,
+    camera: PinholeCamera,
+    elements_world: list[MapElement],
+    thickness: int = 2,
+    predictions_world: list[MapElement] | None = None,
 ) -> np.ndarray:
-    """World-frame elements (z = 0) projected into a camera image, clipped at the near plane."""
+    """World-frame elements (z = 0) projected into a camera image, clipped at the near plane, in
+    their class colours; predictions, if given, as thin white lines over them."""
     out = image.copy()
-    for e in elements_world:
+    drawn = [(e, COLORS[e.cls], thickness) for e in elements_world]
+    drawn += [(e, PREDICTION_COLOR, 1) for e in predictions_world or []]
+    for e, color, width in drawn:
         pts = np.column_stack([e.points[:, :2], np.zeros(len(e.points))])
         for piece in camera.project_polyline(pts, closed=e.closed):
             px = np.round(np.clip(piece, -1e5, 1e5) * 4).astype(np.int32)
-            cv2.polylines(out, [px], False, COLORS[e.cls], thickness, cv2.LINE_AA, shift=2)
+            cv2.polylines(out, [px], False, color, width, cv2.LINE_AA, shift=2)
     return out
 
 
@@ -56,7 +69,7 @@ def draw_bev(
     for e in elements:
         cv2.polylines(canvas, [to_px(e.points[:, :2])], e.closed, COLORS[e.cls], 2, cv2.LINE_AA, shift=2)
     for e in predictions or []:
-        cv2.polylines(canvas, [to_px(e.points[:, :2])], e.closed, (255, 255, 255), 1, cv2.LINE_AA, shift=2)
+        cv2.polylines(canvas, [to_px(e.points[:, :2])], e.closed, PREDICTION_COLOR, 1, cv2.LINE_AA, shift=2)
         color = COLORS[e.cls]
         for p in to_px(e.points[:, :2]):
             cv2.circle(canvas, (int(p[0]) // 4, int(p[1]) // 4), 2, color, -1)
@@ -83,23 +96,26 @@ def sample_figure(
     roadside_images: list[np.ndarray],
     predictions: list[MapElement] | None = None,
 ) -> np.ndarray:
-    """Front camera and roadside cameras with the GT projected, and the BEV GT map, side by side."""
+    """Front camera and roadside cameras with the GT projected, and the BEV GT map, side by side;
+    predictions (ego frame), if given, drawn over both as white lines."""
     gt_world = sample.gt_world()
-    panels = [
-        _label(
-            _fit_width(draw_on_camera(front_image, sample.front.camera, gt_world), PANEL_WIDTH),
-            f"vehicle front  {sample.token}",
-        )
-    ]
+    pred_world = transform_elements(predictions, sample.ego_pose) if predictions is not None else None
+
+    def on_camera(image: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+        return draw_on_camera(image, camera, gt_world, predictions_world=pred_world)
+
+    front = _fit_width(on_camera(front_image, sample.front.camera), PANEL_WIDTH)
+    panels = [_label(front, f"vehicle front  {sample.token}")]
     half = PANEL_WIDTH // 2
     tiles = [
-        _label(_fit_width(draw_on_camera(img, r.view.camera, gt_world), half), r.view.name)
+        _label(_fit_width(on_camera(img, r.view.camera), half), r.view.name)
         for img, r in zip(roadside_images, sample.roadside, strict=True)
     ]
     if len(tiles) % 2:
         tiles.append(np.zeros_like(tiles[0]))
     panels += [np.hstack(tiles[i : i + 2]) for i in range(0, len(tiles), 2)]
     left = np.vstack(panels)
-    bev = draw_bev(sample.gt, sample.bev, predictions=predictions, title="BEV GT (ego frame)")
+    title = "BEV GT (ego frame)" if predictions is None else "BEV: GT colour, pred. white"
+    bev = draw_bev(sample.gt, sample.bev, predictions=predictions, title=title)
     bev = cv2.resize(bev, (int(round(bev.shape[1] * left.shape[0] / bev.shape[0])), left.shape[0]))
     return np.hstack([left, bev])

@@ -24,5 +24,5 @@ class VehicleConfig(NodeConfig):
     out: Path = Field(Path("vehicle_out"), description="frames.jsonl, map.geojson, report.json go here")
     report: Path | None = None
     # the scores carry the BEV line evidence (decoder.seg_rescore), which lowers them: 0.1 keeps
-    # about as many elements as the GT has on the shipped tiny-vi (v2i evaluate's SHOW_SCORE)
+    # about as many elements as the GT has on the shipped tiny-vi (shared.viz.SHOW_SCORE)
     show_score: float = Field(0.1, ge=0, le=1, description="GeoJSON keeps elements above this score")

@@ -21,13 +21,8 @@ from shared.model.predict import decode_predictions
 from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
 from shared.training.train import forward_batch, pick_device, to_device
-from shared.viz import sample_figure
+from shared.viz import SHOW_SCORE, sample_figure
 from shared.wire import CodecSpec, decode_tensor, encode_tensor
-
-# pictures draw predictions above this score; metrics use all top-k. Scores carry the BEV line
-# evidence (decoder.seg_rescore), which lowers them: on the shipped tiny-vi, 0.1 keeps 7 elements
-# a frame (GT: 7.6) at an F1 within 1 m of 0.41 (0.15: 0.42 with 5; 0.3 before the rescoring: 0.39)
-SHOW_SCORE = 0.1
 
 
 def frames_json(frames: list[FrameVectors]) -> dict:
