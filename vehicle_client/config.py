@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field
 
 from shared.node import NodeConfig
+from shared.viz import SHOW_SCORE
 
 
 class VehicleConfig(NodeConfig):
@@ -23,6 +24,5 @@ class VehicleConfig(NodeConfig):
     )
     out: Path = Field(Path("vehicle_out"), description="frames.jsonl, map.geojson, report.json go here")
     report: Path | None = None
-    # the scores carry the BEV line evidence (decoder.seg_rescore), which lowers them: 0.1 keeps
-    # about as many elements as the GT has on the shipped tiny-vi (shared.viz.SHOW_SCORE)
-    show_score: float = Field(0.1, ge=0, le=1, description="GeoJSON keeps elements above this score")
+    # the pictures' threshold: about as many elements a frame as the GT has (shared/viz.py says why)
+    show_score: float = Field(SHOW_SCORE, ge=0, le=1, description="GeoJSON keeps elements above this score")
