@@ -1,4 +1,4 @@
-"""`v2i train` and `v2i evaluate`."""
+"""`v2i train`, `v2i evaluate` and `v2i average`."""
 
 from __future__ import annotations
 
@@ -85,6 +85,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_average(args: argparse.Namespace) -> int:
+    from shared.training.average import average_checkpoints
+
+    if args.out.resolve() in {p.resolve() for p in args.checkpoints}:
+        return fail(f"--out {args.out} is one of the checkpoints being averaged: write the average elsewhere")
+    command = "v2i " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        path = average_checkpoints(args.checkpoints, args.out, command)
+    except CheckpointError as exc:
+        return fail(str(exc))
+    print(f"wrote {path}: the weight average of {len(args.checkpoints)} checkpoints")
+    return 0
+
+
 def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     tr = subparsers.add_parser("train", help="train the V2I-HD network on a dataset's train split")
     tr.add_argument("--data", type=Path, required=True, help="dataset folder")
@@ -128,3 +142,10 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         "default: the checkpoint's decoder.seg_rescore)",
     )
     ev.set_defaults(func=cmd_evaluate)
+
+    av = subparsers.add_parser(
+        "average", help="the weight average of fine-tunes of one checkpoint (a model soup)"
+    )
+    av.add_argument("checkpoints", type=Path, nargs="+", help="two or more checkpoints of one network")
+    av.add_argument("--out", type=Path, required=True, help="the averaged checkpoint to write")
+    av.set_defaults(func=cmd_average)

@@ -1,0 +1,67 @@
+"""`v2i average`: the uniform weight average of checkpoints fine-tuned from one parent.
+
+Fine-tunes of one file on different data land near each other in weight space, and their mean
+often scores above each of them ("model soups", Wortsman et al. 2022): it averages out the
+noise each short run picked up from its own 3200 samples. Only networks of one architecture
+can be averaged; the first file's config and metadata describe the result, which also records
+its sources. Float tensors (weights, BatchNorm statistics) are averaged; integer ones
+(BatchNorm's batch counters) come from the first file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from shared.training.checkpoint import FORMAT, CheckpointError, config_of, read, save_atomic
+
+
+def architecture(path: Path, payload: dict) -> dict:
+    """The parts of a checkpoint's config that shape its weights (everything but training and
+    loss settings, which an average may mix)."""
+    return config_of(path, payload).model_dump(mode="json", exclude={"train", "loss"})
+
+
+def source(path: Path, payload: dict) -> dict:
+    """What the average's metadata keeps of one source: where it was and how it was made."""
+    meta = payload.get("meta", {})
+    return {"checkpoint": str(path), **{k: meta[k] for k in ("command", "steps", "init_from") if k in meta}}
+
+
+def average_state(paths: list[Path]) -> tuple[dict, dict[str, torch.Tensor], list[dict]]:
+    """-> (the first file's payload, the averaged state dict, each file's ``source``). A
+    CheckpointError names the file and what differs when the files are not one architecture."""
+    if len(paths) < 2:
+        raise CheckpointError(f"averaging needs at least two checkpoints, got {len(paths)}")
+    first = read(paths[0])
+    arch, state = architecture(paths[0], first), first["model"]
+    total = {k: v.double() for k, v in state.items() if v.is_floating_point()}
+    sources = [source(paths[0], first)]
+    for path in paths[1:]:
+        payload = read(path)
+        sources.append(source(path, payload))
+        if architecture(path, payload) != arch:
+            raise CheckpointError(f"{path}: another network than {paths[0]} (its model config differs)")
+        other = payload["model"]
+        if other.keys() != state.keys():
+            missing = sorted(state.keys() ^ other.keys())[0]
+            raise CheckpointError(f"{path}: weight {missing!r} is in one file and not the other")
+        for key in total:
+            if other[key].shape != state[key].shape:
+                raise CheckpointError(
+                    f"{path}: weight {key!r} has shape {tuple(other[key].shape)}, "
+                    f"{paths[0]} has {tuple(state[key].shape)}"
+                )
+            total[key] += other[key].double()
+    averaged = {k: (total[k] / len(paths)).to(v.dtype) if k in total else v for k, v in state.items()}
+    return first, averaged, sources
+
+
+def average_checkpoints(paths: list[Path], out: Path, command: str) -> Path:
+    """Write the average of ``paths`` to ``out`` (atomically), in the shipped form."""
+    first, averaged, sources = average_state(paths)
+    meta = {"command": command, "averaged_from": sources}
+    payload = {"format": FORMAT, "version": first.get("version", 1), "config": first["config"]}
+    save_atomic({**payload, "model": averaged, "meta": meta}, out)
+    return out
