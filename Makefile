@@ -33,6 +33,9 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_fps --device cpu --precisions fp32 bf16
 	$(BIN)/python -m benchmarks.bench_fusion_cost
 	$(BIN)/python -m benchmarks.bench_codec
+	$(BIN)/python -m benchmarks.bench_codec --drive --record codec-drive
+	$(BIN)/python -m benchmarks.bench_sparse
+	$(BIN)/python -m benchmarks.bench_sparse --drive --record sparse-drive
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_coverage
 	$(BIN)/python -m benchmarks.bench_resolution

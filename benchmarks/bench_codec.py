@@ -5,6 +5,10 @@ Evaluates a V&I checkpoint on a val split with every RSU message sent through ea
 setting (encode -> bytes -> decode, exactly as on the wire), side by side in one run.
 
     python -m benchmarks.bench_codec --checkpoint checkpoints/tiny-vi.pt --data data/tiny [--limit 120]
+    python -m benchmarks.bench_codec --drive --record codec-drive
+
+--drive scores the system benchmark's 16-frame drive instead (benchmarks/drive.py), offline:
+the same frames bench_system runs through the real processes, so the two can be compared.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import tempfile
 from pathlib import Path
 
 from benchmarks.common import record
+from benchmarks.drive import make_drive
 from shared.training.evaluate import run_evaluation
 from shared.wire import CodecSpec
 
@@ -36,18 +41,23 @@ def main() -> None:
     parser.add_argument(
         "--limit", type=int, default=120, help="val samples (the same ones for every setting)"
     )
+    parser.add_argument("--drive", action="store_true", help="the system benchmark's drive, not --data")
     parser.add_argument("--record", default="codec", help="results/<name>.json to write")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        data, split, limit = args.data, "val", args.limit
+        if args.drive:  # its frames are the first train samples
+            data, split, limit = make_drive(Path(tmp) / "drive"), "train", 16
         for name, spec in SETTINGS.items():
             m = run_evaluation(
                 args.checkpoint,
-                args.data,
+                data,
                 "vi",
                 Path(tmp) / name,
+                split=split,
                 pictures=0,
-                limit=args.limit,
+                limit=limit,
                 progress=False,
                 codec=spec,
             )
@@ -68,8 +78,9 @@ def main() -> None:
         args.record,
         {
             "checkpoint": str(args.checkpoint),
-            "data": str(args.data),
-            "samples": args.limit,
+            "data": "the system benchmark's drive" if args.drive else str(args.data),
+            "split": split,
+            "samples": limit,
             "goal": "<= 40 KB per message and mAP within 1.0 of fp32",
             "rows": rows,
         },

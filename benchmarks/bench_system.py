@@ -20,8 +20,7 @@ import tempfile
 from pathlib import Path
 
 from benchmarks.common import record
-from shared.data.synthetic.config import load_config
-from shared.data.synthetic.generate import generate
+from benchmarks.drive import SEQUENCE, make_drive
 from shared.launch import RsuSpec, Scenario, VehicleSpec, launch
 from shared.transport.link import get_profile
 from shared.wire import CodecSpec
@@ -86,22 +85,14 @@ def main() -> None:
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        data = Path(tmp) / "data"
-        cfg = load_config(
-            "demo",
-            seed=303,
-            frames_per_sequence=args.frames,
-            train_samples=3 * args.frames,
-            val_samples=args.frames,
-        )
-        generate(cfg, data, progress=False)
+        data = make_drive(Path(tmp) / "data", args.frames)
         alone = Scenario(
             name="vehicle-only",
             data=data,
             checkpoint=args.vehicle_checkpoint,
             port=free_port(),
             start_delay_s=10,
-            vehicles=[VehicleSpec(sequence="int000_d000", use_rsu=False)],
+            vehicles=[VehicleSpec(sequence=SEQUENCE, use_rsu=False)],
         )
         baseline = launch(alone, Path(tmp) / alone.name)["vehicles"][0]
         if "error" not in baseline:
@@ -114,8 +105,8 @@ def main() -> None:
                     checkpoint=args.checkpoint,
                     port=free_port(),
                     start_delay_s=10,
-                    rsus=[RsuSpec(sequence="int000_d000", link=profile, codec=spec)],
-                    vehicles=[VehicleSpec(sequence="int000_d000", sync="sync", deadline_ms=400)],
+                    rsus=[RsuSpec(sequence=SEQUENCE, link=profile, codec=spec)],
+                    vehicles=[VehicleSpec(sequence=SEQUENCE, sync="sync", deadline_ms=400)],
                 )
                 summary = launch(sc, Path(tmp) / sc.name)
                 report = summary["vehicles"][0]
