@@ -34,7 +34,7 @@ def test_average_refuses_another_network_by_name(small_dataset: Path, tmp_path: 
     a = train(tiny_cfg(), small_dataset, tmp_path / "a", max_steps=1, progress=False)
     wider = load_model_config("tiny", overrides={**TINY, "backbone": {"channels": 8}})
     b = train(wider, small_dataset, tmp_path / "b", max_steps=1, progress=False)
-    with pytest.raises(CheckpointError, match=r"b/model.pt: another network"):
+    with pytest.raises(CheckpointError, match=r"b/model.pt: another network .* differs in backbone"):
         average_checkpoints([a, b], tmp_path / "soup.pt", "test")
     assert not (tmp_path / "soup.pt").exists()
     with pytest.raises(CheckpointError, match="at least two"):

@@ -41,8 +41,12 @@ def average_state(paths: list[Path]) -> tuple[dict, dict[str, torch.Tensor], lis
     for path in paths[1:]:
         payload = read(path)
         sources.append(source(path, payload))
-        if architecture(path, payload) != arch:
-            raise CheckpointError(f"{path}: another network than {paths[0]} (its model config differs)")
+        theirs = architecture(path, payload)
+        differ = sorted(k for k in arch.keys() | theirs.keys() if arch.get(k) != theirs.get(k))
+        if differ:
+            raise CheckpointError(
+                f"{path}: another network than {paths[0]} (its model config differs in {', '.join(differ)})"
+            )
         other = payload["model"]
         if other.keys() != state.keys():
             missing = sorted(state.keys() ^ other.keys())[0]
