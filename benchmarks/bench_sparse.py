@@ -64,10 +64,10 @@ def link_for(variant: str, threshold: float) -> Callable[[torch.Tensor], torch.T
     return link
 
 
-def keep_rates(model: V2IHD, loader: DataLoader, threshold: float) -> dict:
+def keep_rates(model: V2IHD, batches: list[dict], threshold: float) -> dict:
     """Shares of all RSU cells, of the relevance target and of each class's GT line cells kept."""
     kept, relevant, per_class = [], [], {c.value: [] for c in CLASSES}
-    for batch in loader:
+    for batch in batches:
         idx = batch["rsu_present"].nonzero()[:, 0]
         if len(idx) == 0:
             continue
@@ -94,9 +94,9 @@ def share(values: list[float]) -> float | None:
     return round(float(np.mean(values)), 3) if values else None
 
 
-def score(model: V2IHD, loader: DataLoader, gts: list[FrameVectors], link: Callable | None) -> dict:
+def score(model: V2IHD, batches: list[dict], gts: list[FrameVectors], link: Callable | None) -> dict:
     grid, preds = model.cfg.ego_bev.to_grid(), []
-    for batch in loader:
+    for batch in batches:
         out = forward_batch(model, batch, link)[-1]
         items = decode_predictions(
             out["pred_logits"],
@@ -128,13 +128,16 @@ def main() -> None:
             data, split, limit = make_drive(Path(tmp) / "drive"), "train", 16
         ds = V2IDataset(data, split=split)
         view = Subset(MapDataset(ds, model.cfg, "vi", augment=False), range(min(limit, len(ds))))
-        loader = DataLoader(view, batch_size=4, collate_fn=collate)
+        batches = list(
+            DataLoader(view, batch_size=4, collate_fn=collate)
+        )  # images read once, reused by every pass
         gts = [FrameVectors(ds[i].token, ds[i].gt) for i in view.indices]
+        dense = score(model, batches, gts, None)  # the same at every threshold
         rows = []
         for t in THRESHOLDS:
-            row = {"threshold": t, "kept": keep_rates(model, loader, t)}
-            for variant in VARIANTS:
-                row[variant] = score(model, loader, gts, link_for(variant, t))
+            row = {"threshold": t, "kept": keep_rates(model, batches, t), "dense": dense}
+            for variant in VARIANTS[1:]:
+                row[variant] = score(model, batches, gts, link_for(variant, t))
             rows.append(row)
             maps = "  ".join(f"{v} {row[v]['mAP']:.2f}" for v in VARIANTS)
             print(f"threshold {t}: kept {row['kept']}\n  mAP: {maps}")
