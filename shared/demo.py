@@ -22,6 +22,11 @@ from shared.metrics.report import format_report
 from shared.viz import SHOW_SCORE, sample_figure
 from shared.wire import CodecSpec
 
+# One val drive of 24 frames (the preset's drives have 8): on 8 frames a single crossing moves
+# the mAP by ten points and V&I came out below vehicle-only; 24 still make a noisy score, which
+# the demo says, but take about 40 s in all.
+DEMO_DRIVE = {"frames_per_sequence": 24, "train_samples": 24, "val_samples": 24}
+
 
 def run_demo(out: Path, checkpoint: Path, seed: int, port: int) -> int:
     if not checkpoint.is_file():
@@ -29,7 +34,7 @@ def run_demo(out: Path, checkpoint: Path, seed: int, port: int) -> int:
         return 2
     start = time.perf_counter()
     data = out / "data"
-    index = generate(load_config("demo", seed=seed), data, overwrite=True, progress=False)
+    index = generate(load_config("demo", seed=seed, **DEMO_DRIVE), data, overwrite=True, progress=False)
     print(f"generated {len(index.samples)} samples in {data}")
     ds = V2IDataset(data, split="val")
     sequence = ds[0].sequence
@@ -53,6 +58,11 @@ def run_demo(out: Path, checkpoint: Path, seed: int, port: int) -> int:
         print(format_report(report) if "error" not in report else report["error"])
     print()
     print(format_summary(summary))
+    frames = len(ds)
+    print(
+        f"\n(one drive of {frames} frames: its mAP moves by several points with a single element; "
+        "the held-out benchmark is in checkpoints/README.md)"
+    )
     pictures(ds, out / "run" / "vehicle0" / "frames.jsonl", out)
     print(f"\ndemo finished in {time.perf_counter() - start:.0f} s; pictures and reports in {out}")
     return 0 if all(c == 0 for c in summary["exit_codes"]) else 1
