@@ -32,10 +32,10 @@ from shared.data.loader import V2IDataset
 from shared.map_elements import CLASSES
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.model.inputs import collate
-from shared.model.predict import decode_predictions
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
+from shared.training.evaluate import frame_vectors
 from shared.training.train import forward_batch
 from shared.wire.codec import DROPPED_LOGIT, keep_mask
 
@@ -98,15 +98,7 @@ def score(model: V2IHD, batches: list[dict], gts: list[FrameVectors], link: Call
     grid, preds = model.cfg.ego_bev.to_grid(), []
     for batch in batches:
         out = forward_batch(model, batch, link)[-1]
-        items = decode_predictions(
-            out["pred_logits"],
-            out["pred_points"],
-            grid,
-            seg_logits=out["bev_seg"],
-            seg_power=model.cfg.decoder.seg_rescore,
-        )
-        for token, frame in zip(batch["tokens"], items, strict=True):
-            preds.append(FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame])))
+        preds += frame_vectors(out, batch["tokens"], grid, model.cfg.decoder.seg_rescore)
     m = evaluate(preds, gts)
     return {"mAP": round(m["mAP"], 2), "AP": {k: round(v["AP"], 2) for k, v in m["classes"].items()}}
 

@@ -13,6 +13,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
+from shared.geometry import BevGrid
 from shared.io import write_json_atomic
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
 from shared.model.config import Precision
@@ -34,6 +35,18 @@ def frames_json(frames: list[FrameVectors]) -> dict:
                 v["score"] = round(float(s), 4)
         out.append({"token": f.token, "vectors": vectors})
     return {"frames": out}
+
+
+def frame_vectors(out: dict, tokens: list[str], grid: BevGrid, seg_power: float) -> list[FrameVectors]:
+    """One batch of the network's last-layer outputs (pred_logits, pred_points, bev_seg) -> one
+    scored vector map per token, as ``v2i evaluate`` writes and scores them."""
+    items = decode_predictions(
+        out["pred_logits"], out["pred_points"], grid, seg_logits=out["bev_seg"], seg_power=seg_power
+    )
+    return [
+        FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame]))
+        for token, frame in zip(tokens, items, strict=True)
+    ]
 
 
 def run_evaluation(
@@ -94,18 +107,7 @@ def run_evaluation(
             start = time.perf_counter()
             out = forward_batch(model, batch, through_codec if codec is not None else None)[-1]
             compute_s += time.perf_counter() - start
-            for token, items in zip(
-                batch["tokens"],
-                decode_predictions(
-                    out["pred_logits"],
-                    out["pred_points"],
-                    grid,
-                    seg_logits=out["bev_seg"],
-                    seg_power=seg_power,
-                ),
-                strict=True,
-            ):
-                preds.append(FrameVectors(token, [e for e, _ in items], np.array([s for _, s in items])))
+            preds += frame_vectors(out, batch["tokens"], grid, seg_power)
     for i in indices:
         sample = ds[i]
         gts.append(FrameVectors(sample.token, sample.gt))
