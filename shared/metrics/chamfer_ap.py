@@ -144,6 +144,70 @@ def _index_frames(frames: Sequence[FrameVectors], what: str) -> dict[str, FrameV
     return index
 
 
+@dataclass(frozen=True)
+class FrameMatches:
+    """One GT frame's detections, matched: per class (K), the confidences (P,), their TP flags at
+    each threshold (T, P) and the number of GT elements. ``pooled_ap`` pools any list of them."""
+
+    token: str
+    conf: list[np.ndarray]
+    tp: list[np.ndarray]
+    num_gt: list[int]
+
+
+def match_frames(
+    pred_frames: Sequence[FrameVectors],
+    gt_frames: Sequence[FrameVectors],
+    thresholds: Sequence[float],
+    num_points: int = NUM_POINTS,
+) -> list[FrameMatches]:
+    """Greedy-match every GT frame's predictions at every threshold -> one FrameMatches per GT
+    frame, in GT frame order (a GT frame without a prediction frame has no detections)."""
+    gt_index = _index_frames(gt_frames, "GT")
+    pred_index = _index_frames(pred_frames, "prediction")
+    for token, frame in pred_index.items():
+        if token not in gt_index:
+            raise ValueError(f"prediction token {token!r} is not in the GT")
+        if frame.scores is None:
+            raise ValueError(f"prediction frame {token!r} has no scores")
+    out = []
+    for token, gt_frame in gt_index.items():
+        gt_split = _by_class(gt_frame.elements, None)
+        pred_frame = pred_index.get(token)
+        pred_split = _by_class(pred_frame.elements, pred_frame.scores) if pred_frame else None
+        conf, tp, num_gt = [], [], []
+        for cls in CLASSES:
+            gt_elems = gt_split[cls][0]
+            num_gt.append(len(gt_elems))
+            if pred_split is None or not pred_split[cls][0]:
+                conf.append(np.zeros(0))
+                tp.append(np.zeros((len(thresholds), 0), dtype=bool))
+                continue
+            pred_elems, pred_conf = pred_split[cls]
+            pair = chamfer_scores(
+                resample_elements(pred_elems, num_points), resample_elements(gt_elems, num_points)
+            )
+            conf.append(pred_conf)
+            tp.append(np.stack([match_frame(pair, pred_conf, t) for t in thresholds]))
+        out.append(FrameMatches(token, conf, tp, num_gt))
+    return out
+
+
+def pooled_ap(matches: Sequence[FrameMatches], num_thresholds: int) -> np.ndarray:
+    """Detections pooled over ``matches`` (a frame listed twice counts twice) -> (K, T) AP in
+    percent, per class and threshold; a class without GT gets 0."""
+    out = np.zeros((len(CLASSES), num_thresholds))
+    for k in range(len(CLASSES)):
+        num_gt = sum(m.num_gt[k] for m in matches)
+        if num_gt == 0 or not matches:
+            continue
+        conf = np.concatenate([m.conf[k] for m in matches])
+        tp = np.concatenate([m.tp[k] for m in matches], axis=1)  # (T, D)
+        for t in range(num_thresholds):
+            out[k, t] = 100.0 * average_precision(tp[t], conf, num_gt)
+    return out
+
+
 def evaluate(
     pred_frames: Sequence[FrameVectors],
     gt_frames: Sequence[FrameVectors],
@@ -166,56 +230,29 @@ def evaluate(
     thresholds = [float(t) for t in thresholds]
     if not thresholds or any(not np.isfinite(t) or t <= 0 for t in thresholds):
         raise ValueError(f"thresholds must be a non-empty list of positive numbers, got {thresholds}")
-    gt_index = _index_frames(gt_frames, "GT")
-    pred_index = _index_frames(pred_frames, "prediction")
-    for token, frame in pred_index.items():
-        if token not in gt_index:
-            raise ValueError(f"prediction token {token!r} is not in the GT")
-        if frame.scores is None:
-            raise ValueError(f"prediction frame {token!r} has no scores")
+    return summarize(match_frames(pred_frames, gt_frames, thresholds, num_points), thresholds)
 
-    flags = {(c, t): [] for c in CLASSES for t in thresholds}
-    confs: dict[MapClass, list[np.ndarray]] = {c: [] for c in CLASSES}
-    num_gt = dict.fromkeys(CLASSES, 0)
-    for token, gt_frame in gt_index.items():
-        gt_split = _by_class(gt_frame.elements, None)
-        pred_frame = pred_index.get(token)
-        pred_split = _by_class(pred_frame.elements, pred_frame.scores) if pred_frame else None
-        for cls in CLASSES:
-            gt_elems = gt_split[cls][0]
-            num_gt[cls] += len(gt_elems)
-            if pred_split is None or not pred_split[cls][0]:
-                continue
-            pred_elems, pred_conf = pred_split[cls]
-            pair = chamfer_scores(
-                resample_elements(pred_elems, num_points), resample_elements(gt_elems, num_points)
-            )
-            confs[cls].append(pred_conf)
-            for t in thresholds:
-                flags[(cls, t)].append(match_frame(pair, pred_conf, t))
 
+def summarize(matches: Sequence[FrameMatches], thresholds: Sequence[float]) -> dict:
+    """The ``evaluate`` metrics dict of frames already matched at ``thresholds``."""
+    thresholds = [float(t) for t in thresholds]
+    ap = pooled_ap(matches, len(thresholds))  # (K, T)
+    keys = [threshold_key(t) for t in thresholds]
     classes: dict[str, dict] = {}
-    for cls in CLASSES:
-        conf = np.concatenate(confs[cls]) if confs[cls] else np.zeros(0)
-        per_threshold = {}
-        for t in thresholds:
-            tp = np.concatenate(flags[(cls, t)]) if flags[(cls, t)] else np.zeros(0, dtype=bool)
-            per_threshold[threshold_key(t)] = 100.0 * average_precision(tp, conf, num_gt[cls])
+    for k, cls in enumerate(CLASSES):
+        num_gt = sum(m.num_gt[k] for m in matches)
         classes[cls.value] = {
-            "AP": float(np.mean(list(per_threshold.values()))),
-            "per_threshold": per_threshold,
-            "num_gt": int(num_gt[cls]),
-            "num_pred": int(len(conf)),
-            "no_gt": num_gt[cls] == 0,
+            "AP": float(np.mean(ap[k])),
+            "per_threshold": {key: float(v) for key, v in zip(keys, ap[k], strict=True)},
+            "num_gt": int(num_gt),
+            "num_pred": int(sum(len(m.conf[k]) for m in matches)),
+            "no_gt": num_gt == 0,
         }
     return {
         "mAP": float(np.mean([c["AP"] for c in classes.values()])),
-        "mAP_per_threshold": {
-            threshold_key(t): float(np.mean([c["per_threshold"][threshold_key(t)] for c in classes.values()]))
-            for t in thresholds
-        },
+        "mAP_per_threshold": {key: float(np.mean(ap[:, t])) for t, key in enumerate(keys)},
         "thresholds": thresholds,
         "classes": classes,
         "classes_without_gt": [name for name, c in classes.items() if c["no_gt"]],
-        "frames": len(gt_index),
+        "frames": len(matches),
     }

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,7 +21,14 @@ from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError,
 
 from shared.io import first_error, read_text, write_json_atomic
 from shared.map_elements import CLASSES, MapElement
-from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
+from shared.metrics.bootstrap import DRIVE, bootstrap
+from shared.metrics.chamfer_ap import (
+    DEFAULT_THRESHOLDS,
+    FrameMatches,
+    FrameVectors,
+    match_frames,
+    summarize,
+)
 
 Kind = Literal["prediction", "gt"]
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
@@ -137,17 +145,53 @@ def load_frames(path: str | Path, kind: Kind) -> list[FrameVectors]:
 
 
 def score_files(
-    pred_path: str | Path, gt_path: str | Path, thresholds: Sequence[float] = DEFAULT_THRESHOLDS
+    pred_path: str | Path,
+    gt_path: str | Path,
+    thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
+    baseline_path: str | Path | None = None,
+    resamples: int = 0,
+    group: str = DRIVE,
+    seed: int = 0,
 ) -> dict:
     """Score a predictions file against a GT file -> metrics dict (see ``chamfer_ap.evaluate``).
 
     Keys: "mAP", "mAP_per_threshold", "thresholds", "classes" (per class "AP", "per_threshold",
     "num_gt", "num_pred", "no_gt"), "classes_without_gt", "frames" (number of GT frames).
+    baseline_path: a second predictions file on the same GT; adds "baseline" (its "mAP", class
+    "AP"s and the "difference" of the two mAPs). resamples > 0: adds "bootstrap" (intervals over
+    resampled groups of frames, ``shared.metrics.bootstrap``; paired with the baseline).
     """
     thresholds = [float(t) for t in thresholds]
     if not thresholds or any(not np.isfinite(t) or t <= 0 for t in thresholds):
         raise ScoreError(f"thresholds must be positive numbers of metres, got {thresholds}")
+    if resamples < 0:
+        raise ScoreError(f"--bootstrap: resamples must be >= 0, got {resamples}")
+    try:
+        re.compile(group)
+    except re.error as exc:
+        raise ScoreError(f"--group: {group!r} is not a regular expression ({exc})") from None
     gt = load_frames(gt_path, "gt")
+    matches = _matched(pred_path, gt, gt_path, thresholds)
+    metrics = summarize(matches, thresholds)
+    base = None
+    if baseline_path is not None:
+        base = _matched(baseline_path, gt, gt_path, thresholds)
+        other = summarize(base, thresholds)
+        metrics["baseline"] = {
+            "file": str(baseline_path),
+            "mAP": other["mAP"],
+            "classes": {name: {"AP": c["AP"]} for name, c in other["classes"].items()},
+            "difference": metrics["mAP"] - other["mAP"],
+        }
+    if resamples:
+        metrics["bootstrap"] = bootstrap(matches, len(thresholds), resamples, seed, group, base)
+    return metrics
+
+
+def _matched(
+    pred_path: str | Path, gt: list[FrameVectors], gt_path: str | Path, thresholds: list[float]
+) -> list[FrameMatches]:
+    """Read a predictions file, check its tokens against the GT, match it at every threshold."""
     preds = load_frames(pred_path, "prediction")
     gt_tokens = {f.token for f in gt}
     for i, frame in enumerate(preds):
@@ -155,7 +199,7 @@ def score_files(
             raise ScoreError(
                 f"{pred_path}: prediction token {frame.token!r} (frames[{i}]) is not in GT file {gt_path}"
             )
-    return evaluate(preds, gt, thresholds)
+    return match_frames(preds, gt, thresholds)
 
 
 def format_table(metrics: dict) -> str:
@@ -174,7 +218,26 @@ def format_table(metrics: dict) -> str:
     lines.append(f"{metrics['frames']} frames; chamfer thresholds in metres; AP in percent")
     if any(c.get("no_gt") for c in metrics["classes"].values()):
         lines.append("* no GT of this class in any frame: AP counted as 0")
-    return "\n".join(lines)
+    return "\n".join(lines + comparison_lines(metrics))
+
+
+def comparison_lines(metrics: dict) -> list[str]:
+    """The bootstrap interval and the baseline comparison under the table, when scored."""
+    boot, base, lines = metrics.get("bootstrap"), metrics.get("baseline"), []
+    if boot:
+        lo, hi = boot["mAP_ci95"]
+        lines.append(
+            f"mAP {metrics['mAP']:.2f}, 95% interval {lo:.2f} - {hi:.2f} "
+            f"({boot['resamples']} resamples of {boot['groups']} groups of frames, {boot['group_pattern']})"
+        )
+    if base:
+        line = f"baseline {base['file']}: mAP {base['mAP']:.2f}; difference {base['difference']:+.2f}"
+        if boot:
+            lo, hi = boot["difference_ci95"]
+            share = boot["difference_at_or_below_zero"]
+            line += f", 95% interval {lo:+.2f} to {hi:+.2f} (at or below 0 in {share:.1%} of resamples)"
+        lines.append(line)
+    return lines
 
 
 def write_metrics(metrics: dict, path: str | Path) -> None:
@@ -200,7 +263,9 @@ def run_score(args: argparse.Namespace) -> int:
     """The ``score`` subcommand: print the table, write --out; on ScoreError exit with code 2."""
     thresholds = [t for group in args.thresholds for t in group] if args.thresholds else DEFAULT_THRESHOLDS
     try:
-        metrics = score_files(args.pred, args.gt, thresholds)
+        metrics = score_files(
+            args.pred, args.gt, thresholds, args.baseline, args.bootstrap, args.group, args.seed
+        )
         print(format_table(metrics))
         if args.out is not None:
             write_metrics(metrics, args.out)
@@ -211,7 +276,8 @@ def run_score(args: argparse.Namespace) -> int:
 
 
 def add_score_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``score PRED GT [--thresholds ...] [--out FILE]`` to an argparse subparsers object."""
+    """Add ``score PRED GT [--thresholds ...] [--out FILE] [--baseline B] [--bootstrap N]`` to an
+    argparse subparsers object."""
     parser = subparsers.add_parser(
         "score",
         help="chamfer-distance AP of predicted vector maps against GT (MapTR protocol)",
@@ -227,6 +293,25 @@ def add_score_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         help="chamfer thresholds in metres, space- or comma-separated (default: 0.2 0.5 1.0)",
     )
     parser.add_argument("--out", type=Path, default=None, help="write the metrics JSON here")
+    parser.add_argument(
+        "--baseline", type=Path, default=None, help="a second predictions JSON on the same GT"
+    )
+    parser.add_argument(
+        "--bootstrap",
+        type=int,
+        default=0,
+        metavar="N",
+        help="95%% intervals of the mAP (and of the difference to --baseline) over N resamples "
+        "of groups of frames",
+    )
+    parser.add_argument(
+        "--group",
+        default=DRIVE,
+        metavar="REGEX",
+        help="the unit --bootstrap resamples: frames whose tokens share this regex's first group "
+        "(default: a drive, the token without its trailing _f<frame>; '^(int\\d+)_': an intersection)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the --bootstrap resamples")
     parser.set_defaults(func=run_score)
     return parser
 
