@@ -14,7 +14,7 @@ from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate, plan
 from shared.data.synthetic.layout import make_intersection
 from shared.data.synthetic.rigs import make_rsu
-from shared.data.synthetic.traffic import make_ego, make_traffic
+from shared.data.synthetic.traffic import APPROACH_M, make_ego, make_traffic
 from shared.map_elements import MapClass, transform_elements
 from tests.conftest import small_config
 
@@ -56,6 +56,16 @@ def test_vehicles_drive_at_10hz_within_speed_bounds() -> None:
     a, b = ego.pose_at(1.0), ego.pose_at(1.1)
     step = np.linalg.norm(b.translation - a.translation)
     assert step == pytest.approx(ego.speed * 0.1, rel=0.05)
+
+
+def test_ego_drives_start_where_the_config_says() -> None:
+    inter = make_intersection("i", np.random.default_rng(3))
+    starts = [make_ego(inter, np.random.default_rng(k)).s0 for k in range(50)]
+    assert all(APPROACH_M - 45.0 <= s <= APPROACH_M - 10.0 for s in starts)  # the default 10-45 m
+    near = [make_ego(inter, np.random.default_rng(k), (0.0, 5.0)).s0 for k in range(50)]
+    assert all(APPROACH_M - 5.0 <= s <= APPROACH_M for s in near)
+    with pytest.raises(ValueError, match="ego_start_m must be 0 <= min <= max <= 70"):
+        load_config("tiny", ego_start_m=(30.0, 10.0))
 
 
 def test_rsu_cameras_on_poles_look_down_at_the_junction() -> None:

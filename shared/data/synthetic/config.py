@@ -10,6 +10,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from shared.data.synthetic.traffic import APPROACH_M
 from shared.geometry import BevGrid
 from shared.io import read_yaml_mapping
 
@@ -37,6 +38,9 @@ class GeneratorConfig(BaseModel):
     jpeg_quality: int = Field(92, ge=10, le=100)
     other_vehicles: tuple[int, int] = (4, 12)
     lead_truck_probability: float = Field(0.5, ge=0, le=1)
+    ego_start_m: tuple[float, float] = Field(
+        (10.0, 45.0), description="how far before its stop line an ego drive starts, metres (min, max)"
+    )
     bev_front: float = 30.0
     bev_rear: float = 30.0
     bev_left: float = 15.0
@@ -45,6 +49,11 @@ class GeneratorConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> GeneratorConfig:
+        lo, hi = self.ego_start_m
+        if not 0.0 <= lo <= hi <= APPROACH_M:
+            raise ValueError(
+                f"ego_start_m must be 0 <= min <= max <= {APPROACH_M:g} (a route's approach), got {lo}, {hi}"
+            )
         if self.val_intersections >= self.intersections:
             raise ValueError(
                 f"val_intersections ({self.val_intersections}) must be < intersections ({self.intersections})"

@@ -103,7 +103,7 @@ def run_drive(task: DriveTask) -> list[SampleRef]:
     inter, rsu = build_layout(cfg, task.index)
     ground = build_texture(cfg, task.index)
     rng = np.random.default_rng([cfg.seed, task.index, 2, task.drive])
-    ego = make_ego(inter, rng)
+    ego = make_ego(inter, rng, cfg.ego_start_m)
     lo, hi = cfg.other_vehicles
     traffic = make_traffic(
         inter, ego, int(rng.integers(lo, hi + 1)), rng.random() < cfg.lead_truck_probability, rng

@@ -117,10 +117,12 @@ def random_route(inter: Intersection, rng: np.random.Generator, arm_in: int | No
     return make_route(inter, arm_in, arm_out, rng)
 
 
-def make_ego(inter: Intersection, rng: np.random.Generator) -> Vehicle:
-    """The ego car starts 10-45 m before the stop line, 5-15 m/s."""
+def make_ego(
+    inter: Intersection, rng: np.random.Generator, start_m: tuple[float, float] = (10.0, 45.0)
+) -> Vehicle:
+    """The ego car starts ``start_m`` (min, max) metres before the stop line, 5-15 m/s."""
     route = random_route(inter, rng)
-    s0 = APPROACH_M - float(rng.uniform(10.0, 45.0))
+    s0 = APPROACH_M - float(rng.uniform(*start_m))
     return Vehicle(route, s0, float(rng.uniform(5.0, 15.0)), (4.7, 1.85, 1.5), (200, 200, 200), "car")
 
 
