@@ -3,7 +3,9 @@
 For each dataset: the V&I file with the RSU, the same file with the link down, and the
 vehicle-only file, each through ``v2i evaluate``; then ``v2i score --baseline --bootstrap``
 of V&I against each of the other two, resampling drives and, separately, intersections (the
-unit the held-out claim is about; a val split has only a handful). Scored from the written
+unit the held-out claim is about; a val split has only a handful), and all three by how far
+ahead of the ego the RSU grid's centre lies (the intersection's centre, for generated data):
+approaching, near, in and past the intersection. Scored from the written
 predictions files, whose rounding (3 decimals of a metre, 4 of a score) moves an mAP by about
 0.001 from ``v2i evaluate``'s own.
 
@@ -16,13 +18,54 @@ import argparse
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from benchmarks.common import record
+from shared.data.loader import V2IDataset
 from shared.metrics.bootstrap import DRIVE
-from shared.metrics.score import score_files
+from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, match_frames, pooled_ap
+from shared.metrics.score import load_frames, score_files
 from shared.training.evaluate import run_evaluation
 
 INTERSECTION = r"^(int\d+)_"  # the generator's tokens: int<k>_d<drive>_f<frame>
 RUNS = {"vi": ("vi", "vi"), "link_down": ("vi", "v"), "vehicle_only": ("v", "v")}  # (file, mode)
+# where the intersection's centre lies, metres ahead of the ego (x): approaching, near, in, past
+BANDS = {
+    "approach (20.. m)": (20.0, np.inf),
+    "near (8..20)": (8.0, 20.0),
+    "in (-8..8)": (-8.0, 8.0),
+    "past (..-8)": (-np.inf, -8.0),
+}
+
+
+def centre_ahead(data: Path) -> dict[str, float]:
+    """token -> x of the (first) RSU grid's centre in the ego frame, for the val samples with an RSU."""
+    ds = V2IDataset(data, split="val")
+    out = {}
+    for i in range(len(ds)):
+        s = ds[i]
+        if s.rsu_grids:
+            centre = s.rsu_grids[0].world_from_grid.transform_points(np.zeros((1, 3)))
+            out[s.token] = float(s.ego_pose.inverse().transform_points(centre)[0, 0])
+    return out
+
+
+def by_band(preds: dict[str, Path], gt: Path, ahead: dict[str, float]) -> dict:
+    """mAP of each run on the frames of each band (pooled within the band)."""
+    gt_frames = load_frames(gt, "gt")
+    matches = {
+        run: match_frames(load_frames(path, "prediction"), gt_frames, DEFAULT_THRESHOLDS)
+        for run, path in preds.items()
+    }
+    tokens = [m.token for m in matches["vi"]]
+    out = {}
+    for name, (lo, hi) in BANDS.items():
+        idx = [i for i, t in enumerate(tokens) if t in ahead and lo <= ahead[t] < hi]
+        row: dict = {"frames": len(idx)}
+        for run, m in matches.items():
+            row[run] = round(float(pooled_ap([m[i] for i in idx], len(DEFAULT_THRESHOLDS)).mean()), 2)
+        out[name] = row
+    return out
 
 
 def compare(preds: dict[str, Path], gt: Path, resamples: int) -> dict:
@@ -66,8 +109,14 @@ def main() -> None:
                 out = Path(tmp) / data.name / run
                 run_evaluation(files[file], data, mode, out, pictures=0, progress=False)
                 preds[run] = out / "predictions.json"
-            sets[str(data)] = compare(preds, Path(tmp) / data.name / "vi" / "gt.json", args.resamples)
-            for name, row in sets[str(data)].items():
+            gt = Path(tmp) / data.name / "vi" / "gt.json"
+            sets[str(data)] = compare(preds, gt, args.resamples)
+            sets[str(data)]["by_intersection_distance"] = bands = by_band(preds, gt, centre_ahead(data))
+            for name, row in bands.items():
+                runs = "  ".join(f"{r} {row[r]:.2f}" for r in RUNS)
+                print(f"{data} {name}: {row['frames']} frames  {runs}", flush=True)
+            for name in ("link_down", "vehicle_only"):
+                row = sets[str(data)][name]
                 print(
                     f"{data} V&I {row['vi_mAP']:.2f} vs {name} {row['baseline_mAP']:.2f}: "
                     f"{row['difference']:+.2f}, 95% over {row['drive']['groups']} drives "

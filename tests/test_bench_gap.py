@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.bench_gap import INTERSECTION, compare
+from benchmarks.bench_gap import INTERSECTION, centre_ahead, compare
 from shared.data.loader import V2IDataset
 from shared.metrics.bootstrap import DRIVE, group_frames
 
@@ -20,6 +20,17 @@ def test_units_are_the_generator_s_drives_and_intersections(small_dataset: Path)
     intersections = {s.sequence.split("_")[0] for s in samples}
     assert len(group_frames(tokens, INTERSECTION)) == len(intersections)
     assert len(group_frames(tokens, DRIVE)) < len(tokens)  # drives hold several frames
+
+
+def test_drives_start_with_the_intersection_ahead(small_dataset: Path) -> None:
+    ahead = centre_ahead(small_dataset)
+    ds = V2IDataset(small_dataset, split="val")
+    samples = [ds[i] for i in range(len(ds))]
+    first = {s.sequence: min(t.frame for t in samples if t.sequence == s.sequence) for s in samples}
+    firsts = [s for s in samples if s.frame == first[s.sequence]]
+    assert firsts and len(ahead) == len(ds)
+    # a drive starts 10-45 m before its stop line, which lies before the intersection's centre
+    assert all(10.0 < ahead[s.token] < 80.0 for s in firsts)
 
 
 def write(path: Path, offsets: list[float] | None) -> Path:
