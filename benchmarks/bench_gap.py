@@ -6,8 +6,7 @@ of V&I against each of the other two, resampling drives and, separately, interse
 unit the held-out claim is about; a val split has only a handful), and all three by how far
 ahead of the ego the RSU grid's centre lies (the intersection's centre, for generated data):
 approaching, near, in and past the intersection. Scored from the written
-predictions files, whose rounding (3 decimals of a metre, 4 of a score) moves an mAP by about
-0.001 from ``v2i evaluate``'s own.
+predictions files, which give ``v2i evaluate``'s own mAP to 1e-4.
 
     python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000]
 """

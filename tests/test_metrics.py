@@ -18,6 +18,7 @@ from shared.metrics.chamfer_ap import (
     resample_elements,
 )
 from shared.metrics.score import ScoreError, format_table, load_frames, main, score_files, write_metrics
+from shared.training.evaluate import frames_json
 
 DIV, PED, STOP = MapClass.DIVIDER, MapClass.PED_CROSSING, MapClass.STOP_LINE
 SQUARE = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]])
@@ -321,3 +322,18 @@ def test_write_metrics_atomic_replace(tmp_path: Path) -> None:
     assert json.loads(path.read_text()) == {"mAP": 1.5}
     with pytest.raises(ScoreError, match="cannot write"):
         write_metrics({"mAP": 1.5}, path / "x.json")  # parent is a file
+
+
+def test_files_keep_what_decides_a_match(tmp_path: Path) -> None:
+    """A prediction 0.2004 m off is a FP at 0.2 m; rounded to the millimetre it would be a TP."""
+    gt = [gt_frame("t0", [MapElement(DIV, hline(0.0))])]
+    pred = [pred_frame("t0", [MapElement(DIV, hline(0.2004))], [0.123456789])]
+    paths = []
+    for name, frames in (("pred.json", pred), ("gt.json", gt)):
+        paths.append(tmp_path / name)
+        paths[-1].write_text(json.dumps(frames_json(frames)))
+    from_files = score_files(*paths, thresholds=[0.2, 0.5])
+    in_memory = evaluate(pred, gt, [0.2, 0.5])
+    assert from_files["classes"]["divider"]["per_threshold"] == {"0.2": 0.0, "0.5": 100.0}
+    assert from_files["mAP"] == in_memory["mAP"]
+    assert load_frames(paths[0], "prediction")[0].scores.tolist() == [0.123457]

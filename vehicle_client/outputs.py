@@ -10,6 +10,7 @@ import numpy as np
 
 from shared.geometry import Pose
 from shared.map_elements import MapElement
+from shared.metrics.score import vector_json
 
 
 class MapWriter:
@@ -28,10 +29,7 @@ class MapWriter:
         items: list[tuple[MapElement, float]],
         rsu: dict | None,
     ) -> None:
-        vectors = [
-            {"cls": e.cls.value, "pts": np.round(e.points, 3).tolist(), "score": round(s, 4)}
-            for e, s in items
-        ]
+        vectors = [vector_json(e, s) for e, s in items]  # the v2i score format
         self.lines.write(json.dumps({"token": token, "ts_us": ts_us, "rsu": rsu, "vectors": vectors}) + "\n")
         self.lines.flush()
         for e, s in items:

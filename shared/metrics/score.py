@@ -84,6 +84,19 @@ class PredFile(_Model):
     frames: list[PredFrame]
 
 
+# Decimals a vector file keeps: 3 for points (1 mm) moved an mAP by 0.06 against the unrounded
+# predictions (a chamfer distance or a best GT that flips at a threshold); 4 and 6 reproduce it.
+POINT_DECIMALS, SCORE_DECIMALS = 4, 6
+
+
+def vector_json(element: MapElement, score: float | None = None) -> dict:
+    """One element as the files hold it: {"cls", "pts"[, "score"]} (ego frame, metres)."""
+    out: dict = {"cls": element.cls.value, "pts": np.round(element.points, POINT_DECIMALS).tolist()}
+    if score is not None:
+        out["score"] = round(float(score), SCORE_DECIMALS)
+    return out
+
+
 def _where(loc: tuple[int | str, ...]) -> str:
     """("frames", 0, "vectors", 2, "pts") -> "frames[0].vectors[2].pts"."""
     out = ""

@@ -16,6 +16,7 @@ from shared.data.loader import V2IDataset
 from shared.geometry import BevGrid
 from shared.io import write_json_atomic
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
+from shared.metrics.score import vector_json
 from shared.model.config import Precision
 from shared.model.inputs import collate, upsampling_note
 from shared.model.predict import decode_predictions
@@ -27,12 +28,11 @@ from shared.wire import CodecSpec, decode_tensor, encode_tensor
 
 
 def frames_json(frames: list[FrameVectors]) -> dict:
+    """Frames in the ``v2i score`` file format (scores only for predictions)."""
     out = []
     for f in frames:
-        vectors = [{"cls": e.cls.value, "pts": np.round(e.points, 3).tolist()} for e in f.elements]
-        if f.scores is not None:
-            for v, s in zip(vectors, f.scores, strict=True):
-                v["score"] = round(float(s), 4)
+        scores = [None] * len(f.elements) if f.scores is None else f.scores
+        vectors = [vector_json(e, s) for e, s in zip(f.elements, scores, strict=True)]
         out.append({"token": f.token, "vectors": vectors})
     return {"frames": out}
 
