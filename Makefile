@@ -37,6 +37,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_sparse
 	$(BIN)/python -m benchmarks.bench_sparse --drive --record sparse-drive
 	$(BIN)/python -m benchmarks.bench_system
+	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --record gap-tiny
 	$(BIN)/python -m benchmarks.bench_coverage
 	$(BIN)/python -m benchmarks.bench_resolution
 	$(BIN)/python -m benchmarks.bench_bev_seg
