@@ -1,12 +1,12 @@
 """The V&I - vehicle-only gap with its uncertainty, on held-out val splits.
 
 For each dataset: the V&I file with the RSU, the same file with the link down, and the
-vehicle-only file, each through ``v2i evaluate``; then ``v2i score --baseline --bootstrap``
-of V&I against each of the other two, resampling drives and, separately, intersections (the
-unit the held-out claim is about; a val split has only a handful), and all three by how far
-ahead of the ego the RSU grid's centre lies (the intersection's centre, for generated data):
-approaching, near, in and past the intersection. Scored from the written
-predictions files, which give ``v2i evaluate``'s own mAP to 1e-4.
+vehicle-only file, each through ``v2i evaluate``; each predictions file is read back and
+matched once. Then V&I against each of the other two with the paired bootstrap of ``v2i score
+--baseline --bootstrap``, resampling drives and, separately, intersections (the unit the
+held-out claim is about; a val split has only a handful), and all three by how far ahead of the
+ego the RSU grid's centre lies (the intersection's centre, for generated data): approaching,
+near, in and past the intersection. The written files give ``v2i evaluate``'s own mAP to 1e-4.
 
     python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000]
 """
@@ -21,9 +21,9 @@ import numpy as np
 
 from benchmarks.common import record
 from shared.data.loader import V2IDataset
-from shared.metrics.bootstrap import DRIVE
-from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, match_frames, pooled_ap
-from shared.metrics.score import load_frames, score_files
+from shared.metrics.bootstrap import DRIVE, bootstrap
+from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameMatches, match_frames, pooled_ap, summarize
+from shared.metrics.score import load_frames
 from shared.training.evaluate import run_evaluation
 
 INTERSECTION = r"^(int\d+)_"  # the generator's tokens: int<k>_d<drive>_f<frame>
@@ -49,13 +49,17 @@ def centre_ahead(data: Path) -> dict[str, float]:
     return out
 
 
-def by_band(preds: dict[str, Path], gt: Path, ahead: dict[str, float]) -> dict:
-    """mAP of each run on the frames of each band (pooled within the band)."""
+def match_runs(preds: dict[str, Path], gt: Path) -> dict[str, list[FrameMatches]]:
+    """Each run's predictions file matched once against the GT, at the paper's thresholds."""
     gt_frames = load_frames(gt, "gt")
-    matches = {
+    return {
         run: match_frames(load_frames(path, "prediction"), gt_frames, DEFAULT_THRESHOLDS)
         for run, path in preds.items()
     }
+
+
+def by_band(matches: dict[str, list[FrameMatches]], ahead: dict[str, float]) -> dict:
+    """mAP of each run on the frames of each band (pooled within the band)."""
     tokens = [m.token for m in matches["vi"]]
     out = {}
     for name, (lo, hi) in BANDS.items():
@@ -67,18 +71,20 @@ def by_band(preds: dict[str, Path], gt: Path, ahead: dict[str, float]) -> dict:
     return out
 
 
-def compare(preds: dict[str, Path], gt: Path, resamples: int) -> dict:
+def compare(matches: dict[str, list[FrameMatches]], resamples: int) -> dict:
     """V&I against each baseline, with intervals over drives and over intersections."""
+    vi_map = summarize(matches["vi"], DEFAULT_THRESHOLDS)["mAP"]
     out: dict = {}
     for name in ("link_down", "vehicle_only"):
-        row: dict = {}
+        base_map = summarize(matches[name], DEFAULT_THRESHOLDS)["mAP"]
+        row: dict = {
+            "vi_mAP": round(vi_map, 2),
+            "baseline_mAP": round(base_map, 2),
+            "difference": round(vi_map - base_map, 2),
+        }
         for unit, pattern in (("drive", DRIVE), ("intersection", INTERSECTION)):
-            m = score_files(preds["vi"], gt, baseline_path=preds[name], resamples=resamples, group=pattern)
-            boot = m["bootstrap"]
-            row.update(
-                vi_mAP=round(m["mAP"], 2),
-                baseline_mAP=round(m["baseline"]["mAP"], 2),
-                difference=round(m["baseline"]["difference"], 2),
+            boot = bootstrap(
+                matches["vi"], len(DEFAULT_THRESHOLDS), resamples, pattern=pattern, baseline=matches[name]
             )
             row[unit] = {
                 "groups": boot["groups"],
@@ -108,9 +114,9 @@ def main() -> None:
                 out = Path(tmp) / data.name / run
                 run_evaluation(files[file], data, mode, out, pictures=0, progress=False)
                 preds[run] = out / "predictions.json"
-            gt = Path(tmp) / data.name / "vi" / "gt.json"
-            sets[str(data)] = compare(preds, gt, args.resamples)
-            sets[str(data)]["by_intersection_distance"] = bands = by_band(preds, gt, centre_ahead(data))
+            matches = match_runs(preds, Path(tmp) / data.name / "vi" / "gt.json")
+            sets[str(data)] = compare(matches, args.resamples)
+            sets[str(data)]["by_intersection_distance"] = bands = by_band(matches, centre_ahead(data))
             for name, row in bands.items():
                 runs = "  ".join(f"{r} {row[r]:.2f}" for r in RUNS)
                 print(f"{data} {name}: {row['frames']} frames  {runs}", flush=True)
@@ -128,7 +134,7 @@ def main() -> None:
         {
             "checkpoints": {k: str(v) for k, v in files.items()},
             "resamples": args.resamples,
-            "thresholds": [0.2, 0.5, 1.0],
+            "thresholds": list(DEFAULT_THRESHOLDS),
             "sets": sets,
         },
     )

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.bench_gap import INTERSECTION, centre_ahead, compare
+from benchmarks.bench_gap import INTERSECTION, centre_ahead, compare, match_runs
 from shared.data.loader import V2IDataset
 from shared.metrics.bootstrap import DRIVE, group_frames
 
@@ -56,7 +56,7 @@ def test_compare_scores_vi_against_both_baselines(tmp_path: Path) -> None:
         "link_down": write(tmp_path / "down.json", [0.1, 0.7, 0.1, 0.7]),
         "vehicle_only": write(tmp_path / "v.json", [0.7, 0.7, 0.7, 3.0]),
     }
-    rows = compare(preds, gt, resamples=200)
+    rows = compare(match_runs(preds, gt), resamples=200)
     assert set(rows) == {"link_down", "vehicle_only"}
     for row in rows.values():
         assert row["drive"]["groups"] == 8 and row["intersection"]["groups"] == 4
