@@ -71,6 +71,16 @@ class DecoderConfig(Strict):
     )
 
 
+class OneToManyConfig(Strict):
+    """Hybrid matching (H-DETR; MapTRv2's one-to-many): a training-only group of ``instances``
+    extra queries, matched one-to-one against every GT repeated ``repeats`` times, its losses
+    times ``weight`` added; each GT then teaches several queries per step instead of one."""
+
+    instances: int = Field(0, ge=0, description="extra training-only instance queries (0: off)")
+    repeats: int = Field(3, ge=1, description="copies of each GT element the extra group is matched to")
+    weight: float = Field(1.0, ge=0)
+
+
 class LossConfig(Strict):
     cls: float = 2.0
     pts: float = 5.0
@@ -86,6 +96,7 @@ class LossConfig(Strict):
     rsu_relevance: float = Field(
         0.5, ge=0, description="BCE teaching the RSU confidence channel where map elements are (0: off)"
     )
+    one_to_many: OneToManyConfig = OneToManyConfig()
     rsu_lines: float = Field(
         1.0,
         ge=0,

@@ -69,7 +69,7 @@ class V2IHD(nn.Module):
         self.fusion = UncertaintyFusion(c)
         blocks = cfg.bev_encoder.blocks
         self.bev_encoder = BevEncoder(c, blocks) if blocks > 0 else nn.Identity()
-        self.decoder = MapDecoder(cfg.decoder, c)
+        self.decoder = MapDecoder(cfg.decoder, c, extra_instances=cfg.loss.one_to_many.instances)
         # dense auxiliary supervision of the fused BEV (as MapTRv2): where each class's lines are
         self.seg_head = nn.Conv2d(c, 3, 1)
         # the same for the RSU's own BEV over its whole grid, read from the message (training only)

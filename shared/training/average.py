@@ -5,7 +5,9 @@ often scores above each of them ("model soups", Wortsman et al. 2022): it averag
 noise each short run picked up from its own 3200 samples. Only networks of one architecture
 can be averaged; the first file's config and metadata describe the result, which also records
 its sources. Float tensors (weights, BatchNorm statistics) are averaged; integer ones
-(BatchNorm's batch counters) come from the first file.
+(BatchNorm's batch counters) come from the first file. An average is a file to run, not to go
+on training, so the training-only one-to-many query group (loss.one_to_many) is left out of it
+and of its config; a run started from it with the group seeds a fresh one.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from pathlib import Path
 
 import torch
 
+from shared.model.config import OneToManyConfig
+from shared.model.decoder import TRAINING_ONLY
 from shared.training.checkpoint import FORMAT, CheckpointError, config_of, read, save_atomic
 
 
@@ -29,13 +33,18 @@ def source(path: Path, payload: dict) -> dict:
     return {"checkpoint": str(path), **{k: meta[k] for k in ("command", "steps", "init_from") if k in meta}}
 
 
+def inference_weights(payload: dict) -> dict[str, torch.Tensor]:
+    """A checkpoint's weights without those only training uses."""
+    return {k: v for k, v in payload["model"].items() if not k.startswith(TRAINING_ONLY)}
+
+
 def average_state(paths: list[Path]) -> tuple[dict, dict[str, torch.Tensor], list[dict]]:
     """-> (the first file's payload, the averaged state dict, each file's ``source``). A
     CheckpointError names the file and what differs when the files are not one architecture."""
     if len(paths) < 2:
         raise CheckpointError(f"averaging needs at least two checkpoints, got {len(paths)}")
     first = read(paths[0])
-    arch, state = architecture(paths[0], first), first["model"]
+    arch, state = architecture(paths[0], first), inference_weights(first)
     total = {k: v.double() for k, v in state.items() if v.is_floating_point()}
     sources = [source(paths[0], first)]
     for path in paths[1:]:
@@ -47,7 +56,7 @@ def average_state(paths: list[Path]) -> tuple[dict, dict[str, torch.Tensor], lis
             raise CheckpointError(
                 f"{path}: another network than {paths[0]} (its model config differs in {', '.join(differ)})"
             )
-        other = payload["model"]
+        other = inference_weights(payload)
         if other.keys() != state.keys():
             missing = sorted(state.keys() ^ other.keys())[0]
             raise CheckpointError(f"{path}: weight {missing!r} is in one file and not the other")
@@ -66,6 +75,9 @@ def average_checkpoints(paths: list[Path], out: Path, command: str) -> Path:
     """Write the average of ``paths`` to ``out`` (atomically), in the shipped form."""
     first, averaged, sources = average_state(paths)
     meta = {"command": command, "averaged_from": sources}
-    payload = {"format": FORMAT, "version": first.get("version", 1), "config": first["config"]}
+    config = dict(first["config"])
+    if "loss" in config:  # the group's weights were left out (inference_weights)
+        config["loss"] = {**config["loss"], "one_to_many": OneToManyConfig().model_dump(mode="json")}
+    payload = {"format": FORMAT, "version": first.get("version", 1), "config": config}
     save_atomic({**payload, "model": averaged, "meta": meta}, out)
     return out

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
 from shared.model.config import ModelConfig
+from shared.model.decoder import TRAINING_ONLY
 from shared.model.inputs import BATCH_TENSORS, collate
 from shared.model.losses import SetCriterion
 from shared.model.matcher import HungarianMatcher
@@ -112,9 +113,29 @@ def rsu_lines_loss(out: dict, targets: list[dict], pos_weight: float) -> Tensor:
     return F.binary_cross_entropy_with_logits(out["rsu_lines"], mask, pos_weight=weight)
 
 
+def repeated_targets(targets: list[dict], repeats: int) -> list[dict]:
+    """Each item's GT elements (labels, points, closed) repeated ``repeats`` times, for the
+    one-to-many group (OneToManyConfig)."""
+    keys = ("labels", "points", "closed")
+    return [{k: t[k].repeat(repeats, *([1] * (t[k].dim() - 1))) for k in keys} for t in targets]
+
+
+def one_to_many_loss(
+    criterion: SetCriterion, outputs: list[dict], targets: list[dict], repeats: int
+) -> Tensor:
+    """The criterion's total over every layer of the training-only query group, against the
+    repeated GT; normalized by the repeated GT count, as the one-to-one loss is by its own."""
+    layers = [{"pred_logits": o["o2m_logits"], "pred_points": o["o2m_points"]} for o in outputs]
+    return criterion({**layers[-1], "aux_outputs": layers[:-1]}, repeated_targets(targets, repeats))["loss"]
+
+
 def total_loss(cfg: ModelConfig, criterion: SetCriterion, outputs: list[dict], targets: list[dict]) -> dict:
     last = outputs[-1]
     losses = criterion({**last, "aux_outputs": outputs[:-1]}, targets)
+    o2m = cfg.loss.one_to_many
+    if o2m.weight > 0 and "o2m_logits" in last:
+        losses["loss_o2m"] = o2m.weight * one_to_many_loss(criterion, outputs, targets, o2m.repeats)
+        losses["loss"] = losses["loss"] + losses["loss_o2m"]
     if cfg.loss.seg > 0:
         losses["loss_seg"] = cfg.loss.seg * bev_seg_loss(last["bev_seg"], targets, cfg.loss.seg_pos_weight)
         losses["loss"] = losses["loss"] + losses["loss_seg"]
@@ -199,9 +220,15 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
         raise CheckpointError(f"{path}: --init checkpoint's {misfit[:3]} do not fit this network's shapes")
     missing, unexpected = model.load_state_dict(payload["model"], strict=False)  # judged just below
     grown = {m for k in added for m in GROWN_MODULES.get(k, (k,))}
-    stray = [k for k in missing if k.split(".")[0] not in grown] + list(unexpected)
+    # a one-to-many query group (loss.one_to_many) is training-only: it may start fresh, and an
+    # --init file's group is dropped when this run has none
+    fresh = {k for k in missing if k.startswith(TRAINING_ONLY)}
+    unexpected = [k for k in unexpected if not k.startswith(TRAINING_ONLY)]
+    stray = [k for k in missing if k.split(".")[0] not in grown and k not in fresh] + unexpected
     if stray:
         raise CheckpointError(f"{path}: --init checkpoint does not fit this network (e.g. {stray[:3]})")
+    if fresh:
+        model.decoder.seed_extra_instances()
     meta = payload.get("meta", {})
     before = meta.get("init_from", [])
     this = {"checkpoint": str(path), "command": meta.get("command", ""), "steps": meta.get("steps")}
@@ -318,6 +345,7 @@ def train(
                     "loss_seg",
                     "loss_rsu",
                     "loss_rsu_lines",
+                    "loss_o2m",
                 )
                 if k in losses
             }
