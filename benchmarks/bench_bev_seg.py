@@ -1,9 +1,14 @@
-"""Does the fused BEV know where the lines are? The auxiliary line-mask head, against a constant.
+"""Does each BEV know where the lines are? The line-mask heads, against a constant and by blur.
 
-For a checkpoint on a val split: the head's BCE against the best constant prediction per class
-(the class's positive rate, same pos_weight), and the mean probability it gives to GT line
-cells and to all other cells. A head no better than the constant means the BEV features do not
-localize the markings, whatever the decoder makes of them.
+Two heads read the BEV features the decoder is given or built from: the fused BEV's line head
+(``bev_seg``, on the ego grid) and, for a model with one, the RSU line head on the RSU's own BEV
+over its whole grid (``rsu_lines``, the message before any link). For a checkpoint on a val
+split, per class: the head's BCE against the best constant (the class's positive rate, same
+pos_weight); the mean probability on GT line cells, on cells near a line (1 to 3 cells away:
+a blurred head puts its mass there) and elsewhere; and the IoU of the cells above 0.5 with the
+line cells. A head no better than the constant means the features do not localize the
+markings, whatever the decoder makes of them; a high "near" probability means they do, only
+not to the cell.
 
     python -m benchmarks.bench_bev_seg --checkpoint checkpoints/tiny-vi.pt --data data/tiny [--mode vi]
 """
@@ -15,6 +20,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from torch import Tensor
 from torch.utils.data import DataLoader, Subset
 
 from benchmarks.common import record
@@ -25,9 +31,68 @@ from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
 from shared.training.train import forward_batch
 
+NEAR_CELLS = 3  # "near a line": within this many cells of one (Chebyshev), but not on it
 
-def bce(logits: torch.Tensor, target: torch.Tensor, pos_weight: float) -> float:
+
+def bce(logits: Tensor, target: Tensor, pos_weight: float) -> float:
     return float(F.binary_cross_entropy_with_logits(logits, target, pos_weight=torch.tensor(pos_weight)))
+
+
+def dilate(mask: Tensor, cells: int) -> Tensor:
+    """(S, H, W) bool -> the cells within ``cells`` of a true one (a square neighbourhood)."""
+    return F.max_pool2d(mask[:, None].float(), 2 * cells + 1, stride=1, padding=cells)[:, 0] > 0
+
+
+def mean_where(prob: Tensor, where: Tensor) -> float | None:
+    return round(float(prob[where].mean()), 3) if bool(where.any()) else None
+
+
+def class_rows(logits: Tensor, masks: Tensor, pos_weight: float) -> dict[str, dict]:
+    """logits, masks (S, K, H, W) -> per class: positive rate, BCE and the constant's, the mean
+    probability on / near / off the lines, and IoU at 0.5."""
+    rows = {}
+    for cls in CLASSES:
+        zk, mk = logits[:, cls.index], masks[:, cls.index]
+        rate = float(mk.mean())
+        constant = torch.full_like(
+            zk, torch.logit(torch.tensor(pos_weight * rate / (pos_weight * rate + 1 - rate)))
+        )
+        prob, on = zk.sigmoid(), mk > 0.5
+        near = dilate(on, NEAR_CELLS) & ~on
+        far = ~(on | near)
+        hit = prob > 0.5
+
+        union = int((hit | on).sum())
+        rows[cls.value] = {
+            "positive_rate": round(rate, 4),
+            "bce": round(bce(zk, mk, pos_weight), 4),
+            "bce_constant": round(bce(constant, mk, pos_weight), 4),
+            "p_on_lines": mean_where(prob, on),
+            "p_near_lines": mean_where(prob, near),
+            "p_elsewhere": mean_where(prob, far),
+            "iou_at_0.5": round(int((hit & on).sum()) / union, 3) if union else None,
+        }
+    return rows
+
+
+def collect(model, view, limit: int) -> dict[str, tuple[Tensor, Tensor]]:
+    """-> {"fused": (logits, masks) on the ego grid, "rsu": (logits, masks) on the RSU grid, for the
+    samples with roadside images, when the model has an RSU line head}."""
+    loader = DataLoader(Subset(view, range(min(limit, len(view)))), batch_size=4, collate_fn=collate)
+    out: dict[str, tuple[list, list]] = {"fused": ([], []), "rsu": ([], [])}
+    with torch.no_grad():
+        for batch in loader:
+            last = forward_batch(model, batch)[-1]
+            targets = batch["targets"]
+            out["fused"][0].append(last["bev_seg"])
+            out["fused"][1].append(torch.stack([t["bev_mask"] for t in targets]))
+            if model.rsu_line_head is not None and "rsu_index" in last:
+                idx = last["rsu_index"]  # the items with roadside images
+                keys = ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask")
+                message = model.encode_rsu(*(batch[k][idx] for k in keys))  # (Bp, C'+1, Hr, Wr)
+                out["rsu"][0].append(model.rsu_lines(message))
+                out["rsu"][1].append(torch.stack([targets[int(i)]["rsu_lines"] for i in idx]))
+    return {k: (torch.cat(z), torch.cat(m)) for k, (z, m) in out.items() if z}
 
 
 def main() -> None:
@@ -41,36 +106,20 @@ def main() -> None:
     model, _ = load_model(args.checkpoint)
     pos_weight = model.cfg.loss.seg_pos_weight
     view = MapDataset(V2IDataset(args.data, split="val"), model.cfg, args.mode, augment=False)
-    loader = DataLoader(Subset(view, range(min(args.limit, len(view)))), batch_size=4, collate_fn=collate)
-    logits, masks = [], []
-    with torch.no_grad():
-        for batch in loader:
-            logits.append(forward_batch(model, batch)[-1]["bev_seg"])
-            masks.append(torch.stack([t["bev_mask"] for t in batch["targets"]]))
-    z, m = torch.cat(logits), torch.cat(masks)  # (S, K, He, We)
-    rows = {}
-    for cls in CLASSES:
-        zk, mk = z[:, cls.index], m[:, cls.index]
-        rate = float(mk.mean())
-        constant = torch.full_like(
-            zk, torch.logit(torch.tensor(pos_weight * rate / (pos_weight * rate + 1 - rate)))
-        )
-        prob, on = zk.sigmoid(), mk > 0
-        rows[cls.value] = {
-            "positive_rate": round(rate, 4),
-            "bce": round(bce(zk, mk, pos_weight), 4),
-            "bce_constant": round(bce(constant, mk, pos_weight), 4),
-            "p_on_lines": round(float(prob[on].mean()), 3) if bool(on.any()) else None,
-            "p_elsewhere": round(float(prob[~on].mean()), 3),
-        }
-        r = rows[cls.value]
-        print(
-            f"{cls.value:<14} BCE {r['bce']:.3f} (constant {r['bce_constant']:.3f})  "
-            f"p on lines {r['p_on_lines']}  elsewhere {r['p_elsewhere']}"
-        )
+    heads = {}
+    for head, (logits, masks) in collect(model, view, args.limit).items():
+        heads[head] = {"samples": len(logits), "classes": class_rows(logits, masks, pos_weight)}
+        for cls, r in heads[head]["classes"].items():
+            print(
+                f"{head:<6} {cls:<14} BCE {r['bce']:.3f} (constant {r['bce_constant']:.3f})  p on lines "
+                f"{r['p_on_lines']}  near {r['p_near_lines']}  elsewhere {r['p_elsewhere']}  "
+                f"IoU {r['iou_at_0.5']}"
+            )
     name = args.record or f"bev_seg_{args.checkpoint.stem}_{args.mode}"
+    result = {"checkpoint": str(args.checkpoint), "mode": args.mode, "near_cells": NEAR_CELLS, "heads": heads}
+    # the fused head's rows stay where earlier files had them, for comparison across stages
     path = record(
-        name, {"checkpoint": str(args.checkpoint), "mode": args.mode, "samples": len(z), "classes": rows}
+        name, {**result, "samples": heads["fused"]["samples"], "classes": heads["fused"]["classes"]}
     )
     print(f"recorded {path}")
 
