@@ -7,8 +7,9 @@ matched once. Then V&I against each of the other two with the paired bootstrap o
 held-out claim is about; a val split has only a handful), and all three by how far ahead of the
 ego the RSU grid's centre lies (the intersection's centre, for generated data): approaching,
 near, in and past the intersection. The written files give ``v2i evaluate``'s own mAP to 1e-4.
+``--memory DECAY`` runs all three with the map memory (``v2i evaluate --memory``).
 
-    python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000]
+    python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000] [--memory 0.8]
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from benchmarks.common import record
 from shared.data.loader import V2IDataset
+from shared.map_memory import MapMemoryConfig
 from shared.metrics.bootstrap import DRIVE, bootstrap
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameMatches, match_frames, pooled_ap, summarize
 from shared.metrics.score import load_frames
@@ -104,15 +106,19 @@ def main() -> None:
     parser.add_argument("--data", type=Path, nargs="+", default=[Path("data/tiny")])
     parser.add_argument("--resamples", type=int, default=1000)
     parser.add_argument("--record", default="gap", help="results/<name>.json to write")
+    parser.add_argument(
+        "--memory", type=float, metavar="DECAY", help="with the map memory (shared/map_memory.py)"
+    )
     args = parser.parse_args()
     files = {"vi": args.vi, "v": args.v}
+    memory = MapMemoryConfig(decay=args.memory) if args.memory is not None else None
     sets = {}
     with tempfile.TemporaryDirectory() as tmp:
         for data in args.data:
             preds = {}
             for run, (file, mode) in RUNS.items():
                 out = Path(tmp) / data.name / run
-                run_evaluation(files[file], data, mode, out, pictures=0, progress=False)
+                run_evaluation(files[file], data, mode, out, pictures=0, progress=False, memory=memory)
                 preds[run] = out / "predictions.json"
             matches = match_runs(preds, Path(tmp) / data.name / "vi" / "gt.json")
             sets[str(data)] = compare(matches, args.resamples)
@@ -135,6 +141,7 @@ def main() -> None:
             "checkpoints": {k: str(v) for k, v in files.items()},
             "resamples": args.resamples,
             "thresholds": list(DEFAULT_THRESHOLDS),
+            "memory": memory.model_dump(mode="json") if memory is not None else None,
             "sets": sets,
         },
     )

@@ -54,6 +54,7 @@ class VehicleSpec(NodeSpec):
     use_rsu: bool = True
     deadline_ms: float = 300.0
     staleness_ms: float = 600.0
+    memory: float | None = Field(None, description="the map memory's decay (v2i vehicle --memory)")
 
 
 class Scenario(Strict):
@@ -116,6 +117,8 @@ def vehicle_command(v: VehicleSpec, common: list[object], out: Path) -> list[str
     flags: list[object] = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
     if not v.use_rsu:
         flags.append("--no-rsu")
+    if v.memory is not None:
+        flags += ["--memory", v.memory]
     return cli("vehicle", *common, "--sequence", v.sequence, *flags, *v.compute_options(), "--out", out)
 
 

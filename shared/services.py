@@ -78,9 +78,17 @@ def cmd_rsu(args: argparse.Namespace) -> int:
 
 def vehicle_config(args: argparse.Namespace) -> BaseModel:
     """The VehicleConfig of a ``v2i vehicle`` command line (raises ValidationError on bad values)."""
+    from shared.map_memory import MapMemoryConfig
     from vehicle_client.config import VehicleConfig
 
-    return config_from(VehicleConfig, args, use_rsu=not args.no_rsu, link_stamps=not args.ignore_link_stamps)
+    memory = (
+        None
+        if args.memory_decay is None
+        else MapMemoryConfig(decay=args.memory_decay, merge_m=args.memory_merge_m)
+    )
+    return config_from(
+        VehicleConfig, args, use_rsu=not args.no_rsu, link_stamps=not args.ignore_link_stamps, memory=memory
+    )
 
 
 def cmd_vehicle(args: argparse.Namespace) -> int:
@@ -91,7 +99,13 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     try:
         config = vehicle_config(args)
     except ValidationError as exc:
-        names = options(VehicleConfig, use_rsu="--no-rsu", link_stamps="--ignore-link-stamps")
+        names = options(
+            VehicleConfig,
+            use_rsu="--no-rsu",
+            link_stamps="--ignore-link-stamps",
+            decay="--memory",
+            merge_m="--memory-merge-m",
+        )
         return fail(validation_message(exc, "v2i vehicle", names))
     try:
         report = run_vehicle(config)
@@ -143,6 +157,20 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     veh.add_argument("--deadline-ms", type=float, default=300.0)
     veh.add_argument("--staleness-ms", type=float, default=600.0)
     veh.add_argument("--no-rsu", action="store_true", help="vehicle-only")
+    veh.add_argument(
+        "--memory",
+        dest="memory_decay",
+        type=float,
+        metavar="DECAY",
+        help="carry the drive's earlier predictions into later frames, scores times DECAY a frame",
+    )
+    veh.add_argument(
+        "--memory-merge-m",
+        type=float,
+        default=1.0,
+        metavar="M",
+        help="with --memory: drop a remembered element within M chamfer of a current one of its class",
+    )
     veh.add_argument(
         "--ignore-link-stamps",
         action="store_true",

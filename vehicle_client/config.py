@@ -7,6 +7,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from shared.map_memory import MapMemoryConfig
 from shared.node import NodeConfig
 from shared.viz import SHOW_SCORE
 
@@ -26,3 +27,6 @@ class VehicleConfig(NodeConfig):
     report: Path | None = None
     # the pictures' threshold: about as many elements a frame as the GT has (shared/viz.py says why)
     show_score: float = Field(SHOW_SCORE, ge=0, le=1, description="GeoJSON keeps elements above this score")
+    memory: MapMemoryConfig | None = Field(
+        None, description="carry the drive's earlier predictions into later frames (shared/map_memory.py)"
+    )

@@ -19,6 +19,7 @@ import uvloop
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
+from shared.map_memory import MapMemory
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.report import build_report, format_report
 from shared.model.inputs import front_inputs
@@ -34,11 +35,19 @@ from vehicle_client.outputs import MapWriter
 from vehicle_client.rsu_feed import RsuFeed, RsuFrame
 
 
+def with_remembered(memory: MapMemory, sample: Sample, items: list) -> list:
+    """This frame's (element, score) pairs plus those the map memory carries into it."""
+    own = FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items]))
+    merged = memory.step(sample.ego_pose, own)
+    return list(zip(merged.elements, merged.scores.tolist(), strict=True))
+
+
 class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
         self.ds, self.sequence, self.samples, self.model = load_node(cfg)
         self.grid = self.model.cfg.ego_bev.to_grid()
+        self.memory = MapMemory(cfg.memory, self.grid) if cfg.memory is not None else None
         self.frames: list[dict] = []  # per-frame measurements for the report
         self.preds: list[FrameVectors] = []
         self.gts: list[FrameVectors] = []
@@ -143,6 +152,8 @@ class Vehicle:
         waited_ms = (now_us() - start) / 1e3
         ego, encode_ms = await encoding
         items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, rsu)
+        if self.memory is not None:  # in the worker too: chamfer distances, not loop work
+            items = await loop.run_in_executor(worker, with_remembered, self.memory, sample, items)
         done = now_us()
         self.record(sample, rsu, stale, ego_us, done, waited_ms, encode_ms, decode_ms)
         info = (

@@ -15,6 +15,7 @@ from tqdm import tqdm
 from shared.data.loader import V2IDataset
 from shared.geometry import BevGrid
 from shared.io import write_json_atomic
+from shared.map_memory import MapMemoryConfig, with_memory
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
 from shared.metrics.score import vector_json
 from shared.model.config import Precision
@@ -63,6 +64,7 @@ def run_evaluation(
     codec: CodecSpec | None = None,
     precision: Precision = "fp32",
     seg_rescore: float | None = None,
+    memory: MapMemoryConfig | None = None,
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).
@@ -72,6 +74,7 @@ def run_evaluation(
     precision: "fp32" or "bf16" (V2IHD.set_precision).
     seg_rescore: the power of the BEV line evidence in the scores (shared.model.predict); None:
     the checkpoint's ``decoder.seg_rescore``.
+    memory: carry each drive's earlier predictions forward (shared.map_memory); None: single frames.
     """
     dev = pick_device(device)
     model, meta = load_model(checkpoint, dev)
@@ -89,7 +92,7 @@ def run_evaluation(
         print(note, file=sys.stderr)
     indices = list(range(len(view)))[:limit]
     loader = DataLoader(torch.utils.data.Subset(view, indices), batch_size=4, collate_fn=collate)
-    preds, gts, compute_s = [], [], 0.0
+    preds, compute_s = [], 0.0
     wire_bytes: list[int] = []
 
     def through_codec(message: torch.Tensor) -> torch.Tensor:
@@ -108,14 +111,18 @@ def run_evaluation(
             out = forward_batch(model, batch, through_codec if codec is not None else None)[-1]
             compute_s += time.perf_counter() - start
             preds += frame_vectors(out, batch["tokens"], grid, seg_power)
-    for i in indices:
-        sample = ds[i]
-        gts.append(FrameVectors(sample.token, sample.gt))
+    samples = [ds[i] for i in indices]
+    gts = [FrameVectors(sample.token, sample.gt) for sample in samples]
+    if memory is not None:
+        drives = [(s.sequence, s.frame, s.ego_pose) for s in samples]
+        preds = with_memory(preds, drives, memory, grid)
     metrics = evaluate(preds, gts, thresholds)
     metrics["mode"] = mode
     metrics["checkpoint"] = str(checkpoint)
     metrics["precision"] = precision
     metrics["seg_rescore"] = seg_power
+    if memory is not None:
+        metrics["memory"] = memory.model_dump(mode="json")
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
     if codec is not None:
         metrics["codec"] = codec.model_dump(mode="json")

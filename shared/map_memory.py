@@ -1,0 +1,122 @@
+"""Map memory: a drive's earlier vector maps carried into the current frame with the ego motion.
+
+The decoder sees one frame. On the approach it places the crossings and stop lines ahead well
+(docs/RESULTS.md: 29.8 mAP there) and inside the intersection almost nothing (2.8), although
+it mapped that same ground a few frames before. The memory keeps each frame's own predictions
+in the world frame; at the next frames it moves them into the ego frame with the poses
+(odometry the vehicle has anyway), clips them to the BEV, multiplies their scores by
+``decay`` per frame of age and adds those that no current prediction of the same class already
+covers (chamfer distance under ``merge_m``). Only predictions scoring ``min_score`` or more
+are remembered or cover a remembered one: the top-k tail below it would cost chamfer
+comparisons by the hundred per frame and add almost nothing. Only what the vehicle itself predicted earlier is
+used, never a later frame, so it runs live as it runs in evaluation. Off unless asked for: the
+paper and the chamfer-AP literature score single frames.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.geometry.bev import BevGrid
+from shared.geometry.pose import Pose
+from shared.map_elements import MapElement, clip_elements, transform_elements
+from shared.metrics.chamfer_ap import FrameVectors, chamfer_scores, resample_elements
+
+MERGE_POINTS = 20  # points per element when comparing a remembered element to the current ones
+
+
+class MapMemoryConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    decay: float = Field(0.8, gt=0, lt=1, description="score factor per frame of age")
+    merge_m: float = Field(
+        1.0,
+        ge=0,
+        description="a remembered element within this chamfer (m) of a current one of its class is dropped",
+    )
+    frames: int = Field(10, ge=1, description="how many earlier frames are remembered")
+    min_score: float = Field(
+        0.05, ge=0, lt=1, description="a frame remembers its predictions scoring at least this"
+    )
+
+
+class MapMemory:
+    """One drive's memory: ``step`` each frame in order; ``reset`` when a new drive starts."""
+
+    def __init__(self, cfg: MapMemoryConfig, bev: BevGrid) -> None:
+        self.cfg, self.bev = cfg, bev
+        self.past: deque[tuple[list[MapElement], np.ndarray]] = deque(maxlen=cfg.frames)  # world frame
+
+    def reset(self) -> None:
+        self.past.clear()
+
+    def remembered(self, ego_from_world: Pose) -> tuple[list[MapElement], list[float]]:
+        """The earlier frames' elements in this ego frame, clipped, with their decayed scores."""
+        elements, scores = [], []
+        for age, (world, frame_scores) in enumerate(reversed(self.past), start=1):
+            factor = self.cfg.decay**age
+            for element, score in zip(transform_elements(world, ego_from_world), frame_scores, strict=True):
+                pieces = clip_elements([element], self.bev.x_range, self.bev.y_range)
+                elements += pieces
+                scores += [float(score) * factor] * len(pieces)
+        return elements, scores
+
+    def step(self, world_from_ego: Pose, frame: FrameVectors) -> FrameVectors:
+        """This frame's predictions (ego frame) -> them plus the uncovered remembered ones."""
+        own_scores = np.asarray(frame.scores, dtype=np.float64)
+        carried, carried_scores = self.remembered(world_from_ego.inverse())
+        confident = [
+            e for e, score in zip(frame.elements, own_scores, strict=True) if score >= self.cfg.min_score
+        ]
+        added = self.uncovered(confident, carried, np.asarray(carried_scores))
+        elements = list(frame.elements) + [carried[i] for i in added]
+        scores = np.concatenate([own_scores, np.asarray(carried_scores)[added]])
+        # remember what this frame predicted itself, not what it inherited: ages stay honest; and
+        # only its confident part, which is what can still rank above the next frames' own
+        keep = np.flatnonzero(own_scores >= self.cfg.min_score)
+        world = transform_elements([frame.elements[i] for i in keep], world_from_ego)
+        self.past.append((world, own_scores[keep]))
+        return FrameVectors(frame.token, elements, scores)
+
+    def uncovered(
+        self, current: list[MapElement], carried: list[MapElement], scores: np.ndarray
+    ) -> list[int]:
+        """Indices of the carried elements to add, best score first: those with no confident
+        current element, and no better carried one already added, of their class within merge_m
+        (a current guess scoring 0.001 does not stand in for a remembered element at 0.3)."""
+        if not carried:
+            return []
+        cand = resample_elements(carried, MERGE_POINTS)  # (C, P, 2)
+        cls = np.array([e.cls.index for e in carried])
+        near_current = np.zeros(len(carried), dtype=bool)
+        if current and self.cfg.merge_m > 0:
+            d = -chamfer_scores(cand, resample_elements(current, MERGE_POINTS))  # (C, E)
+            same = cls[:, None] == np.array([e.cls.index for e in current])[None]
+            near_current = (same & (d < self.cfg.merge_m)).any(axis=1)
+        near = (cls[:, None] == cls[None]) & (-chamfer_scores(cand, cand) < self.cfg.merge_m)  # (C, C)
+        added: list[int] = []
+        for i in np.argsort(-scores, kind="stable"):
+            if not near_current[i] and not near[i, added].any():
+                added.append(int(i))
+        return added
+
+
+def with_memory(
+    frames: list[FrameVectors], drives: list[tuple[str, int, Pose]], cfg: MapMemoryConfig, bev: BevGrid
+) -> list[FrameVectors]:
+    """Frames of several drives, in any order, with each frame's (drive, frame index,
+    world_from_ego) -> the same frames, in the same order, with the memory applied: each drive
+    stepped in frame order, the memory reset between drives."""
+    memory = MapMemory(cfg, bev)
+    out = list(frames)
+    current = None
+    for i in sorted(range(len(frames)), key=lambda i: drives[i][:2]):
+        drive, _, world_from_ego = drives[i]
+        if drive != current:
+            memory.reset()
+            current = drive
+        out[i] = memory.step(world_from_ego, frames[i])
+    return out
