@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_sparse --drive --record sparse-drive
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --record gap-tiny
+	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --memory 0.8 --record gap-memory-tiny
 	$(BIN)/python -m benchmarks.bench_coverage
 	$(BIN)/python -m benchmarks.bench_resolution
 	$(BIN)/python -m benchmarks.bench_bev_seg
