@@ -90,6 +90,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.out.suffix == ".json":
         (out_dir / "metrics.json").replace(args.out)
     print(format_table(metrics))
+    if memory is not None:
+        print(
+            f"with the map memory (decay {memory.decay}, merge {memory.merge_m} m): "
+            "the drive's earlier predictions included"
+        )
     print(f"vehicle-side compute: {metrics['compute_fps']} frames/s; outputs in {out_dir}")
     return 0
 
