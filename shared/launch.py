@@ -54,7 +54,9 @@ class VehicleSpec(NodeSpec):
     use_rsu: bool = True
     deadline_ms: float = 300.0
     staleness_ms: float = 600.0
-    memory: float | None = Field(None, description="the map memory's decay (v2i vehicle --memory)")
+    memory: float | None = Field(
+        None, gt=0, lt=1, description="the map memory's decay (v2i vehicle --memory)"
+    )
 
 
 class Scenario(Strict):

@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.geometry.bev import BevGrid
 from shared.geometry.pose import Pose
-from shared.map_elements import MapElement, clip_elements, transform_elements
+from shared.map_elements import MapElement, clip_elements
 from shared.metrics.chamfer_ap import FrameVectors, chamfer_scores, resample_elements
 
 MERGE_POINTS = 20  # points per element when comparing a remembered element to the current ones
@@ -44,31 +44,43 @@ class MapMemoryConfig(BaseModel):
     )
 
 
+def to_world(element: MapElement, world_from_ego: Pose) -> MapElement:
+    """An ego-frame element on its ground plane (z = 0) -> its 3-D world points."""
+    ground = np.column_stack([element.points[:, :2], np.zeros(len(element.points))])
+    return MapElement(element.cls, world_from_ego.transform_points(ground))
+
+
 class MapMemory:
     """One drive's memory: ``step`` each frame in order; ``reset`` when a new drive starts."""
 
     def __init__(self, cfg: MapMemoryConfig, bev: BevGrid) -> None:
         self.cfg, self.bev = cfg, bev
-        self.past: deque[tuple[list[MapElement], np.ndarray]] = deque(maxlen=cfg.frames)  # world frame
+        # (frame index, elements with 3-D world points, scores) of the remembered frames
+        self.past: deque[tuple[int, list[MapElement], np.ndarray]] = deque(maxlen=cfg.frames)
 
     def reset(self) -> None:
         self.past.clear()
 
-    def remembered(self, ego_from_world: Pose) -> tuple[list[MapElement], list[float]]:
-        """The earlier frames' elements in this ego frame, clipped, with their decayed scores."""
+    def remembered(self, ego_from_world: Pose, index: int) -> tuple[list[MapElement], list[float]]:
+        """The earlier frames' elements in frame ``index``'s ego frame, clipped, with their scores
+        decayed by their age in frames (a dropped frame still ages them)."""
         elements, scores = [], []
-        for age, (world, frame_scores) in enumerate(reversed(self.past), start=1):
+        for then, world, frame_scores in self.past:
+            age = index - then
+            if not 0 < age <= self.cfg.frames:
+                continue
             factor = self.cfg.decay**age
-            for element, score in zip(transform_elements(world, ego_from_world), frame_scores, strict=True):
-                pieces = clip_elements([element], self.bev.x_range, self.bev.y_range)
+            for element, score in zip(world, frame_scores, strict=True):
+                ego = MapElement(element.cls, ego_from_world.transform_points(element.points)[:, :2])
+                pieces = clip_elements([ego], self.bev.x_range, self.bev.y_range)
                 elements += pieces
                 scores += [float(score) * factor] * len(pieces)
         return elements, scores
 
-    def step(self, world_from_ego: Pose, frame: FrameVectors) -> FrameVectors:
-        """This frame's predictions (ego frame) -> them plus the uncovered remembered ones."""
+    def step(self, world_from_ego: Pose, frame: FrameVectors, index: int) -> FrameVectors:
+        """Frame ``index``'s predictions (ego frame) -> them plus the uncovered remembered ones."""
         own_scores = np.asarray(frame.scores, dtype=np.float64)
-        carried, carried_scores = self.remembered(world_from_ego.inverse())
+        carried, carried_scores = self.remembered(world_from_ego.inverse(), index)
         confident = [
             e for e, score in zip(frame.elements, own_scores, strict=True) if score >= self.cfg.min_score
         ]
@@ -78,8 +90,9 @@ class MapMemory:
         # remember what this frame predicted itself, not what it inherited: ages stay honest; and
         # only its confident part, which is what can still rank above the next frames' own
         keep = np.flatnonzero(own_scores >= self.cfg.min_score)
-        world = transform_elements([frame.elements[i] for i in keep], world_from_ego)
-        self.past.append((world, own_scores[keep]))
+        # the ground points in 3-D: a pitched or rolled ego pose puts them off the world's z = 0
+        world = [to_world(frame.elements[i], world_from_ego) for i in keep]
+        self.past.append((index, world, own_scores[keep]))
         return FrameVectors(frame.token, elements, scores)
 
     def uncovered(
@@ -119,5 +132,5 @@ def with_memory(
         if drive != current:
             memory.reset()
             current = drive
-        out[i] = memory.step(world_from_ego, frames[i])
+        out[i] = memory.step(world_from_ego, frames[i], drives[i][1])
     return out

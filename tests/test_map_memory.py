@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from shared.cli import build_parser, main
 from shared.data.loader import V2IDataset
@@ -36,31 +37,43 @@ def stop_line_seen_from(x: float) -> MapElement:
 
 def test_a_frame_that_misses_an_element_inherits_it_moved_and_decayed() -> None:
     memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0), BEV)
-    first = memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])))
+    first = memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
     assert len(first.elements) == 1  # nothing remembered yet
-    second = memory.step(ego_at(10.0), FrameVectors("f1", [], np.zeros(0)))
+    second = memory.step(ego_at(10.0), FrameVectors("f1", [], np.zeros(0)), 1)
     (carried,) = second.elements
     np.testing.assert_allclose(carried.points, stop_line_seen_from(10.0).points, atol=1e-9)
     assert carried.cls.value == "stop_line" and second.scores[0] == pytest.approx(0.4)
     # two frames on it is 0.8 * 0.5**2, and once it lies behind the BEV's rear edge it is gone
-    third = memory.step(ego_at(20.0), FrameVectors("f2", [], np.zeros(0)))
+    third = memory.step(ego_at(20.0), FrameVectors("f2", [], np.zeros(0)), 2)
     assert third.scores.tolist() == pytest.approx([0.2])
-    memory.step(ego_at(60.0), FrameVectors("f3", [], np.zeros(0)))
-    assert memory.step(ego_at(60.0), FrameVectors("f4", [], np.zeros(0))).elements == []
+    memory.step(ego_at(60.0), FrameVectors("f3", [], np.zeros(0)), 3)
+    assert memory.step(ego_at(60.0), FrameVectors("f4", [], np.zeros(0)), 4).elements == []
+
+
+def test_ages_count_frames_not_steps_and_a_pitched_pose_keeps_the_ground() -> None:
+    memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0), BEV)
+    memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
+    (score,) = memory.step(ego_at(10.0), FrameVectors("f3", [], np.zeros(0)), 3).scores  # f1, f2 dropped
+    assert score == pytest.approx(0.8 * 0.5**3)
+    pitched = Pose.from_xyz_ypr(3.0, 1.0, 5.0, 0.3, pitch=0.05, roll=0.02)
+    memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0), BEV)
+    memory.step(pitched, FrameVectors("f0", [stop_line_seen_from(10.0)], np.array([0.8])), 0)
+    (carried,) = memory.step(pitched, FrameVectors("f1", [], np.zeros(0)), 1).elements
+    np.testing.assert_allclose(carried.points, stop_line_seen_from(10.0).points, atol=1e-9)
 
 
 def test_what_the_frame_already_predicts_is_not_added_twice() -> None:
     memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0), BEV)
-    memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])))
+    memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
     near = MapElement("stop_line", stop_line_seen_from(10.0).points + [0.3, 0.0])  # 0.3 m off
     divider = MapElement("divider", stop_line_seen_from(10.0).points)  # same place, other class
-    merged = memory.step(ego_at(10.0), FrameVectors("f1", [near, divider], np.array([0.6, 0.5])))
+    merged = memory.step(ego_at(10.0), FrameVectors("f1", [near, divider], np.array([0.6, 0.5])), 1)
     assert [e.cls.value for e in merged.elements] == ["stop_line", "divider"]
     assert merged.scores.tolist() == pytest.approx([0.6, 0.5])
     # merge_m 0 keeps every remembered element
     memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=0.0), BEV)
-    memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])))
-    assert len(memory.step(ego_at(10.0), FrameVectors("f1", [near], np.array([0.6]))).elements) == 2
+    memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
+    assert len(memory.step(ego_at(10.0), FrameVectors("f1", [near], np.array([0.6])), 1).elements) == 2
 
 
 def test_with_memory_steps_each_drive_in_frame_order_and_keeps_the_file_order() -> None:
@@ -132,3 +145,5 @@ def test_a_scenario_vehicle_passes_its_memory_on(tmp_path: Path) -> None:
     assert vehicle_config(build_parser().parse_args(argv[3:])).memory == MapMemoryConfig(decay=0.7)
     argv = vehicle_command(VehicleSpec(sequence="s"), common, tmp_path / "vehicle")
     assert vehicle_config(build_parser().parse_args(argv[3:])).memory is None
+    with pytest.raises(ValidationError, match="memory"):  # refused at the scenario, not in the vehicle
+        VehicleSpec(sequence="s", memory=1.5)

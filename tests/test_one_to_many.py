@@ -76,6 +76,10 @@ def test_init_seeds_the_group_from_the_trained_queries_and_drops_it_again(
     assert model.decoder.o2m_instance_embed is not None
     third = train(tiny_cfg(), small_dataset, tmp_path / "c", max_steps=1, init=second, progress=False)
     assert not any(k.startswith("decoder.o2m_instance_embed") for k in read(third)["model"])
+    # a group of another size is seeded afresh, not refused
+    other = load_model_config("tiny", overrides={**TINY, "loss": {"one_to_many": {"instances": 8}}})
+    fourth = train(other, small_dataset, tmp_path / "d", max_steps=1, init=second, progress=False)
+    assert read(fourth)["model"]["decoder.o2m_instance_embed.weight"].shape[0] == 8
 
 
 def test_an_average_leaves_the_training_only_group_out(small_dataset: Path, tmp_path: Path) -> None:

@@ -38,7 +38,7 @@ from vehicle_client.rsu_feed import RsuFeed, RsuFrame
 def with_remembered(memory: MapMemory, sample: Sample, items: list) -> list:
     """This frame's (element, score) pairs plus those the map memory carries into it."""
     own = FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items]))
-    merged = memory.step(sample.ego_pose, own)
+    merged = memory.step(sample.ego_pose, own, sample.frame)
     return list(zip(merged.elements, merged.scores.tolist(), strict=True))
 
 
@@ -153,7 +153,9 @@ class Vehicle:
         ego, encode_ms = await encoding
         items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, rsu)
         if self.memory is not None:  # in the worker too: chamfer distances, not loop work
+            begin = time.perf_counter()
             items = await loop.run_in_executor(worker, with_remembered, self.memory, sample, items)
+            decode_ms += (time.perf_counter() - begin) * 1e3  # part of the vehicle's compute
         done = now_us()
         self.record(sample, rsu, stale, ego_us, done, waited_ms, encode_ms, decode_ms)
         info = (

@@ -115,7 +115,9 @@ def run_evaluation(
     gts = [FrameVectors(sample.token, sample.gt) for sample in samples]
     if memory is not None:
         drives = [(s.sequence, s.frame, s.ego_pose) for s in samples]
+        start = time.perf_counter()
         preds = with_memory(preds, drives, memory, grid)
+        compute_s += time.perf_counter() - start  # the vehicle runs it too
     metrics = evaluate(preds, gts, thresholds)
     metrics["mode"] = mode
     metrics["checkpoint"] = str(checkpoint)

@@ -215,10 +215,16 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     if len(added) + len(changed) < len(differ):
         raise CheckpointError(f"{path}: --init checkpoint is a different network (differs in {differ})")
     ours_state = model.state_dict()
-    misfit = [k for k, v in payload["model"].items() if k in ours_state and ours_state[k].shape != v.shape]
+    # a training-only group of another size is not this run's: it is seeded afresh below
+    state = {
+        k: v
+        for k, v in payload["model"].items()
+        if not (k.startswith(TRAINING_ONLY) and k in ours_state and ours_state[k].shape != v.shape)
+    }
+    misfit = [k for k, v in state.items() if k in ours_state and ours_state[k].shape != v.shape]
     if misfit:
         raise CheckpointError(f"{path}: --init checkpoint's {misfit[:3]} do not fit this network's shapes")
-    missing, unexpected = model.load_state_dict(payload["model"], strict=False)  # judged just below
+    missing, unexpected = model.load_state_dict(state, strict=False)  # judged just below
     grown = {m for k in added for m in GROWN_MODULES.get(k, (k,))}
     # a one-to-many query group (loss.one_to_many) is training-only: it may start fresh, and an
     # --init file's group is dropped when this run has none
