@@ -100,22 +100,28 @@ class MapMemory:
     ) -> list[int]:
         """Indices of the carried elements to add, best score first: those with no confident
         current element, and no better carried one already added, of their class within merge_m
-        (a current guess scoring 0.001 does not stand in for a remembered element at 0.3)."""
-        if not carried:
-            return []
-        cand = resample_elements(carried, MERGE_POINTS)  # (C, P, 2)
-        cls = np.array([e.cls.index for e in carried])
-        near_current = np.zeros(len(carried), dtype=bool)
-        if current and self.cfg.merge_m > 0:
-            d = -chamfer_scores(cand, resample_elements(current, MERGE_POINTS))  # (C, E)
-            same = cls[:, None] == np.array([e.cls.index for e in current])[None]
-            near_current = (same & (d < self.cfg.merge_m)).any(axis=1)
-        near = (cls[:, None] == cls[None]) & (-chamfer_scores(cand, cand) < self.cfg.merge_m)  # (C, C)
+        (a current guess scoring 0.001 does not stand in for a remembered element at 0.3).
+        Compared class by class: elements of different classes never cover each other."""
         added: list[int] = []
-        for i in np.argsort(-scores, kind="stable"):
-            if not near_current[i] and not near[i, added].any():
-                added.append(int(i))
-        return added
+        for cls in {e.cls for e in carried}:
+            mine = np.array([i for i, e in enumerate(carried) if e.cls == cls])
+            mine = mine[np.argsort(-scores[mine], kind="stable")]  # best first
+            if self.cfg.merge_m == 0:
+                added += mine.tolist()
+                continue
+            cand = resample_elements([carried[i] for i in mine], MERGE_POINTS)  # (C, P, 2)
+            theirs = [e for e in current if e.cls == cls]
+            covered = np.zeros(len(mine), dtype=bool)
+            if theirs:
+                d = -chamfer_scores(cand, resample_elements(theirs, MERGE_POINTS))  # (C, E)
+                covered = (d < self.cfg.merge_m).any(axis=1)
+            near = -chamfer_scores(cand, cand) < self.cfg.merge_m  # (C, C)
+            kept: list[int] = []
+            for j in range(len(mine)):
+                if not covered[j] and not near[j, kept].any():
+                    kept.append(j)
+            added += mine[kept].tolist()
+        return sorted(added, key=lambda i: -scores[i])
 
 
 def with_memory(
