@@ -82,16 +82,13 @@ def collect(model, view, limit: int) -> dict[str, tuple[Tensor, Tensor]]:
     out: dict[str, tuple[list, list]] = {"fused": ([], []), "rsu": ([], [])}
     with torch.no_grad():
         for batch in loader:
-            last = forward_batch(model, batch)[-1]
+            last = forward_batch(model, batch, rsu_lines=True)[-1]
             targets = batch["targets"]
             out["fused"][0].append(last["bev_seg"])
             out["fused"][1].append(torch.stack([t["bev_mask"] for t in targets]))
-            if model.rsu_line_head is not None and "rsu_index" in last:
-                idx = last["rsu_index"]  # the items with roadside images
-                keys = ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask")
-                message = model.encode_rsu(*(batch[k][idx] for k in keys))  # (Bp, C'+1, Hr, Wr)
-                out["rsu"][0].append(model.rsu_lines(message))
-                out["rsu"][1].append(torch.stack([targets[int(i)]["rsu_lines"] for i in idx]))
+            if "rsu_lines" in last:  # (Bp, K, Hr, Wr) for the items with roadside images
+                out["rsu"][0].append(last["rsu_lines"])
+                out["rsu"][1].append(torch.stack([targets[int(i)]["rsu_lines"] for i in last["rsu_index"]]))
     return {k: (torch.cat(z), torch.cat(m)) for k, (z, m) in out.items() if z}
 
 

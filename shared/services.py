@@ -76,18 +76,47 @@ def cmd_rsu(args: argparse.Namespace) -> int:
     return 0
 
 
+# the map memory's fields -> the options that set them, for `v2i evaluate` and `v2i vehicle`
+MEMORY_OPTIONS = {"decay": "--memory", "merge_m": "--memory-merge-m"}
+
+
+def add_memory_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--memory",
+        dest="memory_decay",
+        type=float,
+        metavar="DECAY",
+        help="carry the drive's earlier predictions into later frames with the ego motion, scores "
+        "times DECAY per frame (shared/map_memory.py; e.g. 0.8; default: single frames, as papers score)",
+    )
+    p.add_argument(
+        "--memory-merge-m",
+        type=float,
+        default=1.0,
+        metavar="M",
+        help="with --memory: drop a remembered element within M chamfer of a current one of its class",
+    )
+
+
+def memory_from(args: argparse.Namespace) -> BaseModel | None:
+    """The MapMemoryConfig of ``add_memory_options`` (None without --memory; raises ValidationError)."""
+    from shared.map_memory import MapMemoryConfig
+
+    if args.memory_decay is None:
+        return None
+    return MapMemoryConfig(decay=args.memory_decay, merge_m=args.memory_merge_m)
+
+
 def vehicle_config(args: argparse.Namespace) -> BaseModel:
     """The VehicleConfig of a ``v2i vehicle`` command line (raises ValidationError on bad values)."""
-    from shared.map_memory import MapMemoryConfig
     from vehicle_client.config import VehicleConfig
 
-    memory = (
-        None
-        if args.memory_decay is None
-        else MapMemoryConfig(decay=args.memory_decay, merge_m=args.memory_merge_m)
-    )
     return config_from(
-        VehicleConfig, args, use_rsu=not args.no_rsu, link_stamps=not args.ignore_link_stamps, memory=memory
+        VehicleConfig,
+        args,
+        use_rsu=not args.no_rsu,
+        link_stamps=not args.ignore_link_stamps,
+        memory=memory_from(args),
     )
 
 
@@ -100,11 +129,7 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         config = vehicle_config(args)
     except ValidationError as exc:
         names = options(
-            VehicleConfig,
-            use_rsu="--no-rsu",
-            link_stamps="--ignore-link-stamps",
-            decay="--memory",
-            merge_m="--memory-merge-m",
+            VehicleConfig, use_rsu="--no-rsu", link_stamps="--ignore-link-stamps", **MEMORY_OPTIONS
         )
         return fail(validation_message(exc, "v2i vehicle", names))
     try:
@@ -157,20 +182,7 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     veh.add_argument("--deadline-ms", type=float, default=300.0)
     veh.add_argument("--staleness-ms", type=float, default=600.0)
     veh.add_argument("--no-rsu", action="store_true", help="vehicle-only")
-    veh.add_argument(
-        "--memory",
-        dest="memory_decay",
-        type=float,
-        metavar="DECAY",
-        help="carry the drive's earlier predictions into later frames, scores times DECAY a frame",
-    )
-    veh.add_argument(
-        "--memory-merge-m",
-        type=float,
-        default=1.0,
-        metavar="M",
-        help="with --memory: drop a remembered element within M chamfer of a current one of its class",
-    )
+    add_memory_options(veh)
     veh.add_argument(
         "--ignore-link-stamps",
         action="store_true",

@@ -14,7 +14,7 @@ from shared.io import validation_message
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
 from shared.metrics.score import format_table
 from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
-from shared.services import options
+from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, options
 from shared.training.checkpoint import CheckpointError
 
 
@@ -59,17 +59,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from shared.map_memory import MapMemoryConfig
     from shared.training.evaluate import run_evaluation
 
     out_dir = args.out.parent if args.out.suffix == ".json" else args.out
-    memory = None
-    if args.memory_decay is not None:
-        try:
-            memory = MapMemoryConfig(decay=args.memory_decay, merge_m=args.memory_merge_m)
-        except ValidationError as exc:
-            names = {"decay": "--memory", "merge_m": "--memory-merge-m"}
-            return fail(validation_message(exc, "v2i evaluate", names))
+    try:
+        memory = memory_from(args)
+    except ValidationError as exc:
+        return fail(validation_message(exc, "v2i evaluate", MEMORY_OPTIONS))
     try:
         metrics = run_evaluation(
             args.checkpoint,
@@ -155,21 +151,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         help="power of the BEV line evidence in the scores (0: class probability alone; "
         "default: the checkpoint's decoder.seg_rescore)",
     )
-    ev.add_argument(
-        "--memory",
-        dest="memory_decay",
-        type=float,
-        metavar="DECAY",
-        help="carry each drive's earlier predictions into later frames with the ego motion, scores "
-        "times DECAY per frame (shared/map_memory.py; e.g. 0.8; default: single frames, as papers score)",
-    )
-    ev.add_argument(
-        "--memory-merge-m",
-        type=float,
-        default=1.0,
-        metavar="M",
-        help="with --memory: drop a remembered element within M chamfer of a current one of its class",
-    )
+    add_memory_options(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     av = subparsers.add_parser(

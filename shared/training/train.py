@@ -49,11 +49,15 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 
 def forward_batch(
-    model: V2IHD, batch: dict, link: Callable[[Tensor], Tensor] | None = None
+    model: V2IHD,
+    batch: dict,
+    link: Callable[[Tensor], Tensor] | None = None,
+    rsu_lines: bool | None = None,
 ) -> list[dict[str, Tensor]]:
     """Both halves on one machine: the RSU half only for the items that have roadside images.
 
     link: what happens to the RSU message on its way (e.g. a codec round trip), (B, C'+1, H, W) in and out.
+    rsu_lines: also run the RSU line head (a model with one); None: in training only.
     """
     present = batch["rsu_present"]
     args = (batch["front"], batch["front_intrinsics"], batch["cam_from_ego"])
@@ -71,7 +75,8 @@ def forward_batch(
     message[idx] = sent
     outputs = model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
     outputs[-1]["rsu_logit"], outputs[-1]["rsu_index"] = part[:, -1], idx  # (Bp, Hr, Wr), (Bp,)
-    if model.training and model.rsu_line_head is not None:  # a training-only head: evaluation skips it
+    wanted = model.training if rsu_lines is None else rsu_lines  # a training-only head: evaluation skips it
+    if wanted and model.rsu_line_head is not None:
         # from the message before the link, so that the cells a sparse link drops are taught too
         outputs[-1]["rsu_lines"] = model.rsu_lines(part)  # (Bp, K, Hr, Wr)
     return outputs
