@@ -23,6 +23,14 @@ def read_text(path: Path, error: type[Exception]) -> str:
         raise error(f"{path}: cannot read ({exc.strerror or exc})") from None
 
 
+def as_created(tmp: str | Path) -> None:
+    """Give a mkstemp file the permissions a plain open() would (0666 less the umask): mkstemp
+    makes it 0600, and renamed into place it would be unreadable to everyone but its writer."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+
+
 def write_text_atomic(path: Path, text: str) -> None:
     """Write via a temporary file in the same folder and rename, so a killed writer never
     leaves half a file and a reader never sees one."""
@@ -32,6 +40,7 @@ def write_text_atomic(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        as_created(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import stat
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from shared.io import write_json_atomic
 from shared.map_elements import MapClass, MapElement, resample
 from shared.metrics.chamfer_ap import (
     FrameVectors,
@@ -18,6 +20,7 @@ from shared.metrics.chamfer_ap import (
     resample_elements,
 )
 from shared.metrics.score import ScoreError, format_table, load_frames, main, score_files, write_metrics
+from shared.training.checkpoint import save_atomic
 from shared.training.evaluate import frames_json
 
 DIV, PED, STOP = MapClass.DIVIDER, MapClass.PED_CROSSING, MapClass.STOP_LINE
@@ -337,3 +340,13 @@ def test_files_keep_what_decides_a_match(tmp_path: Path) -> None:
     assert from_files["classes"]["divider"]["per_threshold"] == {"0.2": 0.0, "0.5": 100.0}
     assert from_files["mAP"] == in_memory["mAP"]
     assert load_frames(paths[0], "prediction")[0].scores.tolist() == [0.123457]
+
+
+def test_atomic_writes_leave_files_as_readable_as_a_plain_write(tmp_path: Path) -> None:
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    write_json_atomic(tmp_path / "m.json", {"a": 1})
+    save_atomic({"a": 1}, tmp_path / "c.pt")
+    mode = stat.S_IMODE(plain.stat().st_mode)
+    assert stat.S_IMODE((tmp_path / "m.json").stat().st_mode) == mode
+    assert stat.S_IMODE((tmp_path / "c.pt").stat().st_mode) == mode

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from pydantic import ValidationError
 
-from shared.io import validation_message
+from shared.io import as_created, validation_message
 from shared.model.config import ModelConfig
 from shared.model.v2i_hd import V2IHD, build_model
 
@@ -32,6 +32,7 @@ def save_atomic(payload: dict, path: Path) -> None:
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        as_created(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
