@@ -25,7 +25,6 @@ from benchmarks.common import record
 from shared.geometry import Pose
 from shared.geometry.pose import camera_from_body_mount
 from shared.model.config import PRECISION_NAMES, ModelConfig, Precision, load_model_config
-from shared.model.predict import decode_predictions
 from shared.model.v2i_hd import V2IHD, build_model
 from shared.training.checkpoint import load_model
 
@@ -91,22 +90,17 @@ def bench(
     model = model.to(device, memory_format=MEMORY_FORMATS[memory_format]).eval()
     model.set_precision(precision)
     x = inputs(cfg, device)
-    grid = cfg.ego_bev.to_grid()
-    power = cfg.decoder.seg_rescore
     with torch.no_grad():
         msg = model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
 
+        heard, alone = torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)
+
         def vehicle() -> None:
-            out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], msg, x["grid_from_ego"])[-1]
-            decode_predictions(
-                out["pred_logits"], out["pred_points"], grid, seg_logits=out["bev_seg"], seg_power=power
-            )
+            outputs = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], msg, x["grid_from_ego"])
+            model.vector_maps(outputs, heard)
 
         def vehicle_only() -> None:
-            out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"])[-1]
-            decode_predictions(
-                out["pred_logits"], out["pred_points"], grid, seg_logits=out["bev_seg"], seg_power=power
-            )
+            model.vector_maps(model(x["front"], x["front_intrinsics"], x["cam_from_ego"]), alone)
 
         def rsu() -> None:
             model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])

@@ -95,10 +95,9 @@ def share(values: list[float]) -> float | None:
 
 
 def score(model: V2IHD, batches: list[dict], gts: list[FrameVectors], link: Callable | None) -> dict:
-    grid, preds = model.cfg.ego_bev.to_grid(), []
+    preds = []
     for batch in batches:
-        out = forward_batch(model, batch, link)[-1]
-        preds += frame_vectors(out, batch["tokens"], grid, model.cfg.decoder.seg_rescore)
+        preds += frame_vectors(model, forward_batch(model, batch, link), batch)
     m = evaluate(preds, gts)
     return {"mAP": round(m["mAP"], 2), "AP": {k: round(v["AP"], 2) for k, v in m["classes"].items()}}
 

@@ -23,7 +23,6 @@ from shared.map_memory import MapMemory
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.report import build_report, format_report
 from shared.model.inputs import front_inputs
-from shared.model.predict import decode_predictions
 from shared.node import load_node
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
 from shared.transport.keys import region_wildcard, rsu_of_key
@@ -67,18 +66,15 @@ class Vehicle:
         start = time.perf_counter()
         with torch.no_grad():
             if rsu is None:
-                out = self.model.decode_map(ego)[-1]
+                outputs = self.model.decode_map(ego)
             else:
                 world_from_grid = rsu.header.world_from_grid.to_pose()
                 grid_from_ego = torch.from_numpy(
                     (world_from_grid.inverse() @ sample.ego_pose).as_matrix()
                 ).float()
                 message = torch.from_numpy(rsu.tensor)[None]
-                out = self.model.decode_map(ego, message, grid_from_ego[None])[-1]
-        power = self.model.cfg.decoder.seg_rescore
-        items = decode_predictions(
-            out["pred_logits"], out["pred_points"], self.grid, seg_logits=out["bev_seg"], seg_power=power
-        )[0]
+                outputs = self.model.decode_map(ego, message, grid_from_ego[None])
+            items = self.model.vector_maps(outputs, torch.tensor([rsu is not None]))[0]
         return items, (time.perf_counter() - start) * 1e3
 
     async def run(self) -> dict:

@@ -71,6 +71,13 @@ class DecoderConfig(Strict):
     )
 
 
+class RescorerConfig(Strict):
+    """Learned pair scores (shared/model/rescorer.py), fitted after training by ``v2i rescore``;
+    off in every preset, so that a network scores by decoder.seg_rescore until one is fitted."""
+
+    hidden: int = Field(0, ge=0, description="width of the rescorer's two hidden layers (0: none)")
+
+
 class OneToManyConfig(Strict):
     """Hybrid matching (H-DETR; MapTRv2's one-to-many): a training-only group of ``instances``
     extra queries, matched one-to-one against every GT repeated ``repeats`` times, its losses
@@ -152,6 +159,7 @@ class ModelConfig(Strict):
     # only: the vehicle never runs it); off by default so that older checkpoints load unchanged
     rsu_line_head: bool = False
     decoder: DecoderConfig = DecoderConfig()
+    rescorer: RescorerConfig = RescorerConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
 
@@ -161,6 +169,10 @@ class ModelConfig(Strict):
             raise ValueError(
                 "decoder.seg_rescore > 0 reads the BEV line head, which loss.seg = 0 leaves untrained: "
                 "set decoder.seg_rescore to 0 or loss.seg above 0"
+            )
+        if self.rescorer.hidden > 0 and self.loss.seg == 0:
+            raise ValueError(
+                "rescorer.hidden > 0 reads the BEV line head, which loss.seg = 0 leaves untrained"
             )
         return self
 

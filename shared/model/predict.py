@@ -4,7 +4,8 @@ A pair's score is its class probability, optionally times the BEV evidence for i
 probability that the network's own BEV line head (``bev_seg``) gives the class along the
 element, to a power (``decoder.seg_rescore``). The decoder's class head sees one pooled feature
 per instance and knows little about where exactly its points lie; the line head sees every cell,
-so an element drawn off its line loses rank against one drawn on it.
+so an element drawn off its line loses rank against one drawn on it. A network with a fitted
+rescorer scores its pairs with that instead (shared/model/rescorer.py, ``V2IHD.pair_scores``).
 """
 
 from __future__ import annotations
@@ -34,22 +35,24 @@ def line_support(seg_logits: Tensor, points: Tensor) -> Tensor:
     return support.transpose(1, 2)
 
 
-def decode_predictions(
-    logits: Tensor,
-    points: Tensor,
-    grid: BevGrid,
-    top_k: int = TOP_K,
-    seg_logits: Tensor | None = None,
-    seg_power: float = 0.0,
-) -> list[list[tuple[MapElement, float]]]:
-    """logits (B, N, K), points (B, N, Nv, 2) normalized -> per batch item [(element, score), ...],
-    best first, in the ego frame (metres). seg_logits (B, K, He, We) and seg_power > 0: scores
-    times ``line_support`` ** seg_power."""
-    b, n, k = logits.shape
-    scores = logits.detach().float().sigmoid()  # (B, N, K)
+def line_scores(
+    logits: Tensor, points: Tensor, seg_logits: Tensor | None = None, seg_power: float = 0.0
+) -> Tensor:
+    """logits (B, N, K), points (B, N, Nv, 2) -> (B, N, K) pair scores: the class probability,
+    times ``line_support`` ** seg_power where seg_logits (B, K, He, We) are given and seg_power > 0."""
+    scores = logits.detach().float().sigmoid()
     if seg_logits is not None and seg_power > 0:
         scores = scores * line_support(seg_logits.detach(), points.detach()).clamp_min(1e-6) ** seg_power
-    best, flat = scores.flatten(1).topk(min(top_k, n * k), dim=1)
+    return scores
+
+
+def top_elements(
+    scores: Tensor, points: Tensor, grid: BevGrid, top_k: int = TOP_K
+) -> list[list[tuple[MapElement, float]]]:
+    """scores (B, N, K) per (instance, class) pair, points (B, N, Nv, 2) normalized -> per batch
+    item the top_k pairs [(element, score), ...], best first, in the ego frame (metres)."""
+    b, n, k = scores.shape
+    best, flat = scores.detach().float().flatten(1).topk(min(top_k, n * k), dim=1)
     out = []
     for i in range(b):
         instance = torch.div(flat[i], k, rounding_mode="floor")
@@ -61,3 +64,16 @@ def decode_predictions(
             ]
         )
     return out
+
+
+def decode_predictions(
+    logits: Tensor,
+    points: Tensor,
+    grid: BevGrid,
+    top_k: int = TOP_K,
+    seg_logits: Tensor | None = None,
+    seg_power: float = 0.0,
+) -> list[list[tuple[MapElement, float]]]:
+    """logits (B, N, K), points (B, N, Nv, 2) normalized -> per batch item [(element, score), ...],
+    best first, in the ego frame (metres), scored by ``line_scores``."""
+    return top_elements(line_scores(logits, points, seg_logits, seg_power), points, grid, top_k)

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
+from shared.map_elements import MapElement
 from shared.model.backbone import Backbone, feature_stride
 from shared.model.bev_encoder import BevEncoder
 from shared.model.bottleneck import Compressor, Decompressor
@@ -27,6 +28,8 @@ from shared.model.gkt import GKTTransform
 from shared.model.ground_detail import GroundDetail
 from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
+from shared.model.predict import line_scores, top_elements
+from shared.model.rescorer import Rescorer, pair_features
 
 
 def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int, int]) -> nn.Module:
@@ -74,6 +77,8 @@ class V2IHD(nn.Module):
         self.seg_head = nn.Conv2d(c, 3, 1)
         # the same for the RSU's own BEV over its whole grid, read from the message (training only)
         self.rsu_line_head = nn.Conv2d(c, 3, 1) if cfg.rsu_line_head else None
+        # learned pair scores, fitted after training (v2i rescore)
+        self.rescorer = Rescorer(cfg.rescorer.hidden) if cfg.rescorer.hidden > 0 else None
 
     def set_precision(self, precision: Precision) -> None:
         """Run the convolution stacks (backbone, ground-detail CNN, BEV encoder: most of the compute)
@@ -191,6 +196,29 @@ class V2IHD(nn.Module):
         """The whole vehicle half: ``decode_map(encode_ego(...), ...)``."""
         ego = self.encode_ego(front, front_intrinsics, cam_from_ego)
         return self.decode_map(ego, rsu_message, grid_from_ego, rsu_present)
+
+    def pair_scores(
+        self, outputs: list[dict[str, Tensor]], rsu_present: Tensor, seg_power: float | None = None
+    ) -> Tensor:
+        """The decoder's per-layer outputs, rsu_present (B,) bool -> (B, N, K) score of each
+        (instance, class) pair: the fitted rescorer's where the network has one and no
+        ``seg_power`` is asked for; else the class probability times the BEV line evidence to
+        ``seg_power`` (None: decoder.seg_rescore)."""
+        power = self.cfg.decoder.seg_rescore
+        if self.rescorer is not None and seg_power is None:
+            features, _ = pair_features(outputs, self.cfg.ego_bev.to_grid(), rsu_present, power)
+            return self.rescorer.scores(features)
+        last = outputs[-1]
+        power = power if seg_power is None else seg_power
+        return line_scores(last["pred_logits"], last["pred_points"], last["bev_seg"], power)
+
+    def vector_maps(
+        self, outputs: list[dict[str, Tensor]], rsu_present: Tensor, seg_power: float | None = None
+    ) -> list[list[tuple[MapElement, float]]]:
+        """The decoder's per-layer outputs -> per batch item the top-k (element, score) pairs, best
+        first, in the ego frame (metres), scored by ``pair_scores``."""
+        scores = self.pair_scores(outputs, rsu_present, seg_power)
+        return top_elements(scores, outputs[-1]["pred_points"], self.cfg.ego_bev.to_grid())
 
 
 def build_model(cfg: ModelConfig) -> V2IHD:

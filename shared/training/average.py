@@ -7,7 +7,8 @@ can be averaged; the first file's config and metadata describe the result, which
 its sources. Float tensors (weights, BatchNorm statistics) are averaged; integer ones
 (BatchNorm's batch counters) come from the first file. An average is a file to run, not to go
 on training, so the training-only one-to-many query group (loss.one_to_many) is left out of it
-and of its config; a run started from it with the group seeds a fresh one.
+and of its config; a run started from it with the group seeds a fresh one. So is a fitted
+rescorer (shared/model/rescorer.py): it fits one network's outputs, not their average's.
 """
 
 from __future__ import annotations
@@ -16,15 +17,16 @@ from pathlib import Path
 
 import torch
 
-from shared.model.config import OneToManyConfig
+from shared.model.config import OneToManyConfig, RescorerConfig
 from shared.model.decoder import TRAINING_ONLY
+from shared.model.rescorer import FITTED_PREFIX
 from shared.training.checkpoint import FORMAT, CheckpointError, config_of, read, save_atomic
 
 
 def architecture(path: Path, payload: dict) -> dict:
     """The parts of a checkpoint's config that shape its weights (everything but training and
     loss settings, which an average may mix)."""
-    return config_of(path, payload).model_dump(mode="json", exclude={"train", "loss"})
+    return config_of(path, payload).model_dump(mode="json", exclude={"train", "loss", "rescorer"})
 
 
 def source(path: Path, payload: dict) -> dict:
@@ -34,8 +36,8 @@ def source(path: Path, payload: dict) -> dict:
 
 
 def inference_weights(payload: dict) -> dict[str, torch.Tensor]:
-    """A checkpoint's weights without those only training uses."""
-    return {k: v for k, v in payload["model"].items() if not k.startswith(TRAINING_ONLY)}
+    """A checkpoint's weights without those only training uses and without a fitted rescorer."""
+    return {k: v for k, v in payload["model"].items() if not k.startswith((*TRAINING_ONLY, FITTED_PREFIX))}
 
 
 def average_state(paths: list[Path]) -> tuple[dict, dict[str, torch.Tensor], list[dict]]:
@@ -78,6 +80,7 @@ def average_checkpoints(paths: list[Path], out: Path, command: str) -> Path:
     config = dict(first["config"])
     if "loss" in config:  # the group's weights were left out (inference_weights)
         config["loss"] = {**config["loss"], "one_to_many": OneToManyConfig().model_dump(mode="json")}
+    config["rescorer"] = RescorerConfig().model_dump(mode="json")
     payload = {"format": FORMAT, "version": first.get("version", 1), "config": config}
     save_atomic({**payload, "model": averaged, "meta": meta}, out)
     return out

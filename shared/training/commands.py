@@ -1,4 +1,4 @@
-"""`v2i train`, `v2i evaluate` and `v2i average`."""
+"""`v2i train`, `v2i evaluate`, `v2i average` and `v2i rescore`."""
 
 from __future__ import annotations
 
@@ -23,6 +23,11 @@ def fail(message: str) -> int:
     return 2
 
 
+def this_command() -> str:
+    """The command line as typed, for a file's metadata to say how it was made."""
+    return "v2i " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from shared.training.train import train  # torch-heavy; keep `v2i --help` fast
 
@@ -40,7 +45,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return fail(validation_message(exc, f"model settings ({args.config or 'preset ' + args.preset})"))
     except (ValueError, OSError) as exc:
         return fail(str(exc).replace("\n", " "))
-    command = "v2i " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = this_command()
     try:
         path = train(
             cfg,
@@ -100,12 +105,37 @@ def cmd_average(args: argparse.Namespace) -> int:
 
     if args.out.resolve() in {p.resolve() for p in args.checkpoints}:
         return fail(f"--out {args.out} is one of the checkpoints being averaged: write the average elsewhere")
-    command = "v2i " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = this_command()
     try:
         path = average_checkpoints(args.checkpoints, args.out, command)
     except CheckpointError as exc:
         return fail(str(exc))
     print(f"wrote {path}: the weight average of {len(args.checkpoints)} checkpoints")
+    return 0
+
+
+def cmd_rescore(args: argparse.Namespace) -> int:
+    from shared.training.rescore import rescore_checkpoint
+
+    command = this_command()
+    try:
+        fitted = rescore_checkpoint(
+            args.checkpoint,
+            args.data,
+            args.out,
+            command,
+            hidden=args.hidden,
+            steps=args.steps,
+            stride=args.every,
+            precision=args.precision,
+            device=args.device,
+        )
+    except (DatasetError, CheckpointError, ValueError) as exc:
+        return fail(str(exc))
+    print(
+        f"wrote {args.out}: rescorer fitted on {fitted['pairs']} pairs ({', '.join(fitted['modes'])}), "
+        f"BCE {fitted['bce']}, true-positive rates {fitted['positive_rate']}"
+    )
     return 0
 
 
@@ -160,3 +190,18 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     av.add_argument("checkpoints", type=Path, nargs="+", help="two or more checkpoints of one network")
     av.add_argument("--out", type=Path, required=True, help="the averaged checkpoint to write")
     av.set_defaults(func=cmd_average)
+
+    rs = subparsers.add_parser(
+        "rescore", help="fit a trained network's pair scores on datasets it was not trained on"
+    )
+    rs.add_argument("--checkpoint", type=Path, required=True)
+    rs.add_argument(
+        "--data", type=Path, nargs="+", required=True, help="datasets whose train split to fit on"
+    )
+    rs.add_argument("--out", type=Path, required=True, help="the checkpoint to write, with the rescorer")
+    rs.add_argument("--hidden", type=int, default=64, help="width of the rescorer's two hidden layers")
+    rs.add_argument("--steps", type=int, default=3000, help="optimizer steps of 8192 pairs")
+    rs.add_argument("--every", type=int, default=2, help="use every N-th train sample")
+    rs.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
+    rs.add_argument("--device")
+    rs.set_defaults(func=cmd_rescore)

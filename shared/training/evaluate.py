@@ -13,14 +13,13 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
-from shared.geometry import BevGrid
 from shared.io import write_json_atomic
 from shared.map_memory import MapMemoryConfig, with_memory
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
 from shared.metrics.score import vector_json
 from shared.model.config import Precision
 from shared.model.inputs import collate, upsampling_note
-from shared.model.predict import decode_predictions
+from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
 from shared.training.train import forward_batch, pick_device, to_device
@@ -38,12 +37,13 @@ def frames_json(frames: list[FrameVectors]) -> dict:
     return {"frames": out}
 
 
-def frame_vectors(out: dict, tokens: list[str], grid: BevGrid, seg_power: float) -> list[FrameVectors]:
-    """One batch of the network's last-layer outputs (pred_logits, pred_points, bev_seg) -> one
-    scored vector map per token, as ``v2i evaluate`` writes and scores them."""
-    items = decode_predictions(
-        out["pred_logits"], out["pred_points"], grid, seg_logits=out["bev_seg"], seg_power=seg_power
-    )
+def frame_vectors(
+    model: V2IHD, outputs: list[dict], batch: dict, seg_power: float | None = None
+) -> list[FrameVectors]:
+    """One batch's network outputs (every decoder layer) -> one scored vector map per token, as
+    ``v2i evaluate`` writes and scores them (``V2IHD.vector_maps``)."""
+    items = model.vector_maps(outputs, batch["rsu_present"], seg_power)
+    tokens = batch["tokens"]
     return [
         FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame]))
         for token, frame in zip(tokens, items, strict=True)
@@ -72,8 +72,9 @@ def run_evaluation(
     codec: send every RSU message through this wire codec (encode -> bytes -> decode), as the
     deployed system does; the metrics then carry the measured bytes per message.
     precision: "fp32" or "bf16" (V2IHD.set_precision).
-    seg_rescore: the power of the BEV line evidence in the scores (shared.model.predict); None:
-    the checkpoint's ``decoder.seg_rescore``.
+    seg_rescore: score by the class probability times the BEV line evidence to this power
+    (shared.model.predict); None: as the checkpoint scores, by its fitted rescorer if it has one
+    (shared.model.rescorer), else with its ``decoder.seg_rescore``.
     memory: carry each drive's earlier predictions forward (shared.map_memory); None: single frames.
     """
     dev = pick_device(device)
@@ -108,9 +109,10 @@ def run_evaluation(
         for batch in tqdm(loader, disable=not progress, desc=f"evaluate {mode}", unit="batch"):
             batch = to_device(batch, dev)
             start = time.perf_counter()
-            out = forward_batch(model, batch, through_codec if codec is not None else None)[-1]
+            outputs = forward_batch(model, batch, through_codec if codec is not None else None)
+            frames = frame_vectors(model, outputs, batch, seg_rescore)
             compute_s += time.perf_counter() - start
-            preds += frame_vectors(out, batch["tokens"], grid, seg_power)
+            preds += frames
     samples = [ds[i] for i in indices]
     gts = [FrameVectors(sample.token, sample.gt) for sample in samples]
     if memory is not None:
@@ -122,7 +124,9 @@ def run_evaluation(
     metrics["mode"] = mode
     metrics["checkpoint"] = str(checkpoint)
     metrics["precision"] = precision
-    metrics["seg_rescore"] = seg_power
+    rescored = model.rescorer is not None and seg_rescore is None
+    metrics["scores"] = "rescorer" if rescored else f"line evidence ** {seg_power}"
+    metrics["seg_rescore"] = None if rescored else seg_power
     if memory is not None:
         metrics["memory"] = memory.model_dump(mode="json")
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)

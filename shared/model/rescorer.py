@@ -1,0 +1,130 @@
+"""Learned pair scores: how likely each (instance, class) pair is a true positive.
+
+The class head scores one pooled feature per instance and ranks the predictions poorly by where
+they lie: ranked by their true chamfer distance, the shipped tiny-vi's own predictions would
+score 28.0 mAP on data/tiny val instead of 17.7. This small MLP, fitted after training on the
+network's outputs for samples it was not trained on (``v2i rescore``), reads cues the network
+already computes and the class head cannot see together:
+- the class probabilities of the last two decoder layers and how far the last layer still moved
+  the points (a query that is still moving has not settled on a marking);
+- the BEV line head's evidence along the element, and along it shifted 1 m each way (an element
+  beside its line has more evidence to one side than on it);
+- where the element lies and how long it is, and whether the RSU was heard;
+- whether a higher-scoring pair of its class lies within 1 m (the greedy matching counts the
+  second of two duplicates as a false positive).
+Its output is the probability of a true positive at each evaluation threshold; the score is their
+mean (shared.model.predict). Shapes: batch B, instances N, classes K, points Nv, features F.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from shared.geometry import BevGrid
+from shared.model.predict import line_support
+
+THRESHOLDS = (0.2, 0.5, 1.0)  # metres: the paper's chamfer thresholds, one output each
+SHIFT_M = 1.0  # how far the element is moved to compare the line evidence beside it
+DUPLICATE_M = 1.0  # chamfer distance under which another pair of the class counts as a duplicate
+NUM_FEATURES = 28
+# weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
+FITTED_PREFIX = "rescorer."
+
+
+def metric(points: Tensor, grid: BevGrid) -> Tensor:
+    """(..., 2) normalized (x, y) -> metres in the ego frame (BevGrid.denormalize, in torch)."""
+    span = points.new_tensor([grid.front + grid.rear, grid.left + grid.right])
+    return points * span - points.new_tensor([grid.rear, grid.right])
+
+
+def shifted_support(seg_logits: Tensor, points: Tensor, grid: BevGrid) -> Tensor:
+    """(B, K, He, We), (B, N, Nv, 2) -> (B, N, K, 4): ``line_support`` with the element moved by
+    SHIFT_M forward, back, left and right."""
+    span = points.new_tensor([grid.front + grid.rear, grid.left + grid.right])
+    moves = ((SHIFT_M, 0.0), (-SHIFT_M, 0.0), (0.0, SHIFT_M), (0.0, -SHIFT_M))
+    return torch.stack([line_support(seg_logits, points + points.new_tensor(m) / span) for m in moves], -1)
+
+
+def pair_chamfer(points_m: Tensor) -> Tensor:
+    """(B, N, Nv, 2) metres -> (B, N, N) symmetric chamfer distance between the instances' points."""
+    b, n, nv, _ = points_m.shape
+    flat = points_m.reshape(b, n * nv, 2)
+    d = torch.cdist(flat, flat).view(b, n, nv, n, nv)
+    one_way = d.min(-1).values.mean(2)  # (B, N, N): i's points to j's nearest
+    return (one_way + one_way.transpose(1, 2)) / 2
+
+
+def duplicate_cues(base: Tensor, chamfer: Tensor) -> Tensor:
+    """base (B, N) one class's scores, chamfer (B, N, N) -> (B, N, 4): the best score of a
+    higher-scoring duplicate (within DUPLICATE_M), how many there are, the distance to the nearest
+    higher-scoring pair (capped at 10 m, / 10) and the pair's rank among the N (0: best)."""
+    n = base.shape[1]
+    other = ~torch.eye(n, dtype=torch.bool, device=base.device)[None]
+    higher = (base[:, None, :] > base[:, :, None]) & other  # [b, i, j]: j scores above i
+    dup = higher & (chamfer < DUPLICATE_M)
+    best_dup = torch.where(dup, base[:, None, :].expand(-1, n, -1), torch.zeros_like(chamfer)).amax(-1)
+    nearest = torch.where(higher, chamfer, torch.full_like(chamfer, 10.0)).amin(-1).clamp(max=10.0)
+    return torch.stack([best_dup, dup.float().sum(-1), nearest / 10, higher.float().sum(-1) / n], -1)
+
+
+def pair_features(
+    outputs: list[dict[str, Tensor]], grid: BevGrid, rsu_present: Tensor, seg_power: float
+) -> tuple[Tensor, Tensor]:
+    """The decoder's per-layer outputs (the last with bev_seg), rsu_present (B,) bool ->
+    (features (B, N, K, NUM_FEATURES), base scores (B, N, K)): the base score is the class
+    probability times the line evidence to ``seg_power``, as ``decode_predictions`` scores."""
+    last, prev = outputs[-1], outputs[-2] if len(outputs) > 1 else outputs[-1]
+    logits, points = last["pred_logits"].float(), last["pred_points"].float()
+    seg = last["bev_seg"].float()
+    b, n, k = logits.shape
+    prob = logits.sigmoid()
+    support = line_support(seg, points).clamp_min(1e-6)  # (B, N, K)
+    base = prob * support**seg_power
+    shifted = shifted_support(seg, points, grid)  # (B, N, K, 4)
+    points_m = metric(points, grid)
+    moved = (points_m - metric(prev["pred_points"].float(), grid)).norm(dim=-1).mean(-1, keepdim=True)
+    length = (points_m[:, :, 1:] - points_m[:, :, :-1]).norm(dim=-1).sum(-1, keepdim=True) / 30
+    extent = (points_m.amax(2) - points_m.amin(2)) / 30  # (B, N, 2)
+    shared = [prob, support, moved, points.mean(2), length, extent]  # the same for every class
+    rsu = rsu_present.to(prob.dtype)[:, None, None].expand(b, n, 1)
+    chamfer = pair_chamfer(points_m)
+    per_class = []
+    for c in range(k):
+        own = [
+            logits[..., c : c + 1],
+            prev["pred_logits"][..., c : c + 1].float().sigmoid(),
+            base[..., c : c + 1],
+            shifted[:, :, c],
+            shifted[:, :, c].amax(-1, keepdim=True) - support[..., c : c + 1],
+            duplicate_cues(base[..., c], chamfer),
+            rsu,
+            F.one_hot(torch.tensor(c, device=prob.device), k).to(prob.dtype).expand(b, n, k),
+        ]
+        per_class.append(torch.cat(shared + own, -1))
+    return torch.stack(per_class, 2), base
+
+
+class Rescorer(nn.Module):
+    """features (..., NUM_FEATURES) -> logits (..., len(THRESHOLDS)) of a true positive at each
+    threshold. The features are standardized with the statistics of the samples it was fitted on."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(NUM_FEATURES))
+        self.register_buffer("std", torch.ones(NUM_FEATURES))
+        self.mlp = nn.Sequential(
+            nn.Linear(NUM_FEATURES, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, len(THRESHOLDS)),
+        )
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.mlp((features - self.mean) / self.std)
+
+    def scores(self, features: Tensor) -> Tensor:
+        """(..., NUM_FEATURES) -> (...,): the mean true-positive probability over the thresholds."""
+        return self(features).sigmoid().mean(-1)

@@ -1,0 +1,165 @@
+"""`v2i rescore`: fit a trained network's pair scores (shared/model/rescorer.py).
+
+The network runs over the train split of datasets it was not trained on: with the RSU and, for
+a network trained to serve both (``vi-dropout``), with the link down too. Each (instance, class)
+pair is labelled a true or false positive at each threshold the way the evaluation's greedy
+matching labels it when the pairs are ranked by the line-evidence score; the MLP learns those
+labels, and the checkpoint is written again with it. Only the rescorer learns; the network's
+weights are copied unchanged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
+
+from shared.data.loader import V2IDataset
+from shared.geometry import BevGrid
+from shared.map_elements import CLASSES, MapElement
+from shared.metrics.chamfer_ap import chamfer_scores, match_frame, resample_elements
+from shared.model.config import Precision
+from shared.model.inputs import collate
+from shared.model.rescorer import FITTED_PREFIX, THRESHOLDS, Rescorer, pair_features
+from shared.model.v2i_hd import V2IHD
+from shared.training.checkpoint import FORMAT, load_model, read, save_atomic
+from shared.training.data import MapDataset
+from shared.training.train import forward_batch, pick_device, to_device
+
+
+def greedy_labels(
+    points: np.ndarray, base: np.ndarray, gt: list[MapElement], thresholds: tuple[float, ...] = THRESHOLDS
+) -> np.ndarray:
+    """One frame: points (N, Nv, 2) metres, base (N, K) scores, its GT -> (N, K, T) bool: whether
+    each pair, drawn as its class, is a true positive at each threshold when the frame's pairs of
+    that class are matched greedily in ``base`` order (shared.metrics.chamfer_ap)."""
+    labels = np.zeros((*base.shape, len(thresholds)), dtype=bool)
+    for k, cls in enumerate(CLASSES):
+        truth = [e for e in gt if e.cls == cls]
+        if not truth:
+            continue
+        pair = chamfer_scores(
+            resample_elements([MapElement(cls, p) for p in points]), resample_elements(truth)
+        )  # (N, G)
+        for t, threshold in enumerate(thresholds):
+            labels[:, k, t] = match_frame(pair, base[:, k], threshold)
+    return labels
+
+
+def modes_for(model: V2IHD) -> list[str]:
+    """The inputs a network meets in service: a V&I network trained with drop-outs also runs with
+    the link down, so its rescorer learns both."""
+    return {"v": ["v"], "vi": ["vi"]}.get(model.cfg.train.mode, ["vi", "v"])
+
+
+def collect(
+    model: V2IHD, data_dirs: list[Path], stride: int, device: torch.device, progress: bool = True
+) -> tuple[Tensor, Tensor]:
+    """-> (features (R, F), labels (R, T) float) of every pair of every ``stride``-th train sample
+    of each dataset, in each of ``modes_for(model)``."""
+    grid: BevGrid = model.cfg.ego_bev.to_grid()
+    power = model.cfg.decoder.seg_rescore
+    features, labels = [], []
+    for data_dir in data_dirs:
+        ds = V2IDataset(data_dir, split="train")
+        indices = list(range(0, len(ds), stride))
+        gts = {ds[i].token: ds[i].gt for i in indices}
+        for mode in modes_for(model):
+            view = Subset(MapDataset(ds, model.cfg, mode, augment=False), indices)
+            loader = DataLoader(view, batch_size=4, collate_fn=collate)
+            for batch in tqdm(loader, disable=not progress, desc=f"rescore {data_dir.name} {mode}"):
+                batch = to_device(batch, device)
+                with torch.no_grad():
+                    outputs = forward_batch(model, batch)
+                    feats, base = pair_features(outputs, grid, batch["rsu_present"], power)
+                points = grid.denormalize(outputs[-1]["pred_points"].float().cpu().numpy())
+                for i, token in enumerate(batch["tokens"]):
+                    labels.append(
+                        torch.from_numpy(greedy_labels(points[i], base[i].cpu().numpy(), gts[token]))
+                    )
+                features.append(feats.cpu())
+    return torch.cat(features).flatten(0, 2), torch.stack(labels).flatten(0, 2).float()
+
+
+def fit(
+    features: Tensor,
+    labels: Tensor,
+    hidden: int,
+    steps: int,
+    lr: float = 3e-3,
+    batch: int = 8192,
+    seed: int = 0,
+) -> tuple[Rescorer, float]:
+    """Fit a Rescorer to (R, F) features and (R, T) labels with BCE -> (rescorer, final loss
+    over all rows)."""
+    torch.manual_seed(seed)
+    rescorer = Rescorer(hidden)
+    rescorer.mean.copy_(features.mean(0))
+    rescorer.std.copy_(features.std(0).clamp_min(1e-3))  # a constant feature stays 0 after scaling
+    opt = torch.optim.AdamW(rescorer.parameters(), lr, weight_decay=1e-4)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    for _ in range(steps):
+        rows = torch.randint(0, len(features), (min(batch, len(features)),))
+        loss = bce(rescorer(features[rows]), labels[rows])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    rescorer.eval()
+    with torch.no_grad():
+        final = float(bce(rescorer(features), labels))
+    return rescorer, final
+
+
+def rescore_checkpoint(
+    checkpoint: Path,
+    data_dirs: list[Path],
+    out: Path,
+    command: str,
+    hidden: int = 64,
+    steps: int = 3000,
+    stride: int = 2,
+    precision: Precision = "bf16",
+    device: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Fit ``checkpoint``'s rescorer on ``data_dirs`` and write checkpoint + rescorer to ``out``
+    (atomically; ``out`` may be ``checkpoint``). Returns what the metadata records of the fit."""
+    if hidden < 1 or steps < 1 or stride < 1:
+        raise ValueError(f"hidden, steps and stride must be >= 1, got {hidden}, {steps}, {stride}")
+    payload = read(checkpoint)
+    model, _ = load_model(checkpoint, pick_device(device))
+    if model.cfg.loss.seg == 0:
+        raise ValueError(
+            f"{checkpoint}: the rescorer reads the BEV line head, which this network never trained"
+        )
+    model.set_precision(precision)
+    features, labels = collect(model, data_dirs, stride, next(model.parameters()).device, progress)
+    rescorer, loss = fit(features, labels, hidden, steps)
+    fitted = {
+        "data": [str(d) for d in data_dirs],
+        "modes": modes_for(model),
+        "pairs": len(features),
+        "positive_rate": [round(float(p), 4) for p in labels.mean(0)],
+        "steps": steps,
+        "bce": round(loss, 5),
+        "command": command,
+    }
+    weights = {k: v for k, v in payload["model"].items() if not k.startswith(FITTED_PREFIX)}
+    weights.update({FITTED_PREFIX + k: v for k, v in rescorer.state_dict().items()})
+    config = {**payload["config"], "rescorer": {"hidden": hidden}}
+    meta = {**payload.get("meta", {}), "rescorer": fitted}
+    save_atomic(
+        {
+            "format": FORMAT,
+            "version": payload.get("version", 1),
+            "config": config,
+            "model": weights,
+            "meta": meta,
+        },
+        out,
+    )
+    return fitted
