@@ -119,7 +119,30 @@ def bench(
         for name, fn in (("vehicle_vi", vehicle), ("vehicle_only", vehicle_only), ("rsu_2cams", rsu)):
             t = statistics.median(timed(fn, device, iters))
             result[name] = {"ms": round(t * 1e3, 2), "fps": round(1 / t, 2)}
+        result["scoring_ms"] = scoring_ms(model, vehicle_outputs(model, x, msg), heard, device, iters)
     return result
+
+
+def vehicle_outputs(model: V2IHD, x: dict, msg: torch.Tensor) -> list[dict]:
+    return model(x["front"], x["front_intrinsics"], x["cam_from_ego"], msg, x["grid_from_ego"])
+
+
+def scoring_ms(
+    model: V2IHD, outputs: list[dict], heard: torch.Tensor, device: torch.device, iters: int
+) -> dict:
+    """Network outputs -> top-k elements, as the file scores them (its rescorer, where fitted) and
+    by the line evidence alone, timed in alternating rounds so that both see the same minutes."""
+    power = model.cfg.decoder.seg_rescore
+    fns = {
+        "as_shipped": lambda: model.vector_maps(outputs, heard),
+        "line_evidence": lambda: model.vector_maps(outputs, heard, power),
+    }
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(5):
+        for key, fn in fns.items():
+            times[key] += timed(fn, device, iters)
+    out = {k: round(statistics.median(v) * 1e3, 2) for k, v in times.items()}
+    return {**out, "rescorer": model.rescorer is not None}
 
 
 def main() -> None:
@@ -149,7 +172,8 @@ def main() -> None:
             f"{r['memory_format']:<13} "
             f"vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
             f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
-            f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"
+            f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS  scoring {r['scoring_ms']['as_shipped']} ms "
+            f"(line evidence alone {r['scoring_ms']['line_evidence']} ms)"
         )
     name = args.record or ("fps" if device.type == "cpu" else "fps_gpu")
     print(f"recorded {record(name, {'rows': rows, 'paper': 'V&I R18 18.8 FPS on an RTX 3090'})}")

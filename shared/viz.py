@@ -17,10 +17,10 @@ COLORS = {
 }
 PANEL_WIDTH = 640
 PREDICTION_COLOR = (255, 255, 255)  # predictions are white lines (with class-coloured points in BEV)
-# Pictures draw predictions above this score; metrics use all top-k. Scores carry the BEV line
-# evidence (decoder.seg_rescore), which lowers them: 0.1 keeps about as many elements a frame as
-# the GT has (data/tiny val, GT 7.6: the stage-11 tiny-vi 8.2; stage 10 7.0 at an F1 within 1 m
-# of 0.41, 0.15 kept 5 at 0.42, and 0.3 before the rescoring gave 0.39).
+# Pictures draw predictions above this score; metrics use all top-k. With the fitted rescorer
+# (stage 15; its scores are true-positive probabilities) 0.1 keeps 5.6 elements a frame of
+# data/tiny val (GT 7.6) at an F1 within 1 m of 0.52, the best of 0.03-0.2 with 0.15 (0.05:
+# 7.5 at 0.49). With the BEV line evidence alone (decoder.seg_rescore) it kept 7.0 at 0.41.
 SHOW_SCORE = 0.1
 
 

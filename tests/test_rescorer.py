@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -82,11 +83,18 @@ def test_fit_learns_which_pairs_are_true() -> None:
     features = torch.randn(20000, NUM_FEATURES)
     truth = (features[:, 3] + 0.5 * features[:, 7] > 1.0).float()
     labels = truth[:, None].expand(-1, 3).contiguous()
+    features[:, 20] = 0.0  # constant in the fit, as a vehicle-only network's RSU flag
     rescorer, loss = fit(features, labels, hidden=16, steps=300)
+    assert rescorer.std[20] == 1.0  # keeps its scale: a 1 in service is one unit, not a thousand
     prior = float(torch.nn.functional.binary_cross_entropy(labels.mean().expand_as(labels), labels))
     assert loss < 0.5 * prior
     scores = rescorer.scores(features).detach()
     assert scores[truth == 1].mean() > 0.7 > 0.1 > scores[truth == 0].mean()
+
+
+def prediction_scores(out_dir: Path) -> list[list[float]]:
+    frames = json.loads((out_dir / "predictions.json").read_text())["frames"]
+    return [[v["score"] for v in f["vectors"]] for f in frames]
 
 
 def test_rescore_writes_a_checkpoint_that_scores_with_it(small_dataset: Path, tmp_path: Path) -> None:
@@ -106,11 +114,17 @@ def test_rescore_writes_a_checkpoint_that_scores_with_it(small_dataset: Path, tm
     plain = run_evaluation(
         out, small_dataset, "vi", tmp_path / "plain", pictures=0, progress=False, seg_rescore=0.5
     )
-    before = run_evaluation(ckpt, small_dataset, "vi", tmp_path / "before", pictures=0, progress=False)
-    assert plain["mAP"] == pytest.approx(before["mAP"]) and plain["scores"] == "line evidence ** 0.5"
+    run_evaluation(ckpt, small_dataset, "vi", tmp_path / "before", pictures=0, progress=False)
+    assert plain["scores"] == "line evidence ** 0.5"
+    scores = {d: prediction_scores(tmp_path / d) for d in ("eval", "plain", "before")}
+    assert scores["plain"] == scores["before"]  # --seg-rescore: the network's own scores, exactly
+    assert scores["eval"] != scores["before"]  # by default the rescorer's
     # a fine-tune or an average starts from the network, not from its fitted rescorer
     again = train(tiny_cfg(), small_dataset, tmp_path / "again", max_steps=1, init=out, progress=False)
     assert load_model(again)[0].rescorer is None
+    last = tmp_path / "run" / "last.pt"  # resumable state: never overwritten by the shipped form
+    with pytest.raises(ValueError, match="training checkpoint"):
+        rescore_checkpoint(last, [small_dataset], last, "test", hidden=8, steps=1, progress=False)
     soup = average_checkpoints([out, ckpt], tmp_path / "soup.pt", "test")
     assert load_model(soup)[0].rescorer is None and not any(
         k.startswith("rescorer.") for k in read(soup)["model"]

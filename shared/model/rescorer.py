@@ -1,10 +1,10 @@
 """Learned pair scores: how likely each (instance, class) pair is a true positive.
 
 The class head scores one pooled feature per instance and ranks the predictions poorly by where
-they lie: ranked by their true chamfer distance, the shipped tiny-vi's own predictions would
-score 28.0 mAP on data/tiny val instead of 17.7. This small MLP, fitted after training on the
-network's outputs for samples it was not trained on (``v2i rescore``), reads cues the network
-already computes and the class head cannot see together:
+they lie: ranked by their true chamfer distance, the stage-12 tiny-vi's own predictions would
+score 27.3 mAP on data/tiny val instead of 17.7 (21.1 with this rescorer). This small MLP,
+fitted after training on the network's outputs for samples it was not trained on (``v2i
+rescore``), reads cues the network already computes and the class head cannot see together:
 - the class probabilities of the last two decoder layers and how far the last layer still moved
   the points (a query that is still moving has not settled on a marking);
 - the BEV line head's evidence along the element, and along it shifted 1 m each way (an element
@@ -13,7 +13,8 @@ already computes and the class head cannot see together:
 - whether a higher-scoring pair of its class lies within 1 m (the greedy matching counts the
   second of two duplicates as a false positive).
 Its output is the probability of a true positive at each evaluation threshold; the score is their
-mean (shared.model.predict). Shapes: batch B, instances N, classes K, points Nv, features F.
+mean (``Rescorer.scores``, used by ``V2IHD.pair_scores``). Shapes: batch B, instances N,
+classes K, points Nv, features F.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def pair_features(
     length = (points_m[:, :, 1:] - points_m[:, :, :-1]).norm(dim=-1).sum(-1, keepdim=True) / 30
     extent = (points_m.amax(2) - points_m.amin(2)) / 30  # (B, N, 2)
     shared = [prob, support, moved, points.mean(2), length, extent]  # the same for every class
-    rsu = rsu_present.to(prob.dtype)[:, None, None].expand(b, n, 1)
+    rsu = rsu_present.to(device=prob.device, dtype=prob.dtype)[:, None, None].expand(b, n, 1)
     chamfer = pair_chamfer(points_m)
     per_class = []
     for c in range(k):

@@ -132,6 +132,8 @@ def cmd_rescore(args: argparse.Namespace) -> int:
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
+    except OSError as exc:
+        return fail(f"--out {args.out}: cannot write ({exc.strerror or exc})")
     print(
         f"wrote {args.out}: rescorer fitted on {fitted['pairs']} pairs ({', '.join(fitted['modes'])}), "
         f"BCE {fitted['bce']}, true-positive rates {fitted['positive_rate']}"
@@ -178,8 +180,9 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         "--seg-rescore",
         type=float,
         metavar="POWER",
-        help="power of the BEV line evidence in the scores (0: class probability alone; "
-        "default: the checkpoint's decoder.seg_rescore)",
+        help="score by the class probability times the BEV line evidence to this power (0: the class "
+        "probability alone; default: as the checkpoint scores, by its fitted rescorer if it has one, "
+        "else with its decoder.seg_rescore)",
     )
     add_memory_options(ev)
     ev.set_defaults(func=cmd_evaluate)

@@ -51,9 +51,10 @@ def greedy_labels(
 
 
 def modes_for(model: V2IHD) -> list[str]:
-    """The inputs a network meets in service: a V&I network trained with drop-outs also runs with
-    the link down, so its rescorer learns both."""
-    return {"v": ["v"], "vi": ["vi"]}.get(model.cfg.train.mode, ["vi", "v"])
+    """The inputs a network meets in service: a V&I network also runs with the link down (the
+    vehicle decodes alone when no RSU frame arrives in time), so its rescorer learns both; a
+    vehicle-only network never had an RSU and is fitted without one."""
+    return ["v"] if model.cfg.train.mode == "v" else ["vi", "v"]
 
 
 def collect(
@@ -99,7 +100,10 @@ def fit(
     torch.manual_seed(seed)
     rescorer = Rescorer(hidden)
     rescorer.mean.copy_(features.mean(0))
-    rescorer.std.copy_(features.std(0).clamp_min(1e-3))  # a constant feature stays 0 after scaling
+    std = features.std(0)
+    # a feature constant in the fit (the RSU flag of a vehicle-only network) keeps its scale, so
+    # that another value in service moves it by its difference, not by a thousand deviations
+    rescorer.std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
     opt = torch.optim.AdamW(rescorer.parameters(), lr, weight_decay=1e-4)
     bce = torch.nn.functional.binary_cross_entropy_with_logits
     for _ in range(steps):
@@ -127,10 +131,18 @@ def rescore_checkpoint(
     progress: bool = True,
 ) -> dict:
     """Fit ``checkpoint``'s rescorer on ``data_dirs`` and write checkpoint + rescorer to ``out``
-    (atomically; ``out`` may be ``checkpoint``). Returns what the metadata records of the fit."""
+    in the shipped form (atomically; ``out`` may be ``checkpoint`` unless that is a training
+    checkpoint, whose resumable state the shipped form would drop). The network's forward passes
+    run in ``precision`` (bf16 by default, as training runs; the shipped files were fitted so and
+    score within 0.1 mAP of the offline fits when evaluated in fp32, ``v2i evaluate``'s default);
+    the metadata records it. Returns what the metadata records of the fit."""
     if hidden < 1 or steps < 1 or stride < 1:
-        raise ValueError(f"hidden, steps and stride must be >= 1, got {hidden}, {steps}, {stride}")
+        raise ValueError(f"--hidden, --steps and --every must be >= 1, got {hidden}, {steps}, {stride}")
     payload = read(checkpoint)
+    if "optimizer" in payload and Path(out).resolve() == Path(checkpoint).resolve():
+        raise ValueError(
+            f"{checkpoint} is a training checkpoint (resumable state): write the rescored file elsewhere"
+        )
     model, _ = load_model(checkpoint, pick_device(device))
     if model.cfg.loss.seg == 0:
         raise ValueError(
@@ -145,6 +157,7 @@ def rescore_checkpoint(
         "pairs": len(features),
         "positive_rate": [round(float(p), 4) for p in labels.mean(0)],
         "steps": steps,
+        "precision": precision,
         "bce": round(loss, 5),
         "command": command,
     }
