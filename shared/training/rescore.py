@@ -1,7 +1,7 @@
 """`v2i rescore`: fit a trained network's pair scores (shared/model/rescorer.py).
 
-The network runs over the train split of datasets it was not trained on: with the RSU and, for
-a network trained to serve both (``vi-dropout``), with the link down too. Each (instance, class)
+The network runs over the train split of datasets it was not trained on: a V&I network with the
+RSU and with the link down (``modes_for``), a vehicle-only one without the RSU. Each (instance, class)
 pair is labelled a true or false positive at each threshold the way the evaluation's greedy
 matching labels it when the pairs are ranked by the line-evidence score; the MLP learns those
 labels, and the checkpoint is written again with it. Only the rescorer learns; the network's
