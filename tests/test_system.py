@@ -99,7 +99,19 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
         time.sleep(1.0)
         rsu = subprocess.Popen(cli("rsu", *common), stdout=subprocess.DEVNULL)
         vehicle = subprocess.Popen(
-            cli("vehicle", *common, "--sync", "async", "--staleness-ms", "600", "--out", tmp_path),
+            # with the map memory on: a real process carries earlier maps across the RSU's loss
+            cli(
+                "vehicle",
+                *common,
+                "--sync",
+                "async",
+                "--staleness-ms",
+                "600",
+                "--memory",
+                "0.8",
+                "--out",
+                tmp_path,
+            ),
             stdout=subprocess.DEVNULL,
         )
         procs += [rsu, vehicle]
@@ -123,6 +135,8 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
     late = [f for f in got if start + (f["ts_us"] - first_ts) > killed_at + 600_000]
     assert late and all(f["rsu"] is None for f in late)
     assert all(len(f["vectors"]) > 0 for f in got)
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["memory"]["decay"] == 0.8 and report["scores"] == "rescorer"  # the shipped file's
 
 
 def test_vehicle_command_line_maps_to_its_config() -> None:

@@ -179,6 +179,10 @@ class Vehicle:
         accuracy = evaluate(self.preds, self.gts)
         report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
+        # how the map was made: the pair scores (V2IHD.pair_scores) and whether a memory carried it
+        power = self.model.cfg.decoder.seg_rescore
+        report["scores"] = "rescorer" if self.model.rescorer is not None else f"line evidence ** {power}"
+        report["memory"] = self.cfg.memory.model_dump(mode="json") if self.cfg.memory is not None else None
         if hold is not None:
             report["link_emulation"].update(hold.counts())
         write_json_atomic(self.cfg.report or self.cfg.out / "report.json", report, indent=2)
