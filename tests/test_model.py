@@ -15,7 +15,7 @@ from shared.model.bev_encoder import BevEncoder
 from shared.model.config import load_model_config
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.inputs import rasterize, relevance_mask, rsu_line_masks
-from shared.model.predict import decode_predictions, line_support
+from shared.model.predict import line_scores, line_support, top_elements
 from shared.model.projection import project_points
 from shared.model.v2i_hd import build_model
 
@@ -267,13 +267,13 @@ def test_bev_encoder_keeps_the_grid_and_widens_the_context() -> None:
     assert isinstance(build_model(small_cfg(bev_encoder={"blocks": 0})).bev_encoder, torch.nn.Identity)
 
 
-def test_decode_predictions_top_k_in_metres() -> None:
+def test_top_elements_in_metres() -> None:
     grid = BevGrid()
     logits = torch.full((1, 4, 3), -5.0)
     logits[0, 2, 1] = 3.0  # instance 2 is a confident divider
     points = torch.full((1, 4, 5, 2), 0.5)
     points[0, 2, :, 0] = torch.linspace(0.5, 1.0, 5)  # from the ego origin to the front edge
-    out = decode_predictions(logits, points, grid, top_k=3)[0]
+    out = top_elements(line_scores(logits, points), points, grid, top_k=3)[0]
     assert len(out) == 3
     best, score = out[0]
     assert best.cls.value == "divider" and score == pytest.approx(torch.sigmoid(torch.tensor(3.0)).item())
@@ -300,10 +300,10 @@ def test_line_support_reads_the_bev_line_head_where_the_element_lies() -> None:
     # in the scores: with the same class logit the element on its line ranks first
     cls = torch.full((1, 4, 3), -6.0)
     cls[0, [1, 3], div] = 2.0
-    ranked = decode_predictions(cls, points, grid, top_k=2, seg_logits=logits, seg_power=0.5)[0]
+    ranked = top_elements(line_scores(cls, points, logits, 0.5), points, grid, top_k=2)[0]
     np.testing.assert_allclose(ranked[0][0].points, on[1], atol=1e-4)
     assert ranked[0][1] > ranked[1][1]
-    plain = decode_predictions(cls, points, grid, top_k=2)[0]
+    plain = top_elements(line_scores(cls, points), points, grid, top_k=2)[0]
     assert plain[0][1] == plain[1][1]  # without the evidence the two tie
 
 

@@ -45,8 +45,7 @@ class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
         self.ds, self.sequence, self.samples, self.model = load_node(cfg)
-        self.grid = self.model.cfg.ego_bev.to_grid()
-        self.memory = MapMemory(cfg.memory, self.grid) if cfg.memory is not None else None
+        self.memory = MapMemory(cfg.memory, self.model.ego_grid) if cfg.memory is not None else None
         self.frames: list[dict] = []  # per-frame measurements for the report
         self.preds: list[FrameVectors] = []
         self.gts: list[FrameVectors] = []
@@ -180,8 +179,7 @@ class Vehicle:
         report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
         # how the map was made: the pair scores (V2IHD.pair_scores) and whether a memory carried it
-        power = self.model.cfg.decoder.seg_rescore
-        report["scores"] = "rescorer" if self.model.rescorer is not None else f"line evidence ** {power}"
+        report["scores"] = self.model.scoring()
         report["memory"] = self.cfg.memory.model_dump(mode="json") if self.cfg.memory is not None else None
         if hold is not None:
             report["link_emulation"].update(hold.counts())

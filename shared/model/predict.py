@@ -64,16 +64,3 @@ def top_elements(
             ]
         )
     return out
-
-
-def decode_predictions(
-    logits: Tensor,
-    points: Tensor,
-    grid: BevGrid,
-    top_k: int = TOP_K,
-    seg_logits: Tensor | None = None,
-    seg_power: float = 0.0,
-) -> list[list[tuple[MapElement, float]]]:
-    """logits (B, N, K), points (B, N, Nv, 2) normalized -> per batch item [(element, score), ...],
-    best first, in the ego frame (metres), scored by ``line_scores``."""
-    return top_elements(line_scores(logits, points, seg_logits, seg_power), points, grid, top_k)

@@ -75,7 +75,7 @@ def pair_features(
 ) -> tuple[Tensor, Tensor]:
     """The decoder's per-layer outputs (the last with bev_seg), rsu_present (B,) bool ->
     (features (B, N, K, NUM_FEATURES), base scores (B, N, K)): the base score is the class
-    probability times the line evidence to ``seg_power``, as ``decode_predictions`` scores."""
+    probability times the line evidence to ``seg_power``, as ``shared.model.predict.line_scores`` scores."""
     last, prev = outputs[-1], outputs[-2] if len(outputs) > 1 else outputs[-1]
     logits, points = last["pred_logits"].float(), last["pred_points"].float()
     seg = last["bev_seg"].float()

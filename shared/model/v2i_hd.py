@@ -79,6 +79,7 @@ class V2IHD(nn.Module):
         self.rsu_line_head = nn.Conv2d(c, 3, 1) if cfg.rsu_line_head else None
         # learned pair scores, fitted after training (v2i rescore)
         self.rescorer = Rescorer(cfg.rescorer.hidden) if cfg.rescorer.hidden > 0 else None
+        self.ego_grid = cfg.ego_bev.to_grid()  # where the vector maps are drawn
 
     def set_precision(self, precision: Precision) -> None:
         """Run the convolution stacks (backbone, ground-detail CNN, BEV encoder: most of the compute)
@@ -206,11 +207,17 @@ class V2IHD(nn.Module):
         ``seg_power`` (None: decoder.seg_rescore)."""
         power = self.cfg.decoder.seg_rescore
         if self.rescorer is not None and seg_power is None:
-            features, _ = pair_features(outputs, self.cfg.ego_bev.to_grid(), rsu_present, power)
+            features, _ = pair_features(outputs, self.ego_grid, rsu_present, power)
             return self.rescorer.scores(features)
         last = outputs[-1]
         power = power if seg_power is None else seg_power
         return line_scores(last["pred_logits"], last["pred_points"], last["bev_seg"], power)
+
+    def scoring(self, seg_power: float | None = None) -> str:
+        """How ``pair_scores`` scores with this ``seg_power``, as reports name it."""
+        if self.rescorer is not None and seg_power is None:
+            return "rescorer"
+        return f"line evidence ** {self.cfg.decoder.seg_rescore if seg_power is None else seg_power}"
 
     def vector_maps(
         self, outputs: list[dict[str, Tensor]], rsu_present: Tensor, seg_power: float | None = None
@@ -218,7 +225,7 @@ class V2IHD(nn.Module):
         """The decoder's per-layer outputs -> per batch item the top-k (element, score) pairs, best
         first, in the ego frame (metres), scored by ``pair_scores``."""
         scores = self.pair_scores(outputs, rsu_present, seg_power)
-        return top_elements(scores, outputs[-1]["pred_points"], self.cfg.ego_bev.to_grid())
+        return top_elements(scores, outputs[-1]["pred_points"], self.ego_grid)
 
 
 def build_model(cfg: ModelConfig) -> V2IHD:

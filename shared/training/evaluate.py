@@ -104,7 +104,6 @@ def run_evaluation(
             out.append(decode_tensor(data, spec, item.shape))
         return torch.from_numpy(np.stack(out)).to(message.device)
 
-    grid = cfg.ego_bev.to_grid()
     with torch.no_grad():
         for batch in tqdm(loader, disable=not progress, desc=f"evaluate {mode}", unit="batch"):
             batch = to_device(batch, dev)
@@ -118,15 +117,14 @@ def run_evaluation(
     if memory is not None:
         drives = [(s.sequence, s.frame, s.ego_pose) for s in samples]
         start = time.perf_counter()
-        preds = with_memory(preds, drives, memory, grid)
+        preds = with_memory(preds, drives, memory, model.ego_grid)
         compute_s += time.perf_counter() - start  # the vehicle runs it too
     metrics = evaluate(preds, gts, thresholds)
     metrics["mode"] = mode
     metrics["checkpoint"] = str(checkpoint)
     metrics["precision"] = precision
-    rescored = model.rescorer is not None and seg_rescore is None
-    metrics["scores"] = "rescorer" if rescored else f"line evidence ** {seg_power}"
-    metrics["seg_rescore"] = None if rescored else seg_power
+    metrics["scores"] = model.scoring(seg_rescore)
+    metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
     if memory is not None:
         metrics["memory"] = memory.model_dump(mode="json")
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)

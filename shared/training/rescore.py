@@ -68,7 +68,7 @@ def collect(
     for data_dir in data_dirs:
         ds = V2IDataset(data_dir, split="train")
         indices = list(range(0, len(ds), stride))
-        gts = {ds[i].token: ds[i].gt for i in indices}
+        gts = {s.token: s.gt for s in (ds[i] for i in indices)}
         for mode in modes_for(model):
             view = Subset(MapDataset(ds, model.cfg, mode, augment=False), indices)
             loader = DataLoader(view, batch_size=4, collate_fn=collate)
