@@ -13,7 +13,13 @@ from shared.cli import main
 from shared.geometry import BevGrid
 from shared.map_elements import CLASSES, MapClass, MapElement
 from shared.model.config import RescorerConfig
-from shared.model.rescorer import NUM_FEATURES, duplicate_cues, pair_features, shifted_support
+from shared.model.rescorer import (
+    NUM_FEATURES,
+    duplicate_cues,
+    num_features,
+    pair_features,
+    shifted_support,
+)
 from shared.training.average import average_checkpoints
 from shared.training.checkpoint import load_model, read
 from shared.training.evaluate import run_evaluation
@@ -49,6 +55,28 @@ def test_features_have_their_documented_shape_and_the_duplicate_cues() -> None:
     assert cues[0, 1, 1] == 1 and cues[0, 1, 0] == pytest.approx(float(base[0, 0, 0]))  # the copy
     assert cues[0, 0, 1] == 0 and cues[0, 0, 3] == 0  # the original: no better duplicate, ranked first
     assert feats[0, 0, 0, -4] == 1 and feats[1, 0, 0, -4] == 0  # the RSU flag, per item
+
+
+def test_network_features_are_the_instance_feature_and_the_bev_along_the_element() -> None:
+    b, n, k, nv, c = 1, 2, len(CLASSES), 6, 4
+    x = torch.linspace(0.2, 0.8, nv)
+    on_line = 1 - 31.5 / 60  # normalized y of column 31's centre (column 0 at the left)
+    points = torch.stack(
+        [torch.stack([x, torch.full_like(x, on_line)], -1), torch.stack([x, torch.full_like(x, 0.2)], -1)]
+    )[None]  # (1, 2, Nv, 2): instance 0 on the column, instance 1 far from it
+    outputs = outputs_with(points, torch.zeros(b, n, k), torch.zeros(b, k, 120, 60))
+    bev = torch.zeros(b, c, 120, 60)
+    bev[0, 2, :, 31] = 1.0  # channel 2 marks column 31
+    outputs[-1]["instance_features"] = torch.arange(n * c, dtype=torch.float32).view(b, n, c)
+    outputs[-1]["bev"] = bev
+    feats, _ = pair_features(outputs, GRID, torch.tensor([True]), 0.5, network_features=True)
+    assert feats.shape == (b, n, k, num_features(c, True)) == (b, n, k, NUM_FEATURES + 3 * c)
+    network = feats[0, :, 0, 12 : 12 + 3 * c]  # after the 12 cues every class shares
+    torch.testing.assert_close(network[:, :c], outputs[-1]["instance_features"][0])
+    mean, peak = network[:, c : 2 * c], network[:, 2 * c :]
+    assert mean[0, 2] == pytest.approx(1.0, abs=1e-4) and peak[0, 2] == pytest.approx(1.0, abs=1e-4)
+    assert peak[1].abs().max() == 0 and mean[0, [0, 1, 3]].abs().max() == 0  # nothing elsewhere
+    torch.testing.assert_close(feats[:, :, 1, 12 : 12 + 3 * c], feats[:, :, 0, 12 : 12 + 3 * c])
 
 
 def test_shifted_support_finds_the_line_beside_an_element() -> None:
@@ -106,6 +134,8 @@ def test_rescore_writes_a_checkpoint_that_scores_with_it(small_dataset: Path, tm
     assert fitted["modes"] == ["vi", "v"] and fitted["pairs"] > 0  # a vi-dropout network: both inputs
     model, meta = load_model(out)
     assert model.rescorer is not None and model.cfg.rescorer.hidden == 8 and meta["rescorer"]["steps"] == 20
+    assert model.cfg.rescorer.network_features and meta["rescorer"]["network_features"]
+    assert model.rescorer.mean.shape == (num_features(model.cfg.backbone.channels, True),)
     original, _ = load_model(ckpt)
     for key, value in original.state_dict().items():  # the network itself is unchanged
         torch.testing.assert_close(model.state_dict()[key], value, msg=key)
@@ -125,6 +155,12 @@ def test_rescore_writes_a_checkpoint_that_scores_with_it(small_dataset: Path, tm
     last = tmp_path / "run" / "last.pt"  # resumable state: never overwritten by the shipped form
     with pytest.raises(ValueError, match="training checkpoint"):
         rescore_checkpoint(last, [small_dataset], last, "test", hidden=8, steps=1, progress=False)
+    cues = tmp_path / "cues.pt"  # the stage-15 form: the 28 cues alone, and it still scores
+    rescore_checkpoint(
+        ckpt, [small_dataset], cues, "test", hidden=8, steps=1, network_features=False, progress=False
+    )
+    assert load_model(cues)[0].rescorer.mean.shape == (NUM_FEATURES,)
+    run_evaluation(cues, small_dataset, "vi", tmp_path / "cues", pictures=0, progress=False)
     soup = average_checkpoints([out, ckpt], tmp_path / "soup.pt", "test")
     assert load_model(soup)[0].rescorer is None and not any(
         k.startswith("rescorer.") for k in read(soup)["model"]

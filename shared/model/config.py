@@ -76,6 +76,11 @@ class RescorerConfig(Strict):
     off in every preset, so that a network scores by decoder.seg_rescore until one is fitted."""
 
     hidden: int = Field(0, ge=0, description="width of the rescorer's two hidden layers (0: none)")
+    network_features: bool = Field(
+        False,
+        description="also read the last decoder layer's instance feature and the fused BEV along "
+        "each element (3 x backbone.channels features more; v2i rescore turns it on)",
+    )
 
 
 class OneToManyConfig(Strict):

@@ -134,6 +134,9 @@ class MapDecoder(nn.Module):
         for layer, cls_head, reg_head in zip(self.layers, self.cls_heads, self.reg_heads, strict=True):
             x = layer(x, pos, reference, bev)
             points = (inverse_sigmoid(reference) + reg_head(x)).sigmoid()
-            outputs.append({"pred_logits": cls_head(x.mean(dim=2)), "pred_points": points})
+            pooled = x.mean(dim=2)  # (B, N, C): what the class head reads of each instance
+            outputs.append(
+                {"pred_logits": cls_head(pooled), "pred_points": points, "instance_features": pooled}
+            )
             reference = points.detach()  # each layer refines the last one's points
         return outputs

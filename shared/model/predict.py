@@ -20,16 +20,22 @@ from shared.map_elements import CLASSES, MapElement
 TOP_K = 50  # MapTR keeps the 50 best query x class pairs, with no score threshold
 
 
-def line_support(seg_logits: Tensor, points: Tensor) -> Tensor:
-    """seg_logits (B, K, He, We) BEV line logits (row 0 at the front, column 0 at the left),
-    points (B, N, Nv, 2) normalized (x, y) -> (B, N, K): each class's mean line probability along
-    each element, sampled at its points and the midpoints of its edges (a polygon's closing
-    edge for the closed classes only)."""
+def sample_along(bev: Tensor, points: Tensor) -> Tensor:
+    """bev (B, C, He, We) maps on the ego grid (row 0 at the front, column 0 at the left), points
+    (B, N, Nv, 2) normalized (x, y) -> (B, C, N, 2 Nv): the maps at each element's points, then at
+    the midpoints of its edges (the last one the closing edge, a polygon's)."""
     mid = (points + points.roll(-1, dims=2)) / 2  # (B, N, Nv, 2); the last closes the ring
     along = torch.cat([points, mid], dim=2)  # (B, N, 2 Nv, 2)
     coords = torch.stack([1 - 2 * along[..., 1], 1 - 2 * along[..., 0]], dim=-1)  # (u, v)
-    prob = F.grid_sample(seg_logits.float().sigmoid(), coords.float(), align_corners=False)  # (B, K, N, 2 Nv)
-    weight = torch.ones(len(CLASSES), along.shape[2], device=prob.device)
+    return F.grid_sample(bev.float(), coords.float(), align_corners=False)
+
+
+def line_support(seg_logits: Tensor, points: Tensor) -> Tensor:
+    """seg_logits (B, K, He, We) BEV line logits, points (B, N, Nv, 2) normalized (x, y) ->
+    (B, N, K): each class's mean line probability along each element, sampled at its points and
+    the midpoints of its edges (a polygon's closing edge for the closed classes only)."""
+    prob = sample_along(seg_logits.float().sigmoid(), points)  # (B, K, N, 2 Nv)
+    weight = torch.ones(len(CLASSES), prob.shape[-1], device=prob.device)
     weight[[not c.closed for c in CLASSES], -1] = 0.0  # an open line has no closing edge
     support = (prob * weight[None, :, None]).sum(-1) / weight.sum(-1)[None, :, None]  # (B, K, N)
     return support.transpose(1, 2)

@@ -11,7 +11,10 @@ rescore``), reads cues the network already computes and the class head cannot se
   beside its line has more evidence to one side than on it);
 - where the element lies and how long it is, and whether the RSU was heard;
 - whether a higher-scoring pair of its class lies within 1 m (the greedy matching counts the
-  second of two duplicates as a false positive).
+  second of two duplicates as a false positive);
+- with ``network_features``, what the network itself holds about the instance: the last decoder
+  layer's pooled instance feature (what its class head reads) and the fused BEV's features along
+  the element (mean and max over its points and edge midpoints), 3 C more numbers.
 Its output is the probability of a true positive at each evaluation threshold; the score is their
 mean (``Rescorer.scores``, used by ``V2IHD.pair_scores``). Shapes: batch B, instances N,
 classes K, points Nv, features F.
@@ -24,12 +27,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
-from shared.model.predict import line_support
+from shared.model.predict import line_support, sample_along
 
 THRESHOLDS = (0.2, 0.5, 1.0)  # metres: the paper's chamfer thresholds, one output each
 SHIFT_M = 1.0  # how far the element is moved to compare the line evidence beside it
 DUPLICATE_M = 1.0  # chamfer distance under which another pair of the class counts as a duplicate
-NUM_FEATURES = 28
+NUM_FEATURES = 28  # the cues; network_features adds 3 C (C: the BEV / decoder channels)
 # weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
 FITTED_PREFIX = "rescorer."
 
@@ -70,12 +73,29 @@ def duplicate_cues(base: Tensor, chamfer: Tensor) -> Tensor:
     return torch.stack([best_dup, dup.float().sum(-1), nearest / 10, higher.float().sum(-1) / n], -1)
 
 
+def num_features(channels: int, network_features: bool) -> int:
+    """How many features ``pair_features`` gives a network of ``channels`` BEV / decoder channels."""
+    return NUM_FEATURES + (3 * channels if network_features else 0)
+
+
+def along_element(bev: Tensor, points: Tensor) -> Tensor:
+    """bev (B, C, He, We) fused BEV features, points (B, N, Nv, 2) normalized -> (B, N, 2 C): the
+    features' mean and max over each element's points and edge midpoints."""
+    sampled = sample_along(bev, points)  # (B, C, N, 2 Nv)
+    return torch.cat([sampled.mean(-1), sampled.amax(-1)], 1).transpose(1, 2)
+
+
 def pair_features(
-    outputs: list[dict[str, Tensor]], grid: BevGrid, rsu_present: Tensor, seg_power: float
+    outputs: list[dict[str, Tensor]],
+    grid: BevGrid,
+    rsu_present: Tensor,
+    seg_power: float,
+    network_features: bool = False,
 ) -> tuple[Tensor, Tensor]:
-    """The decoder's per-layer outputs (the last with bev_seg), rsu_present (B,) bool ->
-    (features (B, N, K, NUM_FEATURES), base scores (B, N, K)): the base score is the class
-    probability times the line evidence to ``seg_power``, as ``shared.model.predict.line_scores`` scores."""
+    """The decoder's per-layer outputs (the last with bev_seg, and with network_features its
+    instance_features and bev), rsu_present (B,) bool -> (features (B, N, K, num_features),
+    base scores (B, N, K)): the base score is the class probability times the line evidence to
+    ``seg_power``, as ``shared.model.predict.line_scores`` scores."""
     last, prev = outputs[-1], outputs[-2] if len(outputs) > 1 else outputs[-1]
     logits, points = last["pred_logits"].float(), last["pred_points"].float()
     seg = last["bev_seg"].float()
@@ -89,6 +109,8 @@ def pair_features(
     length = (points_m[:, :, 1:] - points_m[:, :, :-1]).norm(dim=-1).sum(-1, keepdim=True) / 30
     extent = (points_m.amax(2) - points_m.amin(2)) / 30  # (B, N, 2)
     shared = [prob, support, moved, points.mean(2), length, extent]  # the same for every class
+    if network_features:
+        shared += [last["instance_features"].float(), along_element(last["bev"], points)]
     rsu = rsu_present.to(device=prob.device, dtype=prob.dtype)[:, None, None].expand(b, n, 1)
     chamfer = pair_chamfer(points_m)
     per_class = []
@@ -108,15 +130,15 @@ def pair_features(
 
 
 class Rescorer(nn.Module):
-    """features (..., NUM_FEATURES) -> logits (..., len(THRESHOLDS)) of a true positive at each
+    """features (..., F) -> logits (..., len(THRESHOLDS)) of a true positive at each
     threshold. The features are standardized with the statistics of the samples it was fitted on."""
 
-    def __init__(self, hidden: int) -> None:
+    def __init__(self, hidden: int, features: int = NUM_FEATURES) -> None:
         super().__init__()
-        self.register_buffer("mean", torch.zeros(NUM_FEATURES))
-        self.register_buffer("std", torch.ones(NUM_FEATURES))
+        self.register_buffer("mean", torch.zeros(features))
+        self.register_buffer("std", torch.ones(features))
         self.mlp = nn.Sequential(
-            nn.Linear(NUM_FEATURES, hidden),
+            nn.Linear(features, hidden),
             nn.GELU(),
             nn.Linear(hidden, hidden),
             nn.GELU(),
@@ -127,5 +149,5 @@ class Rescorer(nn.Module):
         return self.mlp((features - self.mean) / self.std)
 
     def scores(self, features: Tensor) -> Tensor:
-        """(..., NUM_FEATURES) -> (...,): the mean true-positive probability over the thresholds."""
+        """(..., F) -> (...,): the mean true-positive probability over the thresholds."""
         return self(features).sigmoid().mean(-1)

@@ -29,7 +29,7 @@ from shared.model.ground_detail import GroundDetail
 from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
 from shared.model.predict import line_scores, top_elements
-from shared.model.rescorer import Rescorer, pair_features
+from shared.model.rescorer import Rescorer, num_features, pair_features
 
 
 def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int, int]) -> nn.Module:
@@ -78,7 +78,9 @@ class V2IHD(nn.Module):
         # the same for the RSU's own BEV over its whole grid, read from the message (training only)
         self.rsu_line_head = nn.Conv2d(c, 3, 1) if cfg.rsu_line_head else None
         # learned pair scores, fitted after training (v2i rescore)
-        self.rescorer = Rescorer(cfg.rescorer.hidden) if cfg.rescorer.hidden > 0 else None
+        rescored = cfg.rescorer
+        features = num_features(c, rescored.network_features)
+        self.rescorer = Rescorer(rescored.hidden, features) if rescored.hidden > 0 else None
         self.ego_grid = cfg.ego_bev.to_grid()  # where the vector maps are drawn
 
     def set_precision(self, precision: Precision) -> None:
@@ -168,8 +170,9 @@ class V2IHD(nn.Module):
         """Ego BEV (B, C, He, We) + RSU message (B, C' + 1, Hr, Wr) or None (vehicle-only / link
         down), grid_from_ego (B, 4, 4), rsu_present (B,) bool: which batch items really have one.
 
-        Returns one dict per decoder layer: pred_logits (B, N, K), pred_points (B, N, Nv, 2); the last
-        also carries bev_seg (B, K, He, We), the fused BEV's per-class line logits (auxiliary loss).
+        Returns one dict per decoder layer: pred_logits (B, N, K), pred_points (B, N, Nv, 2),
+        instance_features (B, N, C); the last also carries bev_seg (B, K, He, We), the fused BEV's
+        per-class line logits (auxiliary loss), and bev (B, C, He, We), the fused BEV itself.
         """
         if rsu_message is None:
             fused = self.fusion(ego, None, None, None)
@@ -183,6 +186,7 @@ class V2IHD(nn.Module):
         fused = self.dense(self.bev_encoder, fused)
         outputs = self.decoder(fused)
         outputs[-1]["bev_seg"] = self.seg_head(fused)
+        outputs[-1]["bev"] = fused  # what a rescorer with network_features samples along each element
         return outputs
 
     def forward(
@@ -207,7 +211,8 @@ class V2IHD(nn.Module):
         ``seg_power`` (None: decoder.seg_rescore)."""
         power = self.cfg.decoder.seg_rescore
         if self.rescorer is not None and seg_power is None:
-            features, _ = pair_features(outputs, self.ego_grid, rsu_present, power)
+            network = self.cfg.rescorer.network_features
+            features, _ = pair_features(outputs, self.ego_grid, rsu_present, power, network)
             return self.rescorer.scores(features)
         last = outputs[-1]
         power = power if seg_power is None else seg_power

@@ -128,6 +128,7 @@ def cmd_rescore(args: argparse.Namespace) -> int:
             steps=args.steps,
             stride=args.every,
             precision=args.precision,
+            network_features=args.network_features,
             device=args.device,
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
@@ -206,5 +207,12 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     rs.add_argument("--steps", type=int, default=3000, help="optimizer steps of 8192 pairs")
     rs.add_argument("--every", type=int, default=2, help="use every N-th train sample")
     rs.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
+    rs.add_argument(
+        "--network-features",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also read the last decoder layer's instance feature and the fused BEV along each "
+        "element (default; --no-network-features: the 28 cues alone, as stage 15 fitted)",
+    )
     rs.add_argument("--device")
     rs.set_defaults(func=cmd_rescore)

@@ -58,10 +58,15 @@ def modes_for(model: V2IHD) -> list[str]:
 
 
 def collect(
-    model: V2IHD, data_dirs: list[Path], stride: int, device: torch.device, progress: bool = True
+    model: V2IHD,
+    data_dirs: list[Path],
+    stride: int,
+    device: torch.device,
+    network_features: bool = True,
+    progress: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """-> (features (R, F), labels (R, T) float) of every pair of every ``stride``-th train sample
-    of each dataset, in each of ``modes_for(model)``."""
+    of each dataset, in each of ``modes_for(model)`` (``pair_features`` with network_features)."""
     grid: BevGrid = model.cfg.ego_bev.to_grid()
     power = model.cfg.decoder.seg_rescore
     features, labels = [], []
@@ -76,7 +81,9 @@ def collect(
                 batch = to_device(batch, device)
                 with torch.no_grad():
                     outputs = forward_batch(model, batch)
-                    feats, base = pair_features(outputs, grid, batch["rsu_present"], power)
+                    feats, base = pair_features(
+                        outputs, grid, batch["rsu_present"], power, network_features
+                    )
                 points = grid.denormalize(outputs[-1]["pred_points"].float().cpu().numpy())
                 for i, token in enumerate(batch["tokens"]):
                     labels.append(
@@ -98,7 +105,7 @@ def fit(
     """Fit a Rescorer to (R, F) features and (R, T) labels with BCE -> (rescorer, final loss
     over all rows)."""
     torch.manual_seed(seed)
-    rescorer = Rescorer(hidden)
+    rescorer = Rescorer(hidden, features.shape[1])
     rescorer.mean.copy_(features.mean(0))
     std = features.std(0)
     # a feature constant in the fit (the RSU flag of a vehicle-only network) keeps its scale, so
@@ -127,6 +134,7 @@ def rescore_checkpoint(
     steps: int = 3000,
     stride: int = 2,
     precision: Precision = "bf16",
+    network_features: bool = True,
     device: str | None = None,
     progress: bool = True,
 ) -> dict:
@@ -135,7 +143,9 @@ def rescore_checkpoint(
     checkpoint, whose resumable state the shipped form would drop). The network's forward passes
     run in ``precision`` (bf16 by default, as training runs; the shipped files were fitted so and
     score within 0.1 mAP of the offline fits when evaluated in fp32, ``v2i evaluate``'s default);
-    the metadata records it. Returns what the metadata records of the fit."""
+    the metadata records it. network_features: the rescorer also reads the network's instance
+    features and its fused BEV along each element (``pair_features``). Returns what the metadata
+    records of the fit."""
     if hidden < 1 or steps < 1 or stride < 1:
         raise ValueError(f"--hidden, --steps and --every must be >= 1, got {hidden}, {steps}, {stride}")
     payload = read(checkpoint)
@@ -149,7 +159,8 @@ def rescore_checkpoint(
             f"{checkpoint}: the rescorer reads the BEV line head, which this network never trained"
         )
     model.set_precision(precision)
-    features, labels = collect(model, data_dirs, stride, next(model.parameters()).device, progress)
+    device_ = next(model.parameters()).device
+    features, labels = collect(model, data_dirs, stride, device_, network_features, progress)
     rescorer, loss = fit(features, labels, hidden, steps)
     fitted = {
         "data": [str(d) for d in data_dirs],
@@ -158,12 +169,13 @@ def rescore_checkpoint(
         "positive_rate": [round(float(p), 4) for p in labels.mean(0)],
         "steps": steps,
         "precision": precision,
+        "network_features": network_features,
         "bce": round(loss, 5),
         "command": command,
     }
     weights = {k: v for k, v in payload["model"].items() if not k.startswith(FITTED_PREFIX)}
     weights.update({FITTED_PREFIX + k: v for k, v in rescorer.state_dict().items()})
-    config = {**payload["config"], "rescorer": {"hidden": hidden}}
+    config = {**payload["config"], "rescorer": {"hidden": hidden, "network_features": network_features}}
     meta = {**payload.get("meta", {}), "rescorer": fitted}
     save_atomic(
         {
