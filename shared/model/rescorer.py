@@ -2,7 +2,7 @@
 
 The class head scores one pooled feature per instance and ranks the predictions poorly by where
 they lie: ranked by their true chamfer distance, the stage-12 tiny-vi's own predictions would
-score 27.3 mAP on data/tiny val instead of 17.7 (21.1 with this rescorer). This small MLP,
+score 27.3 mAP on data/tiny val instead of 17.7 (21.9 with this rescorer). This small MLP,
 fitted after training on the network's outputs for samples it was not trained on (``v2i
 rescore``), reads cues the network already computes and the class head cannot see together:
 - the class probabilities of the last two decoder layers and how far the last layer still moved
