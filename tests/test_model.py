@@ -155,6 +155,20 @@ def test_absent_rsu_equals_vehicle_only() -> None:
     assert not torch.allclose(alone[-1]["pred_logits"], present[-1]["pred_logits"])
 
 
+def test_outputs_carry_what_the_class_head_reads_and_the_fused_bev() -> None:
+    """The rescorer's network features (shared/model/rescorer.py) are the real tensors: each
+    layer's instance_features are what its class head scores, and bev is what the line head reads."""
+    torch.manual_seed(0)
+    model = build_model(small_cfg()).eval()
+    x = inputs()
+    with torch.no_grad():
+        out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"])
+        for layer, head in zip(out, model.decoder.cls_heads, strict=True):
+            torch.testing.assert_close(head(layer["instance_features"]), layer["pred_logits"])
+        torch.testing.assert_close(model.seg_head(out[-1]["bev"]), out[-1]["bev_seg"])
+    assert out[-1]["bev"].shape[1] == model.cfg.backbone.channels
+
+
 def test_rsu_warp_puts_world_features_where_the_ego_sees_them() -> None:
     ego, rsu = BevGrid(resolution=1.0), BevGrid(20, 20, 20, 20, 1.0)
     world_from_grid = Pose.planar(100.0, 50.0, 0.0)

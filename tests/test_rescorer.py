@@ -159,6 +159,9 @@ def test_rescore_writes_a_checkpoint_that_scores_with_it(small_dataset: Path, tm
     rescore_checkpoint(
         ckpt, [small_dataset], cues, "test", hidden=8, steps=1, network_features=False, progress=False
     )
+    payload = read(cues)  # as stage 15 wrote it: a config without the network_features key
+    del payload["config"]["rescorer"]["network_features"]
+    torch.save(payload, cues)
     assert load_model(cues)[0].rescorer.mean.shape == (NUM_FEATURES,)
     run_evaluation(cues, small_dataset, "vi", tmp_path / "cues", pictures=0, progress=False)
     soup = average_checkpoints([out, ckpt], tmp_path / "soup.pt", "test")

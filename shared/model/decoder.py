@@ -79,7 +79,8 @@ class DecoderLayer(nn.Module):
 
 
 class MapDecoder(nn.Module):
-    """BEV (B, C, H, W) -> per layer: class logits (B, N, K) and points (B, N, Nv, 2) in [0, 1].
+    """BEV (B, C, H, W) -> per layer: class logits (B, N, K), points (B, N, Nv, 2) in [0, 1] and
+    the pooled instance features (B, N, C) the class head read (a fitted rescorer reads them too).
 
     ``extra_instances`` > 0 adds a training-only group of instance queries for one-to-many
     matching (H-DETR's hybrid matching, as MapTRv2 trains): in training each layer's dict also

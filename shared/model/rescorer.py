@@ -80,7 +80,9 @@ def num_features(channels: int, network_features: bool) -> int:
 
 def along_element(bev: Tensor, points: Tensor) -> Tensor:
     """bev (B, C, He, We) fused BEV features, points (B, N, Nv, 2) normalized -> (B, N, 2 C): the
-    features' mean and max over each element's points and edge midpoints."""
+    features' mean and max over each element's points and edge midpoints. The closing edge's
+    midpoint is included for every class (between an open line's two ends it lies off a curved
+    line); the shipped rescorers were fitted so, unlike ``line_support``, which drops it."""
     sampled = sample_along(bev, points)  # (B, C, N, 2 Nv)
     return torch.cat([sampled.mean(-1), sampled.amax(-1)], 1).transpose(1, 2)
 
