@@ -19,7 +19,6 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
-from shared.geometry import BevGrid
 from shared.map_elements import CLASSES, MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, match_frame, resample_elements
 from shared.model.config import Precision
@@ -67,7 +66,7 @@ def collect(
 ) -> tuple[Tensor, Tensor]:
     """-> (features (R, F), labels (R, T) float) of every pair of every ``stride``-th train sample
     of each dataset, in each of ``modes_for(model)`` (``pair_features`` with network_features)."""
-    grid: BevGrid = model.cfg.ego_bev.to_grid()
+    grid = model.ego_grid
     power = model.cfg.decoder.seg_rescore
     features, labels = [], []
     for data_dir in data_dirs:
@@ -159,8 +158,8 @@ def rescore_checkpoint(
             f"{checkpoint}: the rescorer reads the BEV line head, which this network never trained"
         )
     model.set_precision(precision)
-    device_ = next(model.parameters()).device
-    features, labels = collect(model, data_dirs, stride, device_, network_features, progress)
+    on = next(model.parameters()).device
+    features, labels = collect(model, data_dirs, stride, on, network_features, progress)
     rescorer, loss = fit(features, labels, hidden, steps)
     fitted = {
         "data": [str(d) for d in data_dirs],
