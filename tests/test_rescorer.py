@@ -18,12 +18,13 @@ from shared.model.rescorer import (
     duplicate_cues,
     num_features,
     pair_features,
+    pair_parts,
     shifted_support,
 )
 from shared.training.average import average_checkpoints
 from shared.training.checkpoint import load_model, read
 from shared.training.evaluate import run_evaluation
-from shared.training.rescore import fit, greedy_labels, rescore_checkpoint
+from shared.training.rescore import PairRows, fit, greedy_labels, rescore_checkpoint
 from shared.training.train import train
 from tests.test_training import tiny_cfg
 
@@ -112,12 +113,30 @@ def test_fit_learns_which_pairs_are_true() -> None:
     truth = (features[:, 3] + 0.5 * features[:, 7] > 1.0).float()
     labels = truth[:, None].expand(-1, 3).contiguous()
     features[:, 20] = 0.0  # constant in the fit, as a vehicle-only network's RSU flag
-    rescorer, loss = fit(features, labels, hidden=16, steps=300)
+    rescorer, loss = fit(PairRows.dense(features), labels, hidden=16, steps=300)
     assert rescorer.std[20] == 1.0  # keeps its scale: a 1 in service is one unit, not a thousand
     prior = float(torch.nn.functional.binary_cross_entropy(labels.mean().expand_as(labels), labels))
     assert loss < 0.5 * prior
     scores = rescorer.scores(features).detach()
     assert scores[truth == 1].mean() > 0.7 > 0.1 > scores[truth == 0].mean()
+
+
+def test_pair_rows_hold_each_instance_once_and_give_the_dense_rows() -> None:
+    torch.manual_seed(2)
+    points = torch.rand(2, 5, 10, 2)
+    outputs = outputs_with(points, torch.randn(2, 5, 3), torch.randn(2, 3, 120, 60))
+    outputs[-1]["instance_features"] = torch.randn(2, 5, 8)
+    outputs[-1]["bev"] = torch.randn(2, 8, 120, 60)
+    present = torch.tensor([True, False])
+    dense, _ = pair_features(outputs, GRID, present, 0.5, network_features=True)  # (B, N, K, F)
+    shared, own, _ = pair_parts(outputs, GRID, present, 0.5, network_features=True)
+    rows = PairRows(shared.flatten(0, 1), own.flatten(0, 2), 3)
+    flat = dense.flatten(0, 2)
+    assert len(rows) == len(flat) == 30 and rows.instance.shape[0] == 10 and rows.width == flat.shape[1]
+    picked = torch.tensor([0, 1, 2, 7, 29, 14])
+    assert torch.equal(rows[picked], flat[picked])
+    mean, std = rows.moments()
+    assert torch.allclose(mean, flat.mean(0), atol=1e-5) and torch.allclose(std, flat.std(0), atol=1e-4)
 
 
 def prediction_scores(out_dir: Path) -> list[list[float]]:

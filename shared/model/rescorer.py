@@ -87,17 +87,16 @@ def along_element(bev: Tensor, points: Tensor) -> Tensor:
     return torch.cat([sampled.mean(-1), sampled.amax(-1)], 1).transpose(1, 2)
 
 
-def pair_features(
+def pair_parts(
     outputs: list[dict[str, Tensor]],
     grid: BevGrid,
     rsu_present: Tensor,
     seg_power: float,
     network_features: bool = False,
-) -> tuple[Tensor, Tensor]:
-    """The decoder's per-layer outputs (the last with bev_seg, and with network_features its
-    instance_features and bev), rsu_present (B,) bool -> (features (B, N, K, num_features),
-    base scores (B, N, K)): the base score is the class probability times the line evidence to
-    ``seg_power``, as ``shared.model.predict.line_scores`` scores."""
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``pair_features`` in two parts -> (instance part (B, N, S): what every class of an instance
+    shares, class part (B, N, K, P), base scores (B, N, K)); S + P = num_features. ``v2i rescore``
+    keeps them apart, so that its fit holds the instance part once per instance, not K times."""
     last, prev = outputs[-1], outputs[-2] if len(outputs) > 1 else outputs[-1]
     logits, points = last["pred_logits"].float(), last["pred_points"].float()
     seg = last["bev_seg"].float()
@@ -127,8 +126,25 @@ def pair_features(
             rsu,
             F.one_hot(torch.tensor(c, device=prob.device), k).to(prob.dtype).expand(b, n, k),
         ]
-        per_class.append(torch.cat(shared + own, -1))
-    return torch.stack(per_class, 2), base
+        per_class.append(torch.cat(own, -1))
+    return torch.cat(shared, -1), torch.stack(per_class, 2), base
+
+
+def pair_features(
+    outputs: list[dict[str, Tensor]],
+    grid: BevGrid,
+    rsu_present: Tensor,
+    seg_power: float,
+    network_features: bool = False,
+) -> tuple[Tensor, Tensor]:
+    """The decoder's per-layer outputs (the last with bev_seg, and with network_features its
+    instance_features and bev), rsu_present (B,) bool -> (features (B, N, K, num_features),
+    base scores (B, N, K)): the base score is the class probability times the line evidence to
+    ``seg_power``, as ``shared.model.predict.line_scores`` scores. Each row is the instance's
+    shared features, then the class's own (``pair_parts``)."""
+    instance, per_class, base = pair_parts(outputs, grid, rsu_present, seg_power, network_features)
+    k = per_class.shape[2]
+    return torch.cat([instance[:, :, None].expand(-1, -1, k, -1), per_class], -1), base
 
 
 class Rescorer(nn.Module):

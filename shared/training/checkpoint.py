@@ -65,7 +65,11 @@ def config_of(path: str | Path, payload: dict) -> ModelConfig:
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[V2IHD, dict]:
     """Rebuild the network from a checkpoint's own config; returns (model in eval mode, metadata)."""
-    payload = read(path)
+    return model_from(path, read(path), device)
+
+
+def model_from(path: str | Path, payload: dict, device: str | torch.device = "cpu") -> tuple[V2IHD, dict]:
+    """``load_model`` of a payload already read from ``path`` (named in errors)."""
     cfg = config_of(path, payload)
     # never reach for pretrained backbone files at load time: the weights are in the checkpoint
     cfg = cfg.model_copy(update={"backbone": cfg.backbone.model_copy(update={"pretrained": None})})

@@ -10,6 +10,7 @@ weights are copied unchanged.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +24,9 @@ from shared.map_elements import CLASSES, MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, match_frame, resample_elements
 from shared.model.config import Precision
 from shared.model.inputs import collate
-from shared.model.rescorer import FITTED_PREFIX, THRESHOLDS, Rescorer, pair_features
+from shared.model.rescorer import FITTED_PREFIX, THRESHOLDS, Rescorer, pair_parts
 from shared.model.v2i_hd import V2IHD
-from shared.training.checkpoint import FORMAT, load_model, read, save_atomic
+from shared.training.checkpoint import FORMAT, model_from, read, save_atomic
 from shared.training.data import MapDataset
 from shared.training.train import forward_batch, pick_device, to_device
 
@@ -56,6 +57,42 @@ def modes_for(model: V2IHD) -> list[str]:
     return ["v"] if model.cfg.train.mode == "v" else ["vi", "v"]
 
 
+@dataclass
+class PairRows:
+    """The fit's rows, (R, S + P) features as ``pair_features`` lays them out, held compactly:
+    what all K classes of an instance share once per instance (the network features are most of
+    it: 3 C numbers), the class's own cues once per pair. Row r is instance r // K's part, then
+    pair r's. For a paper-size network (C = 256) that is about a third of the dense memory."""
+
+    instance: Tensor  # (R / K, S)
+    per_class: Tensor  # (R, P)
+    classes: int  # K
+
+    @classmethod
+    def dense(cls, features: Tensor) -> PairRows:
+        """(R, F) features laid out already -> rows with no shared part."""
+        return cls(features.new_zeros(len(features), 0), features, 1)
+
+    def __len__(self) -> int:
+        return len(self.per_class)
+
+    @property
+    def width(self) -> int:
+        return self.instance.shape[1] + self.per_class.shape[1]
+
+    def __getitem__(self, rows: Tensor) -> Tensor:
+        """(M,) row indices -> (M, S + P) features."""
+        return torch.cat([self.instance[rows // self.classes], self.per_class[rows]], 1)
+
+    def moments(self) -> tuple[Tensor, Tensor]:
+        """-> (mean, std) (S + P,) over all R rows, each instance counted once per class."""
+        r, k = len(self), self.classes
+        mean = torch.cat([self.instance.double().mean(0), self.per_class.double().mean(0)])
+        inst, own = self.instance.double() - mean[: self.instance.shape[1]], self.per_class.double()
+        sq = torch.cat([k * inst.square().sum(0), (own - mean[self.instance.shape[1] :]).square().sum(0)])
+        return mean.float(), (sq / max(r - 1, 1)).sqrt().float()
+
+
 def collect(
     model: V2IHD,
     data_dirs: list[Path],
@@ -63,12 +100,12 @@ def collect(
     device: torch.device,
     network_features: bool = True,
     progress: bool = True,
-) -> tuple[Tensor, Tensor]:
-    """-> (features (R, F), labels (R, T) float) of every pair of every ``stride``-th train sample
-    of each dataset, in each of ``modes_for(model)`` (``pair_features`` with network_features)."""
+) -> tuple[PairRows, Tensor]:
+    """-> (rows of R pairs, labels (R, T) float) of every pair of every ``stride``-th train sample
+    of each dataset, in each of ``modes_for(model)`` (``pair_parts`` with network_features)."""
     grid = model.ego_grid
     power = model.cfg.decoder.seg_rescore
-    features, labels = [], []
+    instance, per_class, labels = [], [], []
     for data_dir in data_dirs:
         ds = V2IDataset(data_dir, split="train")
         indices = list(range(0, len(ds), stride))
@@ -80,48 +117,53 @@ def collect(
                 batch = to_device(batch, device)
                 with torch.no_grad():
                     outputs = forward_batch(model, batch)
-                    feats, base = pair_features(
-                        outputs, grid, batch["rsu_present"], power, network_features
-                    )
+                    present = batch["rsu_present"]
+                    shared, own, base = pair_parts(outputs, grid, present, power, network_features)
                 points = grid.denormalize(outputs[-1]["pred_points"].float().cpu().numpy())
                 for i, token in enumerate(batch["tokens"]):
                     labels.append(
                         torch.from_numpy(greedy_labels(points[i], base[i].cpu().numpy(), gts[token]))
                     )
-                features.append(feats.cpu())
-    return torch.cat(features).flatten(0, 2), torch.stack(labels).flatten(0, 2).float()
+                instance.append(shared.cpu().flatten(0, 1))
+                per_class.append(own.cpu().flatten(0, 2))
+    rows = PairRows(torch.cat(instance), torch.cat(per_class), len(CLASSES))
+    return rows, torch.stack(labels).flatten(0, 2).float()
 
 
 def fit(
-    features: Tensor,
+    rows: PairRows,
     labels: Tensor,
     hidden: int,
     steps: int,
     lr: float = 3e-3,
     batch: int = 8192,
     seed: int = 0,
+    chunk: int = 65536,
 ) -> tuple[Rescorer, float]:
-    """Fit a Rescorer to (R, F) features and (R, T) labels with BCE -> (rescorer, final loss
-    over all rows)."""
+    """Fit a Rescorer to R rows of features and (R, T) labels with BCE -> (rescorer, final loss
+    over all rows, computed ``chunk`` rows at a time)."""
     torch.manual_seed(seed)
-    rescorer = Rescorer(hidden, features.shape[1])
-    rescorer.mean.copy_(features.mean(0))
-    std = features.std(0)
+    rescorer = Rescorer(hidden, rows.width)
+    mean, std = rows.moments()
+    rescorer.mean.copy_(mean)
     # a feature constant in the fit (the RSU flag of a vehicle-only network) keeps its scale, so
     # that another value in service moves it by its difference, not by a thousand deviations
     rescorer.std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
     opt = torch.optim.AdamW(rescorer.parameters(), lr, weight_decay=1e-4)
     bce = torch.nn.functional.binary_cross_entropy_with_logits
     for _ in range(steps):
-        rows = torch.randint(0, len(features), (min(batch, len(features)),))
-        loss = bce(rescorer(features[rows]), labels[rows])
+        picked = torch.randint(0, len(rows), (min(batch, len(rows)),))
+        loss = bce(rescorer(rows[picked]), labels[picked])
         opt.zero_grad()
         loss.backward()
         opt.step()
     rescorer.eval()
+    total = 0.0
     with torch.no_grad():
-        final = float(bce(rescorer(features), labels))
-    return rescorer, final
+        for start in range(0, len(rows), chunk):
+            part = torch.arange(start, min(start + chunk, len(rows)))
+            total += float(bce(rescorer(rows[part]), labels[part], reduction="sum"))
+    return rescorer, total / labels.numel()
 
 
 def rescore_checkpoint(
@@ -152,19 +194,19 @@ def rescore_checkpoint(
         raise ValueError(
             f"{checkpoint} is a training checkpoint (resumable state): write the rescored file elsewhere"
         )
-    model, _ = load_model(checkpoint, pick_device(device))
+    model, _ = model_from(checkpoint, payload, pick_device(device))
     if model.cfg.loss.seg == 0:
         raise ValueError(
             f"{checkpoint}: the rescorer reads the BEV line head, which this network never trained"
         )
     model.set_precision(precision)
     on = next(model.parameters()).device
-    features, labels = collect(model, data_dirs, stride, on, network_features, progress)
-    rescorer, loss = fit(features, labels, hidden, steps)
+    rows, labels = collect(model, data_dirs, stride, on, network_features, progress)
+    rescorer, loss = fit(rows, labels, hidden, steps)
     fitted = {
         "data": [str(d) for d in data_dirs],
         "modes": modes_for(model),
-        "pairs": len(features),
+        "pairs": len(rows),
         "positive_rate": [round(float(p), 4) for p in labels.mean(0)],
         "steps": steps,
         "precision": precision,
