@@ -51,6 +51,17 @@ def test_service_options_out_of_range_name_the_option(
     assert "v2i vehicle: --speed:" in one_error_line(capsys, ["vehicle", *common, "--speed", "-1"])
 
 
+def test_evaluate_counts_must_be_whole_and_not_negative(capsys: pytest.CaptureFixture[str]) -> None:
+    common = ["evaluate", "--checkpoint", str(CHECKPOINT), "--data", "x"]
+    cases = [("--limit", "-1", "-1: expected 0 or more"), ("--pictures", "two", "'two' is not")]
+    for option, value, says in cases:
+        with pytest.raises(SystemExit) as exit_info:
+            build_parser().parse_args([*common, option, value])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.startswith(f"v2i evaluate: error: argument {option}: {says}")
+
+
 def test_bad_model_and_scenario_files_are_named(
     small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -60,7 +60,8 @@ def test_hold_releases_at_the_stamp_in_time_order() -> None:
         for i, handed in got:
             assert handed >= stamps[i]  # never early
             assert handed - stamps[i] < 250_000  # and not much late, even on a loaded machine
-        assert hold.counts() == {"held": 3, "overdue": 0, "unstamped": 0, "ignored_stamps": 0}
+        counts = {"held": 3, "overdue": 0, "unstamped": 0, "ignored_stamps": 0, "release_errors": 0}
+        assert hold.counts() == counts
     finally:
         hold.close()
 
@@ -91,7 +92,8 @@ def test_due_samples_pass_at_once_or_queue_in_time_order() -> None:
         # one is held, so the due ones queue on the hold thread, ordered by time: ahead of it
         assert done.wait(2.0)
         assert [i for i, _ in got] == [1, 2, 0]
-        assert hold.counts() == {"held": 1, "overdue": 2, "unstamped": 2, "ignored_stamps": 0}
+        counts = {"held": 1, "overdue": 2, "unstamped": 2, "ignored_stamps": 0, "release_errors": 0}
+        assert hold.counts() == counts
     finally:
         hold.close()
 
@@ -111,7 +113,7 @@ def test_hold_ignores_stamps_too_far_ahead_and_survives_bad_releases() -> None:
         while len(got) < 2 and time.monotonic() < deadline:
             time.sleep(0.005)
         assert len(got) == 2 and hold.release_errors == 1 and hold.pending() == 0
-        assert hold.counts()["ignored_stamps"] == 1
+        assert hold.counts()["ignored_stamps"] == 1 and hold.counts()["release_errors"] == 1
     finally:
         hold.close()
 

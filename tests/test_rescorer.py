@@ -229,3 +229,16 @@ def test_cli_rescore_reports_bad_input_in_one_line(
     assert "steps" in capsys.readouterr().err
     assert main([*args[:4], str(tmp_path / "nowhere"), *args[5:]]) == 2
     assert "nowhere" in capsys.readouterr().err and not (tmp_path / "o.pt").exists()
+    not_a_dataset = tmp_path / "empty"
+    not_a_dataset.mkdir()  # a second folder that is no dataset: refused before any forward pass
+    assert main([*args[:5], str(not_a_dataset), *args[5:]]) == 2
+    assert "empty" in capsys.readouterr().err and not (tmp_path / "o.pt").exists()
+    assert main([*args, "--device", "bogus"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --device 'bogus': expected cpu, cuda or cuda:N"
+    misfit = tmp_path / "misfit.pt"  # weights that do not fit the file's own config
+    payload = read(ckpt)
+    payload["config"]["decoder"]["layers"] += 1
+    torch.save(payload, misfit)
+    assert main([*args[:2], str(misfit), *args[3:]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {misfit}: weights do not fit") and "\n" not in err

@@ -4,6 +4,7 @@ with the shipped tiny checkpoint on intersections it never saw."""
 from __future__ import annotations
 
 import json
+import shutil
 import socket
 import subprocess
 import time
@@ -12,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from shared.cli import build_parser
+from shared.data.loader import V2IDataset
 from shared.data.replay import now_us
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
@@ -147,3 +149,24 @@ def test_vehicle_command_line_maps_to_its_config() -> None:
         build_parser().parse_args([*base, "--ignore-link-stamps", "--no-rsu", "--sync", "async"])
     )
     assert not cfg.link_stamps and not cfg.use_rsu and cfg.sync == "async"
+
+
+def test_the_vehicle_skips_an_unreadable_camera_frame_and_counts_it(unseen: Path, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    shutil.copytree(unseen, data)
+    (data / "images" / f"{SEQUENCE}_f002_front.jpg").write_bytes(b"not a jpeg")
+    run = subprocess.run(
+        cli("vehicle", "--data", data, "--checkpoint", CHECKPOINT, "--sequence", SEQUENCE)
+        + ["--no-rsu", "--speed", "0", "--out", tmp_path / "out"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert f"frame {SEQUENCE}_f002 skipped: " in run.stdout and "cannot be decoded" in run.stdout
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["frames"] == 11 and report["frame_errors"] == 1
+    assert len(frames(tmp_path / "out" / "frames.jsonl")) == 11
+    # the skipped frame's GT still counts, as missed
+    scored = sum(c["num_gt"] for c in report["accuracy"]["classes"].values())
+    assert scored == sum(len(s.gt) for s in V2IDataset(data) if s.sequence == SEQUENCE)

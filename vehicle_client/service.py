@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import uvloop
 
+from shared.data.format import DatasetError
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
@@ -49,6 +50,7 @@ class Vehicle:
         self.frames: list[dict] = []  # per-frame measurements for the report
         self.preds: list[FrameVectors] = []
         self.gts: list[FrameVectors] = []
+        self.frame_errors = 0  # frames skipped: their camera image is missing or unreadable
 
     def encode_front(self, sample: Sample) -> tuple[torch.Tensor, float]:
         """Front camera -> ego BEV (1, C, He, We) and its ms; runs in the worker thread."""
@@ -105,7 +107,12 @@ class Vehicle:
                 )
                 alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
             for sample in self.samples:
-                await self.frame(sample, clock, feed, alive, worker, writer)
+                try:
+                    await self.frame(sample, clock, feed, alive, worker, writer)
+                except (DatasetError, ValueError) as exc:  # a bad frame is skipped, not fatal
+                    self.frame_errors += 1
+                    self.gts.append(FrameVectors(sample.token, sample.gt))  # scored as all missed
+                    print(f"frame {sample.token} skipped: {str(exc).splitlines()[0]}", flush=True)
         finally:
             if subscriber is not None:
                 subscriber.undeclare()
@@ -178,6 +185,7 @@ class Vehicle:
         accuracy = evaluate(self.preds, self.gts)
         report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
+        report["frame_errors"] = self.frame_errors  # skipped frames; their GT counts as missed
         # how the map was made: the pair scores (V2IHD.pair_scores) and whether a memory carried it
         report["scores"] = self.model.scoring()
         report["memory"] = self.cfg.memory.model_dump(mode="json") if self.cfg.memory is not None else None

@@ -68,7 +68,8 @@ def build_report(
 def format_report(report: dict) -> str:
     lat, bw, msgs = report["latency_ms"], report["bandwidth"], report["rsu_messages"]
     lines = [
-        f"frames {report['frames']}  (with RSU features: {report['frames_with_rsu']})",
+        f"frames {report['frames']}  (with RSU features: {report['frames_with_rsu']})"
+        + (f"  skipped {report['frame_errors']} unreadable" if report.get("frame_errors") else ""),
         f"FPS  compute {report['fps']['compute']:.2f}   end-to-end {report['fps']['end_to_end']:.2f}",
         f"latency ms  p50 {lat['p50']:.1f}   p99 {lat['p99']:.1f}",
     ]
@@ -90,7 +91,11 @@ def link_emulation_lines(emulation: dict | None) -> list[str]:
     """The link stage taken apart, when the messages carried emulated-link stamps."""
     if not emulation or not emulation.get("frames"):
         return []
-    counts = ", ".join(f"{k} {emulation[k]}" for k in ("held", "overdue", "ignored_stamps") if k in emulation)
+    counts = ", ".join(
+        f"{k} {emulation[k]}"
+        for k in ("held", "overdue", "ignored_stamps", "release_errors")
+        if emulation.get(k)
+    )
     return [
         f"link emulation ms  model p50 {emulation['model_ms']['p50']:.2f}   real hop p50 "
         f"{emulation['transport_ms']['p50']:.2f}   held p50 {emulation['hold_ms']['p50']:.2f}   ({counts})"

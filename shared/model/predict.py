@@ -16,6 +16,7 @@ from torch import Tensor
 
 from shared.geometry import BevGrid
 from shared.map_elements import CLASSES, MapElement
+from shared.model.decoder import to_grid_sample
 
 TOP_K = 50  # MapTR keeps the 50 best query x class pairs, with no score threshold
 
@@ -26,8 +27,7 @@ def sample_along(bev: Tensor, points: Tensor) -> Tensor:
     the midpoints of its edges (the last one the closing edge, a polygon's)."""
     mid = (points + points.roll(-1, dims=2)) / 2  # (B, N, Nv, 2); the last closes the ring
     along = torch.cat([points, mid], dim=2)  # (B, N, 2 Nv, 2)
-    coords = torch.stack([1 - 2 * along[..., 1], 1 - 2 * along[..., 0]], dim=-1)  # (u, v)
-    return F.grid_sample(bev.float(), coords.float(), align_corners=False)
+    return F.grid_sample(bev.float(), to_grid_sample(along.float()), align_corners=False)
 
 
 def line_support(seg_logits: Tensor, points: Tensor) -> Tensor:

@@ -63,7 +63,7 @@ def pair_chamfer(points_m: Tensor) -> Tensor:
 def duplicate_cues(base: Tensor, chamfer: Tensor) -> Tensor:
     """base (B, N) one class's scores, chamfer (B, N, N) -> (B, N, 4): the best score of a
     higher-scoring duplicate (within DUPLICATE_M), how many there are, the distance to the nearest
-    higher-scoring pair (capped at 10 m, / 10) and the pair's rank among the N (0: best)."""
+    higher-scoring pair (capped at 10 m, / 10) and the pair's rank among the N over N (0: best)."""
     n = base.shape[1]
     other = ~torch.eye(n, dtype=torch.bool, device=base.device)[None]
     higher = (base[:, None, :] > base[:, :, None]) & other  # [b, i, j]: j scores above i
@@ -82,7 +82,8 @@ def along_element(bev: Tensor, points: Tensor) -> Tensor:
     """bev (B, C, He, We) fused BEV features, points (B, N, Nv, 2) normalized -> (B, N, 2 C): the
     features' mean and max over each element's points and edge midpoints. The closing edge's
     midpoint is included for every class (between an open line's two ends it lies off a curved
-    line); the shipped rescorers were fitted so, unlike ``line_support``, which drops it."""
+    line); the shipped rescorers were fitted so, unlike ``line_support``, which drops it for the open
+    classes."""
     sampled = sample_along(bev, points)  # (B, C, N, 2 Nv)
     return torch.cat([sampled.mean(-1), sampled.amax(-1)], 1).transpose(1, 2)
 

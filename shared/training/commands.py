@@ -18,6 +18,17 @@ from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, opt
 from shared.training.checkpoint import CheckpointError
 
 
+def count(text: str) -> int:
+    """An argparse type: a whole number >= 0 (argparse names the option in its one-line error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value}: expected 0 or more")
+    return value
+
+
 def fail(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)
     return 2
@@ -173,8 +184,8 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--split", default="val")
     ev.add_argument("--out", type=Path, default=Path("eval"), help="folder, or a metrics .json path")
     ev.add_argument("--thresholds", type=float, nargs="+", default=list(DEFAULT_THRESHOLDS))
-    ev.add_argument("--pictures", type=int, default=4)
-    ev.add_argument("--limit", type=int, help="only the first N samples")
+    ev.add_argument("--pictures", type=count, default=4, help="BEV comparison PNGs to render (0: none)")
+    ev.add_argument("--limit", type=count, help="only the first N samples")
     ev.add_argument("--device")
     ev.add_argument("--precision", choices=PRECISION_NAMES, default="fp32", help="bf16: convolutions in bf16")
     ev.add_argument(

@@ -95,25 +95,24 @@ class PairRows:
 
 def collect(
     model: V2IHD,
-    data_dirs: list[Path],
+    datasets: list[V2IDataset],
     stride: int,
     device: torch.device,
     network_features: bool = True,
     progress: bool = True,
 ) -> tuple[PairRows, Tensor]:
     """-> (rows of R pairs, labels (R, T) float) of every pair of every ``stride``-th train sample
-    of each dataset, in each of ``modes_for(model)`` (``pair_parts`` with network_features)."""
+    of each train split, in each of ``modes_for(model)`` (``pair_parts`` with network_features)."""
     grid = model.ego_grid
     power = model.cfg.decoder.seg_rescore
     instance, per_class, labels = [], [], []
-    for data_dir in data_dirs:
-        ds = V2IDataset(data_dir, split="train")
+    for ds in datasets:
         indices = list(range(0, len(ds), stride))
         gts = {s.token: s.gt for s in (ds[i] for i in indices)}
         for mode in modes_for(model):
             view = Subset(MapDataset(ds, model.cfg, mode, augment=False), indices)
             loader = DataLoader(view, batch_size=4, collate_fn=collate)
-            for batch in tqdm(loader, disable=not progress, desc=f"rescore {data_dir.name} {mode}"):
+            for batch in tqdm(loader, disable=not progress, desc=f"rescore {ds.root.name} {mode}"):
                 batch = to_device(batch, device)
                 with torch.no_grad():
                     outputs = forward_batch(model, batch)
@@ -190,6 +189,7 @@ def rescore_checkpoint(
     if hidden < 1 or steps < 1 or stride < 1:
         raise ValueError(f"--hidden, --steps and --every must be >= 1, got {hidden}, {steps}, {stride}")
     payload = read(checkpoint)
+    datasets = [V2IDataset(d, split="train") for d in data_dirs]  # every folder checked before the passes
     if "optimizer" in payload and Path(out).resolve() == Path(checkpoint).resolve():
         raise ValueError(
             f"{checkpoint} is a training checkpoint (resumable state): write the rescored file elsewhere"
@@ -201,7 +201,7 @@ def rescore_checkpoint(
         )
     model.set_precision(precision)
     on = next(model.parameters()).device
-    rows, labels = collect(model, data_dirs, stride, on, network_features, progress)
+    rows, labels = collect(model, datasets, stride, on, network_features, progress)
     rescorer, loss = fit(rows, labels, hidden, steps)
     fitted = {
         "data": [str(d) for d in data_dirs],

@@ -231,10 +231,6 @@ class LinkSender:
         """
         return self.link.backlog_s(time.monotonic() if now_s is None else now_s)
 
-    def in_flight(self) -> int:
-        """Payloads scheduled but not published yet."""
-        return self._queue.qsize()
-
     async def _run(self) -> None:
         while True:
             departs_at, deliver_at, payload, publish_fn = await self._queue.get()

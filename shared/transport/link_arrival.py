@@ -129,6 +129,7 @@ class ArrivalHold:
                 "overdue": self.overdue,
                 "unstamped": self.unstamped,
                 "ignored_stamps": self.ignored,
+                "release_errors": self.release_errors,
             }
 
     def close(self) -> None:
