@@ -7,9 +7,12 @@ matched once. Then V&I against each of the other two with the paired bootstrap o
 held-out claim is about; a val split has only a handful), and all three by how far ahead of the
 ego the RSU grid's centre lies (the intersection's centre, for generated data): approaching,
 near, in and past the intersection. The written files give ``v2i evaluate``'s own mAP to 1e-4.
-``--memory DECAY`` runs all three with the map memory (``v2i evaluate --memory``).
+``--memory DECAY`` runs all three with the map memory (``v2i evaluate --memory``);
+``--rsu-average K`` has the RSU send the mean of its last K messages (``v2i evaluate
+--rsu-average``; only the V&I run hears the RSU).
 
     python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000] [--memory 0.8]
+        [--rsu-average 8]
 """
 
 from __future__ import annotations
@@ -109,6 +112,9 @@ def main() -> None:
     parser.add_argument(
         "--memory", type=float, metavar="DECAY", help="with the map memory (shared/map_memory.py)"
     )
+    parser.add_argument(
+        "--rsu-average", type=int, default=1, metavar="K", help="RSU messages averaged (rsu_average.py)"
+    )
     args = parser.parse_args()
     files = {"vi": args.vi, "v": args.v}
     memory = MapMemoryConfig(decay=args.memory) if args.memory is not None else None
@@ -118,7 +124,16 @@ def main() -> None:
             preds = {}
             for run, (file, mode) in RUNS.items():
                 out = Path(tmp) / data.name / run
-                run_evaluation(files[file], data, mode, out, pictures=0, progress=False, memory=memory)
+                run_evaluation(
+                    files[file],
+                    data,
+                    mode,
+                    out,
+                    pictures=0,
+                    progress=False,
+                    memory=memory,
+                    rsu_average=args.rsu_average,
+                )
                 preds[run] = out / "predictions.json"
             matches = match_runs(preds, Path(tmp) / data.name / "vi" / "gt.json")
             sets[str(data)] = compare(matches, args.resamples)
@@ -142,6 +157,7 @@ def main() -> None:
             "resamples": args.resamples,
             "thresholds": list(DEFAULT_THRESHOLDS),
             "memory": memory.model_dump(mode="json") if memory is not None else None,
+            "rsu_average": args.rsu_average,
             "sets": sets,
         },
     )

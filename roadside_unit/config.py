@@ -14,5 +14,8 @@ class RsuConfig(NodeConfig):
     rsu_id: str | None = Field(None, description="default: the dataset's RSU id of the intersection")
     codec: CodecSpec = CodecSpec()
     link: str = Field("ideal", description="named link profile (see shared.transport.link)")
+    average_frames: int = Field(
+        1, ge=1, description="send the mean of the last K messages (shared.rsu_average; 1: each frame's own)"
+    )
     stats: Path | None = Field(None, description="write stage timings and counters here at exit")
     seed: int = 0

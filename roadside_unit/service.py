@@ -23,6 +23,7 @@ from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.model.inputs import rsu_inputs
 from shared.node import load_node
+from shared.rsu_average import RsuAverage
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key
 from shared.transport.link import LinkSender, get_profile
@@ -61,6 +62,7 @@ class Rsu:
             "publish_ms": [],  # the Zenoh put
         }
         self.encoded_us = 0
+        self.average = RsuAverage(cfg.average_frames)  # K = 1: each frame's own message
         self.counts = {"published": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
 
     def meta_bytes(self) -> bytes:
@@ -97,7 +99,8 @@ class Rsu:
             message = self.model.encode_rsu(
                 *(x[k][None] for k in ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask"))
             )
-        tensor = message[0].numpy().astype(np.float32)
+            message = self.average(sample.sequence, seq, message[0])  # (C' + 1, Hr, Wr)
+        tensor = message.numpy().astype(np.float32)
         t2 = time.perf_counter()
         payload, spec = encode_tensor(tensor, self.cfg.codec)
         t3 = time.perf_counter()
@@ -191,6 +194,7 @@ class Rsu:
             "rsu_id": self.rsu_id,
             "sequence": self.sequence,
             "frames": len(self.samples),
+            "average_frames": self.cfg.average_frames,
             **self.counts,
         }
         for key in (

@@ -46,6 +46,7 @@ class RsuSpec(NodeSpec):
     sequence: str
     link: str = "ideal"
     codec: CodecSpec = CodecSpec()
+    average_frames: int = Field(1, ge=1, description="v2i rsu --average-frames")
 
 
 class VehicleSpec(NodeSpec):
@@ -108,6 +109,8 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
         "--link",
         r.link,
         *codec_options(r.codec),
+        "--average-frames",
+        r.average_frames,
         *r.compute_options(),
         "--stats",
         stats,

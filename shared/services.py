@@ -171,6 +171,12 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     rsu.add_argument(
         "--link", default="ideal", help="link profile: ideal, dsrc-6mbps, dsrc-27mbps, cv2x, lte, 5g"
     )
+    rsu.add_argument(
+        "--average-frames",
+        type=int,
+        metavar="K",
+        help="send the mean of the last K messages (shared/rsu_average.py; default 1: each frame's own)",
+    )
     rsu.add_argument("--stats", type=Path, help="write stage timings here at exit")
     rsu.set_defaults(func=cmd_rsu)
 

@@ -114,6 +114,7 @@ def test_precision_option_reaches_the_services_model(small_dataset: Path) -> Non
         RsuSpec(sequence="s", threads=2, precision="bf16"),
         VehicleSpec(sequence="s", precision="bf16"),
         RsuSpec(sequence="s"),
+        RsuSpec(sequence="s", average_frames=4),
     ],
 )
 def test_a_scenarios_threads_and_precision_reach_the_node_config(
@@ -128,6 +129,8 @@ def test_a_scenarios_threads_and_precision_reach_the_node_config(
     cfg = config_from(schema, build_parser().parse_args(argv[3:]))
     # what the entry leaves unset is the process's own default
     assert (cfg.threads, cfg.precision) == (spec.threads or 1, spec.precision or "fp32")
+    if isinstance(spec, RsuSpec):
+        assert cfg.average_frames == spec.average_frames
 
 
 def test_train_precision_flag_reaches_the_run(small_dataset: Path, tmp_path: Path) -> None:

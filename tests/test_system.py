@@ -54,7 +54,15 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
         timeout_s=120,
         # 5g: no loss, 23.5 ms latency + jitter, so the emulated link's receiving end holds
         # every message the loopback hop delivers early
-        rsus=[RsuSpec(sequence=SEQUENCE, link="5g", codec=CodecSpec(quant="fp16", compression="zstd"))],
+        # averaging its last 3 messages: the RSU process runs shared/rsu_average.py as evaluate does
+        rsus=[
+            RsuSpec(
+                sequence=SEQUENCE,
+                link="5g",
+                codec=CodecSpec(quant="fp16", compression="zstd"),
+                average_frames=3,
+            )
+        ],
         vehicles=[
             VehicleSpec(sequence=SEQUENCE, sync="async"),
             VehicleSpec(sequence=SEQUENCE, use_rsu=False),
@@ -64,6 +72,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     assert summary["exit_codes"] == [0, 0, 0], (tmp_path / "vehicle0.log").read_text()[-2000:]
     vi, v = summary["vehicles"]
     assert vi["frames"] == v["frames"] == 12
+    assert summary["rsus"][0]["average_frames"] == 3 and summary["rsus"][0]["published"] >= 8
     assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0
     assert vi["bandwidth"]["bytes_per_message"] > 1000
     assert vi["accuracy"]["mAP"] > v["accuracy"]["mAP"], (vi["accuracy"]["mAP"], v["accuracy"]["mAP"])

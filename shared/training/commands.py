@@ -29,6 +29,14 @@ def count(text: str) -> int:
     return value
 
 
+def frames_count(text: str) -> int:
+    """An argparse type: a whole number >= 1."""
+    value = count(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
+    return value
+
+
 def fail(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)
     return 2
@@ -96,6 +104,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             precision=args.precision,
             seg_rescore=args.seg_rescore,
             memory=memory,
+            rsu_average=args.rsu_average,
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
@@ -107,6 +116,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"with the map memory (decay {memory.decay}, merge {memory.merge_m} m): "
             "the drive's earlier predictions included"
         )
+    if args.rsu_average > 1:
+        print(f"each RSU message the mean of the RSU's last {args.rsu_average} of the drive")
     print(f"vehicle-side compute: {metrics['compute_fps']} frames/s; outputs in {out_dir}")
     return 0
 
@@ -197,6 +208,14 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         "else with its decoder.seg_rescore)",
     )
     add_memory_options(ev)
+    ev.add_argument(
+        "--rsu-average",
+        type=frames_count,
+        default=1,
+        metavar="K",
+        help="the RSU sends the mean of its last K messages (shared/rsu_average.py; as v2i rsu "
+        "--average-frames; default 1: each frame's own, as the paper)",
+    )
     ev.set_defaults(func=cmd_evaluate)
 
     av = subparsers.add_parser(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -20,6 +21,7 @@ from shared.metrics.score import vector_json
 from shared.model.config import Precision
 from shared.model.inputs import collate, upsampling_note
 from shared.model.v2i_hd import V2IHD
+from shared.rsu_average import RsuAverage
 from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
 from shared.training.train import forward_batch, pick_device, to_device
@@ -50,6 +52,24 @@ def frame_vectors(
     ]
 
 
+def averaged_link(
+    average: RsuAverage,
+    drives: list[tuple[str, int]],
+    present: torch.Tensor,
+    then: Callable[[torch.Tensor], torch.Tensor] | None,
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A ``forward_batch`` link that averages each RSU message with the drive's earlier ones
+    (``RsuAverage``), then hands them to ``then`` (the codec) where given. drives: each batch
+    item's (drive, frame); present (B,) bool: the items whose messages the link receives."""
+    sending = [d for d, p in zip(drives, present.tolist(), strict=True) if p]
+
+    def link(message: torch.Tensor) -> torch.Tensor:  # (Bp, C' + 1, Hr, Wr)
+        out = torch.stack([average(d, f, m) for (d, f), m in zip(sending, message, strict=True)])
+        return out if then is None else then(out)
+
+    return link
+
+
 def run_evaluation(
     checkpoint: Path,
     data_dir: Path,
@@ -65,6 +85,7 @@ def run_evaluation(
     precision: Precision = "fp32",
     seg_rescore: float | None = None,
     memory: MapMemoryConfig | None = None,
+    rsu_average: int = 1,
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).
@@ -76,6 +97,8 @@ def run_evaluation(
     (shared.model.predict); None: as the checkpoint scores, by its fitted rescorer if it has one
     (shared.model.rescorer), else with its ``decoder.seg_rescore``.
     memory: carry each drive's earlier predictions forward (shared.map_memory); None: single frames.
+    rsu_average: the RSU sends the mean of its last this many messages of the drive
+    (shared.rsu_average), before the codec, as ``v2i rsu --average-frames`` does; 1: each frame's own.
     """
     dev = pick_device(device)
     model, meta = load_model(checkpoint, dev)
@@ -92,6 +115,11 @@ def run_evaluation(
     if note:
         print(note, file=sys.stderr)
     indices = list(range(len(view)))[:limit]
+    if rsu_average < 1:
+        raise ValueError(f"rsu_average must be >= 1, got {rsu_average}")
+    samples = [ds[i] for i in indices]
+    drive_of = {s.token: (s.sequence, s.frame) for s in samples}
+    average = RsuAverage(rsu_average) if rsu_average > 1 else None
     loader = DataLoader(torch.utils.data.Subset(view, indices), batch_size=4, collate_fn=collate)
     preds, compute_s = [], 0.0
     wire_bytes: list[int] = []
@@ -108,11 +136,14 @@ def run_evaluation(
         for batch in tqdm(loader, disable=not progress, desc=f"evaluate {mode}", unit="batch"):
             batch = to_device(batch, dev)
             start = time.perf_counter()
-            outputs = forward_batch(model, batch, through_codec if codec is not None else None)
+            link = through_codec if codec is not None else None
+            if average is not None:
+                drives = [drive_of[t] for t in batch["tokens"]]
+                link = averaged_link(average, drives, batch["rsu_present"], link)
+            outputs = forward_batch(model, batch, link)
             frames = frame_vectors(model, outputs, batch, seg_rescore)
             compute_s += time.perf_counter() - start
             preds += frames
-    samples = [ds[i] for i in indices]
     gts = [FrameVectors(sample.token, sample.gt) for sample in samples]
     if memory is not None:
         drives = [(s.sequence, s.frame, s.ego_pose) for s in samples]
@@ -127,6 +158,7 @@ def run_evaluation(
     metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
     if memory is not None:
         metrics["memory"] = memory.model_dump(mode="json")
+    metrics["rsu_average"] = rsu_average
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
     if codec is not None:
         metrics["codec"] = codec.model_dump(mode="json")
