@@ -29,6 +29,7 @@ from shared.map_memory import MapMemoryConfig
 from shared.metrics.bootstrap import DRIVE, bootstrap
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameMatches, match_frames, pooled_ap, summarize
 from shared.metrics.score import load_frames
+from shared.training.commands import frames_count
 from shared.training.evaluate import run_evaluation
 
 INTERSECTION = r"^(int\d+)_"  # the generator's tokens: int<k>_d<drive>_f<frame>
@@ -108,14 +109,28 @@ def main() -> None:
     parser.add_argument("--v", type=Path, default=Path("checkpoints/tiny-v.pt"))
     parser.add_argument("--data", type=Path, nargs="+", default=[Path("data/tiny")])
     parser.add_argument("--resamples", type=int, default=1000)
-    parser.add_argument("--record", default="gap", help="results/<name>.json to write")
+    parser.add_argument(
+        "--record",
+        help="results/<name>.json to write (default gap, gap-memory, gap-rsu-average or "
+        "gap-memory-rsu-average, as the options ask, so that a variant never overwrites gap.json)",
+    )
     parser.add_argument(
         "--memory", type=float, metavar="DECAY", help="with the map memory (shared/map_memory.py)"
     )
     parser.add_argument(
-        "--rsu-average", type=int, default=1, metavar="K", help="RSU messages averaged (rsu_average.py)"
+        "--rsu-average",
+        type=frames_count,
+        default=1,
+        metavar="K",
+        help="RSU messages averaged (rsu_average.py)",
     )
     args = parser.parse_args()
+    if args.record is None:
+        args.record = (
+            "gap"
+            + ("-memory" if args.memory is not None else "")
+            + ("-rsu-average" if args.rsu_average > 1 else "")
+        )
     files = {"vi": args.vi, "v": args.v}
     memory = MapMemoryConfig(decay=args.memory) if args.memory is not None else None
     sets = {}

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from shared.rsu_average import RsuAverage
-from shared.training.evaluate import run_evaluation
+from shared.training.evaluate import averaged_link, check_capture_order, run_evaluation
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 
@@ -56,3 +56,31 @@ def test_evaluate_averages_the_rsu_messages_of_each_drive(small_dataset: Path, t
     assert runs[3] != runs[1]  # later frames read the averaged message
     with pytest.raises(ValueError, match="rsu_average must be >= 1"):
         run_evaluation(ckpt, small_dataset, "vi", tmp_path / "bad", pictures=0, progress=False, rsu_average=0)
+
+
+def test_the_evaluation_link_averages_per_drive_skips_items_without_an_rsu_and_then_encodes() -> None:
+    average = RsuAverage(8)
+    sent = []
+
+    def codec(message: torch.Tensor) -> torch.Tensor:  # stands in for the wire codec, after the mean
+        sent.append(message.clone())
+        return message * 10
+
+    def values(*v: float) -> torch.Tensor:
+        return torch.tensor(v)[:, None, None, None].expand(-1, 2, 3, 3)
+
+    first = [("d0", 0), ("d0", 1), ("d0", 2), ("d1", 0)]  # a batch over two drives
+    link = averaged_link(average, first, torch.tensor([True, False, True, True]), codec)
+    out = link(values(1.0, 2.0, 30.0))  # (d0, 1) had no RSU: the link never sees it
+    assert out[:, 0, 0, 0].tolist() == [10.0, 15.0, 300.0]  # d0: 1, mean(1, 2); d1 afresh: 30
+    later = averaged_link(average, [("d1", 1), ("d1", 2)], torch.tensor([True, True]), None)
+    assert later(values(50.0, 70.0))[:, 0, 0, 0].tolist() == [40.0, 50.0]
+    assert sent[0][:, 0, 0, 0].tolist() == [1.0, 1.5, 30.0]
+
+
+def test_evaluation_refuses_drives_split_or_out_of_capture_order(tmp_path: Path) -> None:
+    check_capture_order(tmp_path, [("a", 0), ("a", 1), ("b", 0), ("b", 3)])
+    with pytest.raises(ValueError, match="drive a is split"):
+        check_capture_order(tmp_path, [("a", 0), ("b", 0), ("a", 1)])
+    with pytest.raises(ValueError, match="drive a frame 1 after 2"):
+        check_capture_order(tmp_path, [("a", 2), ("a", 1)])

@@ -109,7 +109,7 @@ class Vehicle:
             for sample in self.samples:
                 try:
                     await self.frame(sample, clock, feed, alive, worker, writer)
-                except (DatasetError, ValueError) as exc:  # a bad frame is skipped, not fatal
+                except DatasetError as exc:  # an unreadable camera image: the frame is skipped, not fatal
                     self.frame_errors += 1
                     self.gts.append(FrameVectors(sample.token, sample.gt))  # scored as all missed
                     print(f"frame {sample.token} skipped: {str(exc).splitlines()[0]}", flush=True)

@@ -73,10 +73,12 @@ def model_from(path: str | Path, payload: dict, device: str | torch.device = "cp
     cfg = config_of(path, payload)
     # never reach for pretrained backbone files at load time: the weights are in the checkpoint
     cfg = cfg.model_copy(update={"backbone": cfg.backbone.model_copy(update={"pretrained": None})})
+    if not isinstance(payload.get("model"), dict):
+        raise CheckpointError(f"{path}: checkpoint holds no weights (expected a 'model' state dict)")
     model = build_model(cfg)
     try:
         model.load_state_dict(payload["model"])
-    except (RuntimeError, KeyError, TypeError) as exc:  # torch lists every misfit tensor; name the first
+    except RuntimeError as exc:  # torch lists every misfit tensor; name the first
         first = str(exc).strip().splitlines()
         detail = next((line.strip() for line in first[1:] if line.strip()), first[0] if first else "")
         raise CheckpointError(f"{path}: weights do not fit the checkpoint's own config ({detail})") from None

@@ -116,7 +116,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"with the map memory (decay {memory.decay}, merge {memory.merge_m} m): "
             "the drive's earlier predictions included"
         )
-    if args.rsu_average > 1:
+    if args.rsu_average > 1 and args.mode == "vi":
         print(f"each RSU message the mean of the RSU's last {args.rsu_average} of the drive")
     print(f"vehicle-side compute: {metrics['compute_fps']} frames/s; outputs in {out_dir}")
     return 0

@@ -24,7 +24,8 @@ from shared.model.v2i_hd import V2IHD
 from shared.rsu_average import RsuAverage
 from shared.training.checkpoint import load_model
 from shared.training.data import MapDataset
-from shared.training.train import forward_batch, pick_device, to_device
+from shared.training.device import pick_device
+from shared.training.train import forward_batch, to_device
 from shared.viz import SHOW_SCORE, sample_figure
 from shared.wire import CodecSpec, decode_tensor, encode_tensor
 
@@ -50,6 +51,23 @@ def frame_vectors(
         FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame]))
         for token, frame in zip(tokens, items, strict=True)
     ]
+
+
+def check_capture_order(data_dir: Path, drives: list[tuple[str, int]]) -> None:
+    """Raise ValueError unless each drive's frames come together and in capture order, as the
+    RSU averaging (which keeps one drive's history at a time) reads them."""
+    done: set[str] = set()
+    for (drive, frame), (before, last) in zip(drives[1:], drives[:-1], strict=True):
+        if drive != before:
+            done.add(before)
+            if drive in done:
+                raise ValueError(
+                    f"{data_dir}: drive {drive} is split; --rsu-average needs each drive's frames together"
+                )
+        elif frame <= last:
+            raise ValueError(
+                f"{data_dir}: drive {drive} frame {frame} after {last}; --rsu-average needs capture order"
+            )
 
 
 def averaged_link(
@@ -100,6 +118,8 @@ def run_evaluation(
     rsu_average: the RSU sends the mean of its last this many messages of the drive
     (shared.rsu_average), before the codec, as ``v2i rsu --average-frames`` does; 1: each frame's own.
     """
+    if rsu_average < 1:
+        raise ValueError(f"rsu_average must be >= 1, got {rsu_average}")
     dev = pick_device(device)
     model, meta = load_model(checkpoint, dev)
     model.set_precision(precision)
@@ -115,11 +135,12 @@ def run_evaluation(
     if note:
         print(note, file=sys.stderr)
     indices = list(range(len(view)))[:limit]
-    if rsu_average < 1:
-        raise ValueError(f"rsu_average must be >= 1, got {rsu_average}")
     samples = [ds[i] for i in indices]
     drive_of = {s.token: (s.sequence, s.frame) for s in samples}
-    average = RsuAverage(rsu_average) if rsu_average > 1 else None
+    average = None
+    if rsu_average > 1 and mode == "vi":
+        check_capture_order(data_dir, [drive_of[s.token] for s in samples])
+        average = RsuAverage(rsu_average)
     loader = DataLoader(torch.utils.data.Subset(view, indices), batch_size=4, collate_fn=collate)
     preds, compute_s = [], 0.0
     wire_bytes: list[int] = []
@@ -158,7 +179,7 @@ def run_evaluation(
     metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
     if memory is not None:
         metrics["memory"] = memory.model_dump(mode="json")
-    metrics["rsu_average"] = rsu_average
+    metrics["rsu_average"] = rsu_average if average is not None else 1  # what the RSU messages had
     metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
     if codec is not None:
         metrics["codec"] = codec.model_dump(mode="json")

@@ -28,7 +28,8 @@ from shared.model.rescorer import FITTED_PREFIX, THRESHOLDS, Rescorer, pair_part
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import FORMAT, model_from, read, save_atomic
 from shared.training.data import MapDataset
-from shared.training.train import forward_batch, pick_device, to_device
+from shared.training.device import pick_device
+from shared.training.train import forward_batch, to_device
 
 
 def greedy_labels(
@@ -84,13 +85,26 @@ class PairRows:
         """(M,) row indices -> (M, S + P) features."""
         return torch.cat([self.instance[rows // self.classes], self.per_class[rows]], 1)
 
-    def moments(self) -> tuple[Tensor, Tensor]:
-        """-> (mean, std) (S + P,) over all R rows, each instance counted once per class."""
-        r, k = len(self), self.classes
-        mean = torch.cat([self.instance.double().mean(0), self.per_class.double().mean(0)])
-        inst, own = self.instance.double() - mean[: self.instance.shape[1]], self.per_class.double()
-        sq = torch.cat([k * inst.square().sum(0), (own - mean[self.instance.shape[1] :]).square().sum(0)])
-        return mean.float(), (sq / max(r - 1, 1)).sqrt().float()
+    def moments(self, chunk: int = 65536) -> tuple[Tensor, Tensor]:
+        """-> (mean, std) (S + P,) over all R rows, each instance counted once per class; summed
+        in float64 ``chunk`` rows at a time, so no copy of the rows is made."""
+        k = self.classes
+        parts = [(self.instance, k), (self.per_class, 1)]
+        means = [chunked_sum(x, chunk) / len(x) for x, _ in parts]
+        squares = [
+            weight * chunked_sum(x, chunk, centre=m) for (x, weight), m in zip(parts, means, strict=True)
+        ]
+        var = torch.cat(squares) / max(len(self) - 1, 1)
+        return torch.cat(means).float(), var.sqrt().float()
+
+
+def chunked_sum(x: Tensor, chunk: int, centre: Tensor | None = None) -> Tensor:
+    """(R, F) -> (F,) float64: the column sums of x, or of (x - centre) ** 2, ``chunk`` rows at a time."""
+    total = torch.zeros(x.shape[1], dtype=torch.float64)
+    for start in range(0, len(x), chunk):
+        part = x[start : start + chunk].double()
+        total += (part if centre is None else (part - centre).square()).sum(0)
+    return total
 
 
 def collect(
@@ -125,7 +139,7 @@ def collect(
                     )
                 instance.append(shared.cpu().flatten(0, 1))
                 per_class.append(own.cpu().flatten(0, 2))
-    rows = PairRows(torch.cat(instance), torch.cat(per_class), len(CLASSES))
+    rows = PairRows(torch.cat(instance), torch.cat(per_class), own.shape[2])
     return rows, torch.stack(labels).flatten(0, 2).float()
 
 

@@ -32,23 +32,8 @@ from shared.model.rescorer import FITTED_PREFIX
 from shared.model.v2i_hd import V2IHD, build_model
 from shared.training.checkpoint import FORMAT, CheckpointError, config_of, export, read, save_atomic
 from shared.training.data import MapDataset
+from shared.training.device import pick_device
 from shared.wire.codec import DROPPED_LOGIT
-
-
-def pick_device(name: str | None = None) -> torch.device:
-    """--device NAME ("cpu", "cuda", "cuda:N") or, without one, CUDA where present. Raises
-    ValueError naming the option for a name torch does not know or a GPU this machine lacks."""
-    if not name:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"--device '{name}': expected cpu, cuda or cuda:N") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device '{name}': this machine has no CUDA GPU (use cpu)")
-    if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"--device '{name}': expected cpu, cuda or cuda:N")
-    return device
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
