@@ -1,7 +1,8 @@
 # One RSU and one vehicle on the same drive, through one router on loopback.
 # Needs demo_out/data (made by `make demo`) or --data DIR; override the port with --port.
 # Every RSU and vehicle entry may also set its process's compute: threads (torch threads,
-# default 1) and precision (fp32 or bf16, default fp32).
+# default 1) and precision (fp32 or bf16, default fp32). An RSU's average_frames: K sends the
+# mean of its last K messages (shared/rsu_average.py; default 1, the paper's single frame).
 name: one-intersection
 data: demo_out/data
 checkpoint: checkpoints/tiny-vi.pt
