@@ -9,7 +9,7 @@ so that check covers the radio model and the vehicle's hold timing, and the hop 
 outlasts the latency; the hop itself (publish -> Zenoh delivery) is recorded beside it.
 A vehicle-only run on the same drive gives the baseline mAP.
 
-    python -m benchmarks.bench_system --checkpoint checkpoints/tiny-vi.pt [--frames 16]
+    python -m benchmarks.bench_system --checkpoint checkpoints/tiny-vi.pt [--frames 16] [--average-frames 8]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from pathlib import Path
 from benchmarks.common import record
 from benchmarks.drive import SEQUENCE, make_drive
 from shared.launch import RsuSpec, Scenario, VehicleSpec, launch
+from shared.training.commands import frames_count
 from shared.transport.link import get_profile
 from shared.wire import CodecSpec
 
@@ -82,6 +83,16 @@ def main() -> None:
     parser.add_argument("--vehicle-checkpoint", type=Path, default=Path("checkpoints/tiny-v.pt"))
     parser.add_argument("--frames", type=int, default=16, help="frames in the replayed drive")
     parser.add_argument("--profiles", nargs="+", default=PROFILES)
+    parser.add_argument(
+        "--average-frames",
+        type=frames_count,
+        default=1,
+        metavar="K",
+        help="each RSU message the mean of its last K (v2i rsu --average-frames; default 1)",
+    )
+    parser.add_argument(
+        "--record", help="results/<name>.json (default system, or system-rsu-average with K > 1)"
+    )
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,7 +116,11 @@ def main() -> None:
                     checkpoint=args.checkpoint,
                     port=free_port(),
                     start_delay_s=10,
-                    rsus=[RsuSpec(sequence=SEQUENCE, link=profile, codec=spec)],
+                    rsus=[
+                        RsuSpec(
+                            sequence=SEQUENCE, link=profile, codec=spec, average_frames=args.average_frames
+                        )
+                    ],
                     vehicles=[VehicleSpec(sequence=SEQUENCE, sync="sync", deadline_ms=400)],
                 )
                 summary = launch(sc, Path(tmp) / sc.name)
@@ -125,10 +140,11 @@ def main() -> None:
                 )
     vehicle_only = None if "error" in baseline else round(baseline["accuracy"]["mAP"], 2)
     path = record(
-        "system",
+        args.record or ("system-rsu-average" if args.average_frames > 1 else "system"),
         {
             "checkpoint": str(args.checkpoint),
             "frames": args.frames,
+            "average_frames": args.average_frames,
             "vehicle_only": {"checkpoint": str(args.vehicle_checkpoint), "mAP": vehicle_only},
             "rows": rows,
         },
