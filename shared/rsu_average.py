@@ -6,7 +6,7 @@ frame's features carry their own noise, while the markings never move. The messa
 fixed in the intersection's world frame, so its cells line up from frame to frame without any
 warp, and the mean of the last K messages (the compressed features and the confidence logit,
 cell by cell) keeps what stays. Only earlier frames are used, so the RSU runs it live, at the
-cost of K message buffers and one mean; the message's size does not change, and the vehicle's
+cost of K message buffers and one mean; the message keeps its shape, and the vehicle's
 network reads it as it reads a single frame's. Off by default (K = 1): the paper sends each
 frame's own features.
 """
