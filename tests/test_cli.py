@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -143,3 +144,26 @@ def test_train_precision_flag_reaches_the_run(small_dataset: Path, tmp_path: Pat
     argv = ["train", "--data", str(small_dataset), "--out", str(run), *small, "--max-steps", "1"]
     assert main([*argv, "--precision", "bf16"]) == 0
     assert read(run / "model.pt")["config"]["train"]["precision"] == "bf16"
+
+
+def test_evaluate_to_json_paths_keeps_each_runs_files_apart(
+    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    earlier = {"metrics.json": '{"mAP": 1.0}', "predictions.json": '{"frames": []}'}
+    for name, text in earlier.items():  # a folder evaluation written here before
+        (tmp_path / name).write_text(text)
+    common = ["evaluate", "--checkpoint", str(CHECKPOINT), "--data", str(small_dataset), "--limit", "2"]
+    for run, mode in (("a", "vi"), ("b", "v")):
+        assert main([*common, "--mode", mode, "--pictures", "1", "--out", str(tmp_path / f"{run}.json")]) == 0
+        metrics = json.loads((tmp_path / f"{run}.json").read_text())
+        assert metrics["mode"] == mode and metrics["frames"] == 2
+        beside = tmp_path / run  # the rest of the run, beside its metrics file
+        assert json.loads((beside / "metrics.json").read_text()) == metrics
+        assert len(json.loads((beside / "predictions.json").read_text())["frames"]) == 2
+        assert (beside / "gt.json").exists() and list(beside.glob("*.png"))
+    for name, text in earlier.items():
+        assert (tmp_path / name).read_text() == text, f"{name} of the earlier run was overwritten"
+    capsys.readouterr()
+    (tmp_path / "c").write_text("a file where the run's folder would go")
+    line = one_error_line(capsys, [*common, "--pictures", "0", "--out", str(tmp_path / "c.json")])
+    assert line.startswith(f"error: --out {tmp_path / 'c.json'}: cannot write {tmp_path / 'c'}")

@@ -10,7 +10,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from shared.data.format import DatasetError
-from shared.io import validation_message
+from shared.io import validation_message, write_json_atomic
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
 from shared.metrics.score import format_table
 from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
@@ -82,10 +82,23 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def evaluation_outputs(out: Path) -> tuple[Path, Path | None]:
+    """``v2i evaluate --out`` -> (the folder that gets predictions.json, gt.json, metrics.json and
+    the pictures; the metrics file asked for, or None). ``--out m.json`` puts the rest into ``m/``
+    beside it, so two runs written to one folder never overwrite each other's predictions."""
+    if out.suffix == ".json":
+        return out.with_suffix(""), out
+    return out, None
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from shared.training.evaluate import run_evaluation
 
-    out_dir = args.out.parent if args.out.suffix == ".json" else args.out
+    out_dir, metrics_path = evaluation_outputs(args.out)
+    try:  # before any forward pass: a run should not end on a folder it cannot write
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return fail(f"--out {args.out}: cannot write {out_dir} ({exc.strerror or exc})")
     try:
         memory = memory_from(args)
     except ValidationError as exc:
@@ -108,8 +121,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
-    if args.out.suffix == ".json":
-        (out_dir / "metrics.json").replace(args.out)
+    except OSError as exc:
+        return fail(f"--out {args.out}: cannot write {out_dir} ({exc.strerror or exc})")
+    if metrics_path is not None:
+        write_json_atomic(metrics_path, metrics, indent=2)
     print(format_table(metrics))
     if memory is not None:
         print(
@@ -193,7 +208,12 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--data", type=Path, required=True)
     ev.add_argument("--mode", choices=["v", "vi"], default="vi")
     ev.add_argument("--split", default="val")
-    ev.add_argument("--out", type=Path, default=Path("eval"), help="folder, or a metrics .json path")
+    ev.add_argument(
+        "--out",
+        type=Path,
+        default=Path("eval"),
+        help="folder, or a metrics .json path (M.json: the predictions, GT and pictures go into M/)",
+    )
     ev.add_argument("--thresholds", type=float, nargs="+", default=list(DEFAULT_THRESHOLDS))
     ev.add_argument("--pictures", type=count, default=4, help="BEV comparison PNGs to render (0: none)")
     ev.add_argument("--limit", type=count, help="only the first N samples")
