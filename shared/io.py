@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -66,12 +67,19 @@ def read_yaml_mapping(path: Path, what: str) -> dict:
     return loaded
 
 
+def one_line(text: object, limit: int = 200) -> str:
+    """``text`` with every run of whitespace (newlines too) made one space, at most ``limit`` long:
+    what an error line may quote of input it does not control."""
+    return re.sub(r"\s+", " ", str(text)).strip()[:limit]
+
+
 def first_error(exc: ValidationError) -> tuple[str, str, dict]:
     """A pydantic error's first problem: its dotted field path ("<root>" for the value as a
-    whole), its message, and pydantic's error dict (type, loc, input) for callers that say more."""
+    whole), its message, and pydantic's error dict (type, loc, input) for callers that say more.
+    The path and message are one line each: a field name can come from untrusted input."""
     err = exc.errors()[0]
-    where = ".".join(str(part) for part in err["loc"]) or "<root>"
-    return where, err["msg"].removeprefix("Value error, "), err
+    where = one_line(".".join(str(part) for part in err["loc"]), 80) or "<root>"
+    return where, one_line(err["msg"].removeprefix("Value error, ")), err
 
 
 def validation_message(exc: ValidationError, what: str, names: dict[str, str] | None = None) -> str:

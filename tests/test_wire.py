@@ -316,6 +316,16 @@ def test_malformed_payloads() -> None:
         reason_of(decode_tensor, np.float32([-1]).tobytes() + b"\0" * 4, int8_spec, (1, 2, 2))
         == "bad_payload"
     )
+    # finite scales whose product overflows float32: the decoded values must still be finite
+    huge = np.float32([3e38]).tobytes() + np.int8([127, -127, 1, 0]).tobytes()
+    with pytest.raises(WireError, match="overflow") as caught:
+        decode_tensor(huge, int8_spec, (1, 2, 2))
+    assert caught.value.reason == "bad_payload"
+    # a sender's field name is untrusted: the error stays one short line
+    crafted = {"quant": "fp32", "evil\nINJECTED " + "x" * 5000: 1}
+    with pytest.raises(WireError) as caught:
+        decode_tensor(dense, crafted, x.shape)
+    assert "\n" not in caught.value.message and len(caught.value.message) < 300
     for spec in ({"quant": "fp8"}, {"quant": "fp16", "extra": 1}, {"compression": "zstd", "level": 99}, [1]):
         assert reason_of(decode_tensor, dense, spec, x.shape) == "bad_payload"
     for shape in ((17, 60), (0, 60, 60), (17.0, 60, 60), (True, 60, 60), (4096, 4096, 4096), "abc"):

@@ -113,7 +113,11 @@ def dequantize(body: memoryview, quant: str, channels: int, n: int) -> np.ndarra
         if not np.all(np.isfinite(scales)) or np.any(scales < 0):
             raise WireError("bad_payload", "int8 scales must be finite and >= 0")
         q = np.frombuffer(body, np.int8, channels * n, offset=4 * channels).reshape(channels, n)
-        return q.astype(np.float32) * scales[:, None]
+        with np.errstate(over="ignore"):
+            values = q.astype(np.float32) * scales[:, None]
+        if not np.all(np.isfinite(values)):  # a finite scale above FLT_MAX / 127 overflows
+            raise WireError("bad_payload", "int8 values overflow float32 (scale too large)")
+        return values
     values = np.frombuffer(body, QUANT_DTYPE[quant], channels * n).reshape(channels, n).astype(np.float32)
     if not np.all(np.isfinite(values)):
         raise WireError("bad_payload", f"{quant} values contain NaN or infinity")

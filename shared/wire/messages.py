@@ -13,7 +13,6 @@ it raises WireError and nothing else.
 
 from __future__ import annotations
 
-import re
 from typing import Annotated, Literal, NamedTuple
 
 import msgpack
@@ -22,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from shared.geometry import Pose
 from shared.geometry.bev import BevGridModel
-from shared.io import first_error
+from shared.io import first_error, one_line
 from shared.wire.codec import CodecSpec, WireError
 
 VERSION = 1
@@ -193,7 +192,7 @@ def _unpack(data: bytes, reason: str, what: str) -> dict:
     try:
         obj = msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True, timestamp=0)
     except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
-        raise WireError(reason, f"{what} is not valid msgpack ({_one_line(exc)})") from None
+        raise WireError(reason, f"{what} is not valid msgpack ({one_line(exc)})") from None
     if not isinstance(obj, dict):
         raise WireError(reason, f"{what} is a msgpack {type(obj).__name__}, expected a map")
     return obj
@@ -204,13 +203,9 @@ def _validate(schema: type[WireModel], obj: object, reason: str, what: str) -> W
         return schema.model_validate(obj, strict=True)
     except ValidationError as exc:
         where, msg, _ = first_error(exc)
-        raise WireError(reason, f"{what} field '{where}': {_one_line(msg)}") from None
+        raise WireError(reason, f"{what} field '{where}': {one_line(msg)}") from None
     except Exception as exc:  # a validator tripping on hostile input
-        raise WireError(reason, f"{what} is invalid ({_one_line(exc)})") from None
-
-
-def _one_line(text: object) -> str:
-    return re.sub(r"\s+", " ", str(text)).strip()[:200]
+        raise WireError(reason, f"{what} is invalid ({one_line(exc)})") from None
 
 
 def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
@@ -227,12 +222,12 @@ def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
     version = env.get("v")
     if type(version) is not int or version != VERSION:
         raise WireError(
-            "bad_version", f"version {_one_line(repr(version))[:40]} is not supported (want {VERSION})"
+            "bad_version", f"version {one_line(repr(version))[:40]} is not supported (want {VERSION})"
         )
     kind = env.get("type")
     if not isinstance(kind, str) or kind not in HEADERS:
         raise WireError(
-            "bad_type", f"message type {_one_line(repr(kind))[:40]} is not one of {', '.join(KINDS)}"
+            "bad_type", f"message type {one_line(repr(kind))[:40]} is not one of {', '.join(KINDS)}"
         )
     header_bytes = env.get("header")
     if not isinstance(header_bytes, bytes):
