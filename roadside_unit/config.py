@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field
 
 from shared.node import NodeConfig
+from shared.transport.keys import chunk_field
+from shared.transport.link import LinkName
 from shared.wire import CodecSpec
 
 
 class RsuConfig(NodeConfig):
-    rsu_id: str | None = Field(None, description="default: the dataset's RSU id of the intersection")
+    rsu_id: Annotated[str, chunk_field("rsu_id")] | None = Field(
+        None, description="default: the dataset's RSU id of the intersection"
+    )
     codec: CodecSpec = CodecSpec()
-    link: str = Field("ideal", description="named link profile (see shared.transport.link)")
+    link: LinkName = Field("ideal", description="named link profile (see shared.transport.link)")
     average_frames: int = Field(
         1, ge=1, description="send the mean of the last K messages (shared.rsu_average; 1: each frame's own)"
     )

@@ -21,12 +21,13 @@ from shared.data.format import DatasetError
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
+from shared.metrics.report import percentiles
 from shared.model.inputs import rsu_inputs
 from shared.node import load_node
 from shared.rsu_average import RsuAverage
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key
-from shared.transport.link import LinkSender, get_profile
+from shared.transport.link import LinkSender
 from shared.transport.session import open_session
 from shared.wire import (
     BevHeader,
@@ -63,7 +64,9 @@ class Rsu:
         }
         self.encoded_us = 0
         self.average = RsuAverage(cfg.average_frames)  # K = 1: each frame's own message
-        self.counts = {"published": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
+        # per camera frame: handed to the link, lost by its radio model, dropped for its backlog,
+        # skipped as unreadable; what the link then published comes from its sender (tally)
+        self.counts = {"scheduled": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
 
     def meta_bytes(self) -> bytes:
         cams = [
@@ -84,7 +87,7 @@ class Rsu:
             cameras=cams,
             model_id=str(self.cfg.checkpoint.name),
             codec=self.cfg.codec,
-            rate_hz=10.0,
+            rate_hz=round(1.0 / self.period_s, 3),
         )
         return encode_message("meta", header)
 
@@ -136,8 +139,8 @@ class Rsu:
         worker = ThreadPoolExecutor(1)
         clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
         meta = self.meta_bytes()  # served as is to every query
+        sender = LinkSender.for_profile(cfg.link, seed=cfg.seed)
         session = open_session(cfg.zenoh_config, connect=cfg.connect)
-        sender = LinkSender.for_profile(get_profile(cfg.link), seed=cfg.seed)
         handles: list = []
         try:
             pub = session.declare_publisher(bev_key(cfg.region, self.rsu_id), **block_qos())
@@ -160,13 +163,13 @@ class Rsu:
                     print(f"frame {seq} skipped: {str(exc).splitlines()[0]}", flush=True)
                     continue
                 delivered = await sender.send(data, lambda payload, stamp: pub.put(payload, attachment=stamp))
-                self.counts["published" if delivered is not None else "lost_on_link"] += 1
+                self.counts["scheduled" if delivered is not None else "lost_on_link"] += 1
                 status = HeartbeatHeader(
                     rsu_id=self.rsu_id,
                     seq=seq,
                     ts_us=now_us(),
                     status="ok",
-                    stats={k: float(v) for k, v in self.counts.items()},
+                    stats={k: float(v) for k, v in self.tally(sender).items()},
                 )
                 beat.put(encode_message("heartbeat", status))
             await sender.drain()
@@ -178,7 +181,7 @@ class Rsu:
                 handle.undeclare()
             session.close()
             worker.shutdown(wait=False)
-            self.write_stats()
+            self.write_stats(sender)
 
     @property
     def period_s(self) -> float:
@@ -187,7 +190,13 @@ class Rsu:
         period = (ts[-1] - ts[0]) / 1e6 / max(len(ts) - 1, 1) if len(ts) > 1 else 0.1
         return period / self.cfg.speed if self.cfg.speed > 0 else period
 
-    def write_stats(self) -> None:
+    def tally(self, sender: LinkSender) -> dict[str, int]:
+        """The frame counts, and what became of the scheduled ones: published (the Zenoh put
+        returned), publish_errors (it raised), unsent (still queued, or discarded at a stop)."""
+        done = {"published": sender.published, "publish_errors": sender.publish_errors}
+        return {**self.counts, **done, "unsent": self.counts["scheduled"] - sum(done.values())}
+
+    def write_stats(self, sender: LinkSender) -> None:
         if self.cfg.stats is None:
             return
         summary = {
@@ -195,7 +204,7 @@ class Rsu:
             "sequence": self.sequence,
             "frames": len(self.samples),
             "average_frames": self.cfg.average_frames,
-            **self.counts,
+            **self.tally(sender),
         }
         for key in (
             "load_ms",
@@ -206,11 +215,7 @@ class Rsu:
             "link_late_ms",
             "publish_ms",
         ):
-            values = np.array(self.stats[key], dtype=float)
-            summary[key] = {
-                "mean": float(values.mean()) if len(values) else 0.0,
-                "p50": float(np.percentile(values, 50)) if len(values) else 0.0,
-            }
+            summary[key] = percentiles(list(self.stats[key]))
         write_json_atomic(self.cfg.stats, summary, indent=2)
 
 

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared.data.replay import now_us
 from shared.io import read_yaml_mapping, write_json_atomic
 from shared.model.config import Precision
+from shared.transport.link import LinkName
 from shared.wire import CodecSpec
 
 
@@ -44,7 +45,7 @@ class NodeSpec(Strict):
 
 class RsuSpec(NodeSpec):
     sequence: str
-    link: str = "ideal"
+    link: LinkName = "ideal"
     codec: CodecSpec = CodecSpec()
     average_frames: int = Field(1, ge=1, description="v2i rsu --average-frames")
 
@@ -130,6 +131,7 @@ def vehicle_command(v: VehicleSpec, common: list[object], out: Path) -> list[str
 def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     """Run the scenario; returns the summary (also written to out/summary.json)."""
     out.mkdir(parents=True, exist_ok=True)
+    started = time.time()  # reports older than this are an earlier run's
     endpoint = f"tcp/127.0.0.1:{sc.port}"
     logs: list = []
 
@@ -172,17 +174,26 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         stop_all([*vehicles, *rsus, router])
         for log in logs:
             log.close()
-    summary = {"scenario": sc.name, "exit_codes": codes, "vehicles": [], "rsus": []}
-    for i in range(len(sc.vehicles)):
-        path = out / f"vehicle{i}" / "report.json"
-        summary["vehicles"].append(
-            json.loads(path.read_text()) if path.is_file() else {"error": f"no {path}"}
-        )
-    for i in range(len(sc.rsus)):
-        path = out / f"rsu{i}.json"
-        summary["rsus"].append(json.loads(path.read_text()) if path.is_file() else {"error": f"no {path}"})
+    summary = {
+        "scenario": sc.name,
+        "exit_codes": codes,
+        "vehicles": [
+            read_report(out / f"vehicle{i}" / "report.json", started) for i in range(len(sc.vehicles))
+        ],
+        "rsus": [read_report(out / f"rsu{i}.json", started) for i in range(len(sc.rsus))],
+    }
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary
+
+
+def read_report(path: Path, since_s: float) -> dict:
+    """A process's report, if this run wrote it: one an earlier run left in ``out`` (the process
+    failed before writing its own) is named in an error, not passed off as this run's."""
+    if not path.is_file():
+        return {"error": f"no {path}"}
+    if path.stat().st_mtime < since_s:
+        return {"error": f"no report from this run ({path} is from an earlier one)"}
+    return json.loads(path.read_text())
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:

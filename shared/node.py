@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Annotated
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -14,6 +15,7 @@ from shared.data.sample import Sample
 from shared.model.config import Precision
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import load_model
+from shared.transport.keys import chunk_field
 
 # Zenoh callbacks and the loop's link timer share the GIL with the inference thread, whose
 # Python glue between torch ops would otherwise hold it for up to 5 ms (the default interval)
@@ -28,7 +30,7 @@ class NodeConfig(BaseModel):
     checkpoint: Path
     sequence: str | None = Field(None, description="drive to replay (default: the first one)")
     split: str | None = None
-    region: str = "demo"
+    region: Annotated[str, chunk_field("region")] = "demo"
     zenoh_config: Path | None = Field(None, description="json5 session config (deploy/zenoh/*.json5)")
     connect: list[str] | None = Field(None, description="router endpoints, overriding the config's")
     speed: float = Field(1.0, ge=0, description="1 = recorded rate, 0 = as fast as possible")

@@ -71,7 +71,9 @@ def cmd_rsu(args: argparse.Namespace) -> int:
         )
     try:
         run_rsu(config)
-    except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
+    except ValidationError as exc:  # a header built from the data (an RSU id, a grid) it rejects
+        return fail(validation_message(exc, "v2i rsu"))
+    except (ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     return 0
 
@@ -134,7 +136,9 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         return fail(validation_message(exc, "v2i vehicle", names))
     try:
         report = run_vehicle(config)
-    except (ValidationError, ValueError, OSError, CheckpointError, DatasetError) as exc:
+    except ValidationError as exc:  # a header built from the data (an RSU id, a grid) it rejects
+        return fail(validation_message(exc, "v2i vehicle"))
+    except (ValueError, OSError, CheckpointError, DatasetError) as exc:
         return fail(str(exc).splitlines()[0])
     if args.print_json:
         print(json.dumps(report))

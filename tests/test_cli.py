@@ -50,6 +50,11 @@ def test_service_options_out_of_range_name_the_option(
     assert line.startswith("error: v2i rsu: --sparse:") and "2.0" in line
     assert "outside 1..22" in one_error_line(capsys, ["rsu", *common, "--level", "40"])
     assert "v2i vehicle: --speed:" in one_error_line(capsys, ["vehicle", *common, "--speed", "-1"])
+    # a link profile is checked with the rest of the options, before the model or Zenoh is touched
+    line = one_error_line(capsys, ["rsu", *common, "--link", "wifi"])
+    assert line.startswith("error: v2i rsu: --link: unknown link profile 'wifi' (known: ideal,")
+    line = one_error_line(capsys, ["rsu", *common, "--region", "a b"])
+    assert line == "error: v2i rsu: --region: region 'a b' contains whitespace (got 'a b')"
 
 
 def test_evaluate_counts_must_be_whole_and_not_negative(capsys: pytest.CaptureFixture[str]) -> None:

@@ -17,7 +17,7 @@ from shared.data.loader import V2IDataset
 from shared.data.replay import now_us
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
-from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch
+from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, read_report
 from shared.services import vehicle_config
 from shared.wire import CodecSpec
 
@@ -64,7 +64,8 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
             )
         ],
         vehicles=[
-            VehicleSpec(sequence=SEQUENCE, sync="async"),
+            # sync, with time to wait: the first frame too must find the RSU alive and wait for it
+            VehicleSpec(sequence=SEQUENCE, sync="sync", deadline_ms=2000),
             VehicleSpec(sequence=SEQUENCE, use_rsu=False),
         ],
     )
@@ -72,8 +73,12 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     assert summary["exit_codes"] == [0, 0, 0], (tmp_path / "vehicle0.log").read_text()[-2000:]
     vi, v = summary["vehicles"]
     assert vi["frames"] == v["frames"] == 12
-    assert summary["rsus"][0]["average_frames"] == 3 and summary["rsus"][0]["published"] >= 8
+    rsu = summary["rsus"][0]
+    assert rsu["average_frames"] == 3 and rsu["published"] >= 8
+    # every frame handed to the link was published by the time the drive ended
+    assert rsu["scheduled"] == rsu["published"] and rsu["publish_errors"] == rsu["unsent"] == 0
     assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0
+    assert frames(tmp_path / "vehicle0" / "frames.jsonl")[0]["rsu"] is not None, "the first frame fused"
     assert vi["bandwidth"]["bytes_per_message"] > 1000
     assert vi["accuracy"]["mAP"] > v["accuracy"]["mAP"], (vi["accuracy"]["mAP"], v["accuracy"]["mAP"])
     for key in ("fps", "latency_ms", "bandwidth", "rsu_messages", "feature_age_ms", "accuracy"):
@@ -158,6 +163,16 @@ def test_vehicle_command_line_maps_to_its_config() -> None:
         build_parser().parse_args([*base, "--ignore-link-stamps", "--no-rsu", "--sync", "async"])
     )
     assert not cfg.link_stamps and not cfg.use_rsu and cfg.sync == "async"
+
+
+def test_launch_never_passes_an_earlier_runs_report_off_as_this_ones(tmp_path: Path) -> None:
+    report = tmp_path / "rsu0.json"
+    report.write_text(json.dumps({"published": 16}))
+    started = time.time() + 1.0  # this run started after the file was written
+    assert "from an earlier one" in read_report(report, started)["error"]
+    assert report.read_text() == '{"published": 16}'  # left as it was
+    assert read_report(report, started - 60) == {"published": 16}
+    assert read_report(tmp_path / "none.json", started) == {"error": f"no {tmp_path / 'none.json'}"}
 
 
 def test_the_vehicle_skips_an_unreadable_camera_frame_and_counts_it(unseen: Path, tmp_path: Path) -> None:

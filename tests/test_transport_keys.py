@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from pydantic import ValidationError
 
 from shared.transport import (
     TransportConfigError,
@@ -20,6 +21,7 @@ from shared.transport import (
     region_wildcard,
     rsu_of_key,
 )
+from shared.wire import HeartbeatHeader
 from tests.test_transport import free_port
 
 
@@ -33,12 +35,21 @@ def test_keys_build_and_parse() -> None:
     assert zenoh.KeyExpr(region_wildcard("r1", "bev")).intersects(zenoh.KeyExpr(bev_key("r1", "x")))
 
 
-@pytest.mark.parametrize("bad", ["a/b", "a*", "$x", "a#b", "q?", "", " pad"])
+@pytest.mark.parametrize("bad", ["a/b", "a*", "$x", "a#b", "q?", "", " pad", "a b", "@demo", "x" * 129])
 def test_key_builders_reject_bad_ids(bad: str) -> None:
     with pytest.raises(ValueError, match="rsu_id"):
         bev_key("r1", bad)
     with pytest.raises(ValueError, match="region"):
         region_wildcard(bad, "bev")
+
+
+def test_keys_and_headers_accept_the_same_names() -> None:
+    longest = "x" * 128
+    assert bev_key(longest, "a@b") == f"v2i/{longest}/a@b/bev"
+    assert HeartbeatHeader(rsu_id=longest, seq=0, ts_us=0, status="ok", stats={}).rsu_id == longest
+    for bad in ("a b", "@x", "x" * 129):
+        with pytest.raises(ValidationError):
+            HeartbeatHeader(rsu_id=bad, seq=0, ts_us=0, status="ok", stats={})
 
 
 @pytest.mark.parametrize(

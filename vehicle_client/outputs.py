@@ -9,6 +9,7 @@ from typing import IO
 import numpy as np
 
 from shared.geometry import Pose
+from shared.io import write_json_atomic
 from shared.map_elements import MapElement
 from shared.metrics.score import vector_json
 
@@ -51,4 +52,4 @@ class MapWriter:
 
     def close(self) -> None:
         self.lines.close()
-        self.geojson_path.write_text(json.dumps({"type": "FeatureCollection", "features": self.features}))
+        write_json_atomic(self.geojson_path, {"type": "FeatureCollection", "features": self.features})

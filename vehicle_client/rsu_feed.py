@@ -2,8 +2,9 @@
 
 Zenoh callbacks only hand bytes to a newest-frame-wins slot; everything else happens on the
 loop. Each message is decoded once and kept in a short per-RSU history, so a vehicle that
-runs late still finds the frame matching its capture time. Bad messages are rejected and
-counted by reason; every time is wall-clock microseconds.
+runs late still finds the frame matching its capture time. Bad messages, and a second copy of
+an (rsu_id, seq) already accepted, are rejected and counted by reason; every time is
+wall-clock microseconds.
 """
 
 from __future__ import annotations
@@ -75,7 +76,10 @@ class RsuFeed:
         self.received += 1
         self.bytes.append(len(item.payload))
         frame = self.decode(item)
-        if frame is not None:
+        if frame is not None and frame.key in self.accepted:
+            # a replayed or duplicated (rsu_id, seq) would push real frames out of the history
+            self.rejected["duplicate"] += 1
+        elif frame is not None:
             self.accepted.add(frame.key)
             self.history.setdefault(frame.header.rsu_id, deque(maxlen=HISTORY)).append(frame)
 

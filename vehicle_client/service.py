@@ -42,6 +42,10 @@ def with_remembered(memory: MapMemory, sample: Sample, items: list) -> list:
     return list(zip(merged.elements, merged.scores.tolist(), strict=True))
 
 
+# how long a vehicle waits at its start for the liveliness tokens of RSUs already up
+LIVELINESS_HISTORY_S = 0.5
+
+
 class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
@@ -83,19 +87,18 @@ class Vehicle:
         loop = asyncio.get_running_loop()
         worker = ThreadPoolExecutor(1)
         clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
-        writer = MapWriter(cfg.out, cfg.show_score)
         slot: LatestSlot[Received] = LatestSlot(loop)
         mcfg = self.model.cfg
         rsu_grid = mcfg.rsu_bev.to_grid()
         feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
         session = open_session(cfg.zenoh_config, connect=cfg.connect)
-        subscriber, alive = None, None
+        subscriber, alive, writer = None, None, None
         # the emulated radio link's receiving end; a vehicle-only run has no link to emulate
         hold = ArrivalHold() if cfg.link_stamps and cfg.use_rsu else None
         run_start = time.perf_counter()
         try:
-            await clock.sleep_until(self.samples[0].timestamp_us)
-            run_start = time.perf_counter()  # the wait for the shared start is not part of the run
+            # opened once the session is: a vehicle that cannot connect leaves the last run's map
+            writer = MapWriter(cfg.out, cfg.show_score)
             if cfg.use_rsu:
                 subscriber = subscribe_latest(
                     session,
@@ -106,6 +109,12 @@ class Vehicle:
                     hold=hold,
                 )
                 alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
+            await clock.sleep_until(self.samples[0].timestamp_us)
+            if alive is not None:
+                # the tokens of RSUs already up arrive a few ms after the watcher is declared:
+                # without them the first frame would see no RSU and not wait for one
+                await alive.wait_until(bool, LIVELINESS_HISTORY_S)
+            run_start = time.perf_counter()  # the wait for the shared start is not part of the run
             for sample in self.samples:
                 try:
                     await self.frame(sample, clock, feed, alive, worker, writer)
@@ -122,7 +131,8 @@ class Vehicle:
             if hold is not None:
                 hold.close()
             worker.shutdown(wait=False)
-            writer.close()
+            if writer is not None:
+                writer.close()
             report = self.report(feed, hold, time.perf_counter() - run_start)
         return report
 
@@ -177,7 +187,8 @@ class Vehicle:
         """Written even when the run is cut short (SIGTERM), over the frames done so far."""
         rejected = feed.rejected + Counter({"bad_key": feed.slot.rejected} if feed.slot.rejected else {})
         counts = {
-            "received": feed.received + feed.slot.dropped_stale,
+            # every message that reached the vehicle: decoded, overwritten unread, or unkeyable
+            "received": feed.received + feed.slot.dropped_stale + feed.slot.rejected,
             "used": len(feed.used),
             "stale": feed.stale_count(),
             "rejected": dict(rejected),

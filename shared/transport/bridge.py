@@ -89,6 +89,11 @@ class LatestSlot(Generic[T]):
         except RuntimeError:  # loop closed: nobody is waiting any more
             pass
 
+    def count_rejected(self) -> None:
+        """One more sample a subscriber callback could not key; callable from any thread."""
+        with self._lock:
+            self.rejected += 1
+
     def _wake(self) -> None:
         with self._lock:
             self._wake_pending = False
@@ -158,7 +163,7 @@ def subscribe_latest(
         try:
             key = key_fn(item) if key_fn is not None else item.key
         except Exception:
-            slot.rejected += 1
+            slot.count_rejected()
             return
         if hold is None:
             slot.put_threadsafe(item, key)

@@ -13,6 +13,12 @@ with :func:`rsu_of_key`.
 
 from __future__ import annotations
 
+import re
+
+from pydantic import AfterValidator
+
+from shared.wire.messages import KEY_CHUNK
+
 ROOT = "v2i"
 KINDS = ("bev", "meta", "heartbeat", "alive")
 _FORBIDDEN = frozenset("/*$#?")
@@ -21,17 +27,28 @@ _FORBIDDEN = frozenset("/*$#?")
 def check_chunk(value: str, what: str) -> str:
     """``value`` if it is usable as one key chunk; ``ValueError`` naming ``what`` otherwise.
 
-    A chunk must be non-empty, without surrounding whitespace, and free of ``/`` (chunk
-    separator), ``*`` and ``$`` (wildcards), ``#`` and ``?`` (reserved / selector parameters).
+    The rule is the protocol's (``KEY_CHUNK``, docs/PROTOCOL.md section 1), so that no name a
+    key accepts is refused in a header: 1 to 128 characters, no whitespace, free of ``/``
+    (chunk separator), ``*`` and ``$`` (wildcards), ``#`` and ``?`` (reserved / selector
+    parameters), and not starting with ``@`` (Zenoh's reserved chunks).
     """
     if not isinstance(value, str) or not value:
         raise ValueError(f"{what} must be a non-empty string, got {value!r}")
     bad = sorted(_FORBIDDEN.intersection(value))
     if bad:
         raise ValueError(f"{what} {value!r} contains forbidden character(s) {' '.join(bad)}")
-    if value != value.strip():
-        raise ValueError(f"{what} {value!r} has leading or trailing whitespace")
+    if re.search(r"\s", value):
+        raise ValueError(f"{what} {value!r} contains whitespace")
+    if value.startswith("@"):
+        raise ValueError(f"{what} {value!r} starts with '@' (reserved by Zenoh)")
+    if not re.fullmatch(KEY_CHUNK, value):
+        raise ValueError(f"{what} {value[:40]!r}... is longer than 128 characters")
     return value
+
+
+def chunk_field(what: str) -> AfterValidator:
+    """A pydantic validator checking a config field as the key chunk ``what``."""
+    return AfterValidator(lambda value: check_chunk(value, what))
 
 
 def _key(region: str, rsu_id: str, what: str) -> str:

@@ -31,9 +31,9 @@ import random
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from shared.transport.link_arrival import LinkStamp, wall_us
 
@@ -116,6 +116,15 @@ def get_profile(name: str) -> LinkProfile:
         return PROFILES[name]
     except KeyError:
         raise ValueError(f"unknown link profile {name!r} (known: {', '.join(PROFILES)})") from None
+
+
+def check_profile_name(name: str) -> str:
+    get_profile(name)
+    return name
+
+
+# a config field naming a profile: checked when the config is read, not when the link opens
+LinkName = Annotated[str, AfterValidator(check_profile_name)]
 
 
 class EmulatedLink:
