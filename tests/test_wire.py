@@ -240,6 +240,22 @@ def test_header_bytes_are_stable() -> None:
     assert encode_header(beat).hex() == golden
 
 
+def test_the_protocols_worked_example_sizes() -> None:
+    """docs/PROTOCOL.md section 8 quotes these bytes; a header field added or renamed moves them.
+    (The zstd payload sizes it quotes depend on the zstd build, so only the framing is held.)"""
+    x = smooth_features(seed=0)
+    for threshold, header_bytes, body_bytes, framing in ((None, 403, 122_400, 55), (0.5, 411, 12_690, 53)):
+        body, _ = encode_tensor(x, CodecSpec(quant="fp16", compression="none", sparse_threshold=threshold))
+        data, spec = encode_tensor(
+            x, CodecSpec(quant="fp16", compression="zstd", level=3, sparse_threshold=threshold)
+        )
+        header = bev_header(spec)
+        assert (len(encode_header(header)), len(body)) == (header_bytes, body_bytes)
+        envelope = encode_message("bev", header, data)
+        assert len(envelope) == len(data) + header_bytes + framing
+        assert envelope[20:23] == b"\xc5" + header_bytes.to_bytes(2, "big")  # the header's bin16
+
+
 def test_encode_message_errors() -> None:
     beat = HeartbeatHeader(rsu_id="r1", seq=1, ts_us=2, status="ok")
     assert reason_of(encode_message, "bev", beat) == "bad_type"
