@@ -28,7 +28,7 @@ from shared.rsu_average import RsuAverage
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key
 from shared.transport.link import LinkSender
-from shared.transport.session import open_session
+from shared.transport.session import deploy_config, open_session
 from shared.wire import (
     BevHeader,
     CameraSpec,
@@ -140,7 +140,7 @@ class Rsu:
         clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
         meta = self.meta_bytes()  # served as is to every query
         sender = LinkSender.for_profile(cfg.link, seed=cfg.seed)
-        session = open_session(cfg.zenoh_config, connect=cfg.connect)
+        session = open_session(cfg.zenoh_config or deploy_config("rsu"), connect=cfg.connect)
         handles: list = []
         try:
             pub = session.declare_publisher(bev_key(cfg.region, self.rsu_id), **block_qos())

@@ -31,7 +31,11 @@ class NodeConfig(BaseModel):
     sequence: str | None = Field(None, description="drive to replay (default: the first one)")
     split: str | None = None
     region: Annotated[str, chunk_field("region")] = "demo"
-    zenoh_config: Path | None = Field(None, description="json5 session config (deploy/zenoh/*.json5)")
+    zenoh_config: Path | None = Field(
+        None,
+        description="json5 session config; default deploy/zenoh/rsu.json5 or vehicle.json5: a client "
+        "of the router, so a node without one fails at start instead of running alone",
+    )
     connect: list[str] | None = Field(None, description="router endpoints, overriding the config's")
     speed: float = Field(1.0, ge=0, description="1 = recorded rate, 0 = as fast as possible")
     start_wall_us: int | None = Field(None, description="shared replay start; default: now")

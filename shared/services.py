@@ -150,7 +150,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", type=Path, required=True)
     p.add_argument("--sequence", help="drive to replay (default: the first)")
     p.add_argument("--region", default="demo")
-    p.add_argument("--zenoh-config", type=Path, help="json5 session config (deploy/zenoh/*.json5)")
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help="json5 session config (default deploy/zenoh/rsu.json5 or vehicle.json5: a client of the router)",
+    )
     p.add_argument("--connect", nargs="+", help="router endpoints, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--speed", type=float, default=1.0, help="1 = recorded rate, 0 = as fast as possible")
     p.add_argument("--start-wall-us", type=int, help="shared replay start (the launcher sets it)")

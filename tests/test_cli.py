@@ -17,6 +17,7 @@ from shared.node import load_node
 from shared.services import codec_from, config_from
 from shared.training.checkpoint import read
 from shared.wire import CodecSpec
+from tests.test_transport import free_port
 from vehicle_client.config import VehicleConfig
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
@@ -172,3 +173,15 @@ def test_evaluate_to_json_paths_keeps_each_runs_files_apart(
     (tmp_path / "c").write_text("a file where the run's folder would go")
     line = one_error_line(capsys, [*common, "--pictures", "0", "--out", str(tmp_path / "c.json")])
     assert line.startswith(f"error: --out {tmp_path / 'c.json'}: cannot write {tmp_path / 'c'}")
+
+
+def test_services_without_a_router_fail_at_start(
+    small_dataset: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # by default RSUs and vehicles are clients of the router (deploy/zenoh/*.json5), so a node
+    # pointed at an endpoint where none listens stops with one line instead of running alone
+    nowhere = ["--connect", f"tcp/127.0.0.1:{free_port()}", "--speed", "0"]
+    common = ["--data", str(small_dataset), "--checkpoint", str(CHECKPOINT), *nowhere]
+    for service in ("rsu", "vehicle"):
+        line = one_error_line(capsys, [service, *common])
+        assert f"deploy/zenoh/{service}.json5: cannot open zenoh session: Unable to connect" in line

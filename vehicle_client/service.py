@@ -28,7 +28,7 @@ from shared.node import load_node
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
 from shared.transport.keys import region_wildcard, rsu_of_key
 from shared.transport.link_arrival import ArrivalHold
-from shared.transport.session import open_session
+from shared.transport.session import deploy_config, open_session
 from shared.wire import GridSpec
 from vehicle_client.config import VehicleConfig
 from vehicle_client.outputs import MapWriter
@@ -91,7 +91,12 @@ class Vehicle:
         mcfg = self.model.cfg
         rsu_grid = mcfg.rsu_bev.to_grid()
         feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
-        session = open_session(cfg.zenoh_config, connect=cfg.connect)
+        # a vehicle-only run (the baseline) has nothing to receive: it needs no router
+        session = (
+            open_session(cfg.zenoh_config or deploy_config("vehicle"), connect=cfg.connect)
+            if cfg.use_rsu
+            else None
+        )
         subscriber, alive, writer = None, None, None
         # the emulated radio link's receiving end; a vehicle-only run has no link to emulate
         hold = ArrivalHold() if cfg.link_stamps and cfg.use_rsu else None
@@ -127,7 +132,8 @@ class Vehicle:
                 subscriber.undeclare()
             if alive is not None:
                 alive.close()
-            session.close()
+            if session is not None:
+                session.close()
             if hold is not None:
                 hold.close()
             worker.shutdown(wait=False)
