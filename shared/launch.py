@@ -15,7 +15,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.data.replay import now_us
+from shared.data.format import DatasetError
+from shared.data.loader import V2IDataset
+from shared.data.replay import check_sequences, now_us
 from shared.io import read_yaml_mapping, write_json_atomic
 from shared.model.config import Precision
 from shared.transport.link import LinkName
@@ -85,6 +87,10 @@ def load_scenario(path: Path, **overrides: object) -> Scenario:
         )
     if not sc.checkpoint.is_file():
         raise ValueError(f"{path}: checkpoint {sc.checkpoint} is missing")
+    try:
+        check_sequences(V2IDataset(sc.data), [spec.sequence for spec in [*sc.rsus, *sc.vehicles]])
+    except DatasetError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     return sc
 
 
@@ -178,22 +184,34 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         "scenario": sc.name,
         "exit_codes": codes,
         "vehicles": [
-            read_report(out / f"vehicle{i}" / "report.json", started) for i in range(len(sc.vehicles))
+            read_report(out / f"vehicle{i}" / "report.json", started, out / f"vehicle{i}.log")
+            for i in range(len(sc.vehicles))
         ],
-        "rsus": [read_report(out / f"rsu{i}.json", started) for i in range(len(sc.rsus))],
+        "rsus": [
+            read_report(out / f"rsu{i}.json", started, out / f"rsu{i}.log") for i in range(len(sc.rsus))
+        ],
     }
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary
 
 
-def read_report(path: Path, since_s: float) -> dict:
+def read_report(path: Path, since_s: float, log: Path | None = None) -> dict:
     """A process's report, if this run wrote it: one an earlier run left in ``out`` (the process
-    failed before writing its own) is named in an error, not passed off as this run's."""
-    if not path.is_file():
-        return {"error": f"no {path}"}
-    if path.stat().st_mtime < since_s:
-        return {"error": f"no report from this run ({path} is from an earlier one)"}
-    return json.loads(path.read_text())
+    failed before writing its own) is named in an error, not passed off as this run's. The
+    error quotes the process's own last error line from ``log``, where it left one."""
+    if path.is_file() and path.stat().st_mtime >= since_s:
+        return json.loads(path.read_text())
+    earlier = f" ({path} is from an earlier one)" if path.is_file() else ""
+    said = last_error(log) if log is not None else None
+    return {"error": f"no report from this run{earlier}" + (f": {said}" if said else f": no {path}")}
+
+
+def last_error(log: Path) -> str | None:
+    """The last ``error: ...`` line a child process printed (its one-line failure), if any."""
+    if not log.is_file():
+        return None
+    lines = [line for line in log.read_text(errors="replace").splitlines() if line.startswith("error: ")]
+    return lines[-1].removeprefix("error: ") if lines else None
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
@@ -225,4 +243,6 @@ def format_summary(summary: dict) -> str:
             f"{r['bandwidth']['bytes_per_message'] / 1e3:>8.1f}{r['bandwidth']['mbps']:>8.3f}"
             f"{r['accuracy']['mAP']:>7.1f}"
         )
+    warned = [(i, r["warning"]) for i, r in enumerate(summary["vehicles"]) if r.get("warning")]
+    lines += [f"vehicle{i}: warning: {warning}" for i, warning in warned]
     return "\n".join(lines)

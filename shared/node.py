@@ -28,7 +28,7 @@ class NodeConfig(BaseModel):
 
     data: Path = Field(description="dataset folder to replay")
     checkpoint: Path
-    sequence: str | None = Field(None, description="drive to replay (default: the first one)")
+    sequence: str | None = Field(None, description="drive to replay (default: the first val drive)")
     split: str | None = None
     region: Annotated[str, chunk_field("region")] = "demo"
     zenoh_config: Path | None = Field(

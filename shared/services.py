@@ -148,7 +148,7 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder to replay")
     p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--sequence", help="drive to replay (default: the first)")
+    p.add_argument("--sequence", help="drive to replay (default: the first drive of the val split)")
     p.add_argument("--region", default="demo")
     p.add_argument(
         "--zenoh-config",

@@ -11,6 +11,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from roadside_unit.config import RsuConfig
 from shared.cli import build_parser, main
+from shared.data.loader import V2IDataset
 from shared.io import validation_message
 from shared.launch import RsuSpec, VehicleSpec, codec_options, rsu_command, vehicle_command
 from shared.node import load_node
@@ -90,6 +91,14 @@ def test_bad_model_and_scenario_files_are_named(
     scenario.write_text("name: x\nport: 7447\n")
     line = one_error_line(capsys, ["launch", str(scenario)])
     assert line.startswith(f"error: {scenario}: ") and "Field required" in line
+    # a drive the data does not hold is refused before any process starts
+    sequence = V2IDataset(small_dataset)[0].sequence
+    vehicles = f"vehicles: [{{sequence: {sequence}}}, {{sequence: int999_d000}}]"
+    scenario.write_text(f"name: x\ndata: {small_dataset}\ncheckpoint: {CHECKPOINT}\n{vehicles}\n")
+    line = one_error_line(capsys, ["launch", str(scenario), "--out", str(tmp_path / "launched")])
+    missing = "no samples in sequence 'int999_d000' (e.g. ["
+    assert line.startswith(f"error: {scenario}: {small_dataset}: {missing}")
+    assert not (tmp_path / "launched").exists()
 
 
 @pytest.mark.parametrize(

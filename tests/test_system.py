@@ -18,6 +18,7 @@ from shared.data.replay import now_us
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
 from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, read_report
+from shared.metrics.report import rsu_warning
 from shared.services import vehicle_config
 from shared.wire import CodecSpec
 
@@ -169,10 +170,26 @@ def test_launch_never_passes_an_earlier_runs_report_off_as_this_ones(tmp_path: P
     report = tmp_path / "rsu0.json"
     report.write_text(json.dumps({"published": 16}))
     started = time.time() + 1.0  # this run started after the file was written
-    assert "from an earlier one" in read_report(report, started)["error"]
+    log = tmp_path / "rsu0.log"
+    log.write_text("loading\nerror: v2i rsu: no samples in sequence 'x'\n")
+    error = read_report(report, started, log)["error"]
+    said = "v2i rsu: no samples in sequence 'x'"
+    assert error == f"no report from this run ({report} is from an earlier one): {said}"
     assert report.read_text() == '{"published": 16}'  # left as it was
     assert read_report(report, started - 60) == {"published": 16}
-    assert read_report(tmp_path / "none.json", started) == {"error": f"no {tmp_path / 'none.json'}"}
+    missing = tmp_path / "none.json"
+    assert read_report(missing, started) == {"error": f"no report from this run: no {missing}"}
+
+
+def test_a_vi_run_that_fused_nothing_says_why() -> None:
+    def report(received: int, used: int, stale: int, use_rsu: bool = True) -> dict:
+        counts = {"received": received, "used": used, "stale": stale, "rejected": {"bad_shape": 1}}
+        return {"use_rsu": use_rsu, "rsu_messages": counts}
+
+    assert rsu_warning(report(12, 8, 4)) is None and rsu_warning(report(0, 0, 0, use_rsu=False)) is None
+    assert rsu_warning(report(0, 0, 0)).startswith("no RSU message arrived")
+    late = rsu_warning(report(11, 0, 11))
+    assert late.startswith("none of the 11 RSU messages that arrived was fused (11 too late, 1 rejected)")
 
 
 def test_the_vehicle_skips_an_unreadable_camera_frame_and_counts_it(unseen: Path, tmp_path: Path) -> None:

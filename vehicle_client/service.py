@@ -22,7 +22,7 @@ from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.map_memory import MapMemory
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
-from shared.metrics.report import build_report, format_report
+from shared.metrics.report import build_report, format_report, rsu_warning
 from shared.model.inputs import front_inputs
 from shared.node import load_node
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
@@ -202,6 +202,7 @@ class Vehicle:
         accuracy = evaluate(self.preds, self.gts)
         report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
+        report["warning"] = rsu_warning(report)
         report["frame_errors"] = self.frame_errors  # skipped frames; their GT counts as missed
         # how the map was made: the pair scores (V2IHD.pair_scores) and whether a memory carried it
         report["scores"] = self.model.scoring()

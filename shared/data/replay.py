@@ -33,13 +33,21 @@ def sequence_samples(ds: V2IDataset, sequence: str) -> list[Sample]:
     return picked
 
 
-def default_sequence(ds: V2IDataset, intersection: str | None = None) -> str:
-    """The first sequence (of an intersection, if given) in the dataset's index order."""
-    for i in range(len(ds)):
-        sample = ds[i]
-        if intersection is None or sample.intersection == intersection:
-            return sample.sequence
-    raise DatasetError(f"{ds.root}: no samples of intersection '{intersection}'")
+def default_sequence(ds: V2IDataset) -> str:
+    """The first drive of the val split in the dataset's index order, else the first of any split:
+    a replay scores its maps, and a train drive may be one the checkpoint learned."""
+    order = sorted(range(len(ds)), key=lambda i: ds.refs[i].split != "val")  # stable: index order
+    if not order:
+        raise DatasetError(f"{ds.root}: no samples to replay")
+    return ds[order[0]].sequence
+
+
+def check_sequences(ds: V2IDataset, wanted: list[str]) -> None:
+    """DatasetError naming the first of ``wanted`` that has no samples, and some that do."""
+    have = {s.sequence for s in ds}
+    for sequence in wanted:
+        if sequence not in have:
+            raise DatasetError(f"{ds.root}: no samples in sequence '{sequence}' (e.g. {sorted(have)[:8]})")
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,21 @@ def build_report(
     }
 
 
+def rsu_warning(report: dict) -> str | None:
+    """A V&I run that fused no RSU message at all says why, where the numbers alone would not:
+    its map is then vehicle-only."""
+    msgs = report["rsu_messages"]
+    if not report.get("use_rsu") or msgs["used"] > 0:
+        return None
+    if msgs["received"] == 0:
+        return "no RSU message arrived (is an RSU of this region up and connected to the router?)"
+    rejected = sum(msgs["rejected"].values())
+    return (
+        f"none of the {msgs['received']} RSU messages that arrived was fused ({msgs['stale']} too late, "
+        f"{rejected} rejected): the map is vehicle-only; on a slow machine try a lower --speed"
+    )
+
+
 def format_report(report: dict) -> str:
     lat, bw, msgs = report["latency_ms"], report["bandwidth"], report["rsu_messages"]
     lines = [
@@ -84,6 +99,8 @@ def format_report(report: dict) -> str:
         *link_emulation_lines(report.get("link_emulation")),
         format_table(report["accuracy"]),
     ]
+    if report.get("warning"):
+        lines.append(f"warning: {report['warning']}")
     return "\n".join(lines)
 
 
