@@ -25,6 +25,7 @@ from shared.metrics.report import percentiles
 from shared.model.inputs import rsu_inputs
 from shared.node import load_node
 from shared.rsu_average import RsuAverage
+from shared.training.checkpoint import require_rsu_half
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key
 from shared.transport.link import LinkSender
@@ -46,6 +47,7 @@ class Rsu:
     def __init__(self, cfg: RsuConfig) -> None:
         self.cfg = cfg
         self.ds, self.sequence, self.samples, self.model = load_node(cfg)
+        require_rsu_half(self.model.cfg, cfg.checkpoint, "run on an RSU")
         first = self.samples[0]
         if not first.roadside or not first.rsu_grids:
             raise ValueError(f"{cfg.data}: sequence '{self.sequence}' has no roadside cameras")

@@ -94,9 +94,9 @@ def add_memory_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--memory-merge-m",
         type=float,
-        default=1.0,
         metavar="M",
-        help="with --memory: drop a remembered element within M chamfer of a current one of its class",
+        help="with --memory: drop a remembered element within M chamfer of a current one of its class "
+        "(default 1.0)",
     )
 
 
@@ -105,8 +105,11 @@ def memory_from(args: argparse.Namespace) -> BaseModel | None:
     from shared.map_memory import MapMemoryConfig
 
     if args.memory_decay is None:
+        if args.memory_merge_m is not None:
+            raise ValueError("--memory-merge-m: only with --memory DECAY (the map memory is off without it)")
         return None
-    return MapMemoryConfig(decay=args.memory_decay, merge_m=args.memory_merge_m)
+    merge = {} if args.memory_merge_m is None else {"merge_m": args.memory_merge_m}
+    return MapMemoryConfig(decay=args.memory_decay, **merge)
 
 
 def vehicle_config(args: argparse.Namespace) -> BaseModel:
@@ -134,6 +137,8 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
             VehicleConfig, use_rsu="--no-rsu", link_stamps="--ignore-link-stamps", **MEMORY_OPTIONS
         )
         return fail(validation_message(exc, "v2i vehicle", names))
+    except ValueError as exc:  # options that only go together (memory_from)
+        return fail(f"v2i vehicle: {exc}")
     try:
         report = run_vehicle(config)
     except ValidationError as exc:  # a header built from the data (an RSU id, a grid) it rejects

@@ -14,6 +14,7 @@ from shared.cli import build_parser, main
 from shared.data.loader import V2IDataset
 from shared.io import validation_message
 from shared.launch import RsuSpec, VehicleSpec, codec_options, rsu_command, vehicle_command
+from shared.metrics.score import flat_thresholds
 from shared.node import load_node
 from shared.services import codec_from, config_from
 from shared.training.checkpoint import read
@@ -61,13 +62,34 @@ def test_service_options_out_of_range_name_the_option(
 
 def test_evaluate_counts_must_be_whole_and_not_negative(capsys: pytest.CaptureFixture[str]) -> None:
     common = ["evaluate", "--checkpoint", str(CHECKPOINT), "--data", "x"]
-    cases = [("--limit", "-1", "-1: expected 0 or more"), ("--pictures", "two", "'two' is not")]
+    cases = [
+        ("--limit", "-1", "-1: expected 0 or more"),
+        ("--limit", "0", "0: expected 1 or more"),
+        ("--pictures", "two", "'two' is not"),
+        ("--thresholds", "-1", "thresholds must be positive metres: '-1'"),
+    ]
     for option, value, says in cases:
         with pytest.raises(SystemExit) as exit_info:
             build_parser().parse_args([*common, option, value])
         assert exit_info.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert err.startswith(f"v2i evaluate: error: argument {option}: {says}")
+    # thresholds as v2i score takes them, space- or comma-separated
+    args = build_parser().parse_args([*common, "--thresholds", "0.5,1.0", "1.5"])
+    assert flat_thresholds(args.thresholds) == [0.5, 1.0, 1.5]
+    assert flat_thresholds(build_parser().parse_args(common).thresholds) == [0.2, 0.5, 1.0]
+
+
+def test_evaluate_refuses_before_making_its_out_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "never"
+    common = ["evaluate", "--checkpoint", str(CHECKPOINT), "--data", "x", "--out", str(out)]
+    line = one_error_line(capsys, [*common, "--memory-merge-m", "2"])
+    assert line.startswith("error: v2i evaluate: --memory-merge-m: only with --memory DECAY")
+    line = one_error_line(capsys, [*common, "--memory", "1.5"])
+    assert line.startswith("error: v2i evaluate: --memory: Input should be less than 1")
+    assert not out.exists()
 
 
 def test_bad_model_and_scenario_files_are_named(
@@ -194,3 +216,14 @@ def test_services_without_a_router_fail_at_start(
     for service in ("rsu", "vehicle"):
         line = one_error_line(capsys, [service, *common])
         assert f"deploy/zenoh/{service}.json5: cannot open zenoh session: Unable to connect" in line
+
+
+def test_a_vehicle_only_network_is_not_run_with_the_rsu(
+    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    vehicle_only = CHECKPOINT.with_name("tiny-v.pt")
+    untrained = "trained vehicle-only (train.mode v), so its RSU half is untrained"
+    common = ["--checkpoint", str(vehicle_only), "--data", str(small_dataset)]
+    line = one_error_line(capsys, ["evaluate", *common, "--limit", "1", "--out", str(tmp_path / "e")])
+    assert line.startswith(f"error: {vehicle_only}: {untrained}: it cannot be evaluated with the RSU")
+    assert untrained in one_error_line(capsys, ["rsu", *common, "--connect", "tcp/127.0.0.1:1"])

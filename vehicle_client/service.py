@@ -25,6 +25,7 @@ from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.report import build_report, format_report, rsu_warning
 from shared.model.inputs import front_inputs
 from shared.node import load_node
+from shared.training.checkpoint import require_rsu_half
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
 from shared.transport.keys import region_wildcard, rsu_of_key
 from shared.transport.link_arrival import ArrivalHold
@@ -50,6 +51,8 @@ class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
         self.ds, self.sequence, self.samples, self.model = load_node(cfg)
+        if cfg.use_rsu:
+            require_rsu_half(self.model.cfg, cfg.checkpoint, "fuse RSU messages")
         self.memory = MapMemory(cfg.memory, self.model.ego_grid) if cfg.memory is not None else None
         self.frames: list[dict] = []  # per-frame measurements for the report
         self.preds: list[FrameVectors] = []

@@ -261,7 +261,7 @@ def write_metrics(metrics: dict, path: str | Path) -> None:
         raise ScoreError(f"{path}: cannot write metrics ({exc.strerror or exc})") from None
 
 
-def _thresholds_arg(text: str) -> list[float]:
+def thresholds_arg(text: str) -> list[float]:
     """argparse type: "0.5" or "0.5,1.0,1.5" -> [0.5, ...], every value positive."""
     try:
         values = [float(part) for part in text.split(",") if part.strip()]
@@ -272,9 +272,15 @@ def _thresholds_arg(text: str) -> list[float]:
     return values
 
 
+def flat_thresholds(groups: list[list[float]] | None) -> list[float]:
+    """``--thresholds`` as ``thresholds_arg`` read it (one list per word) -> one list; the default
+    (the paper's 0.2 / 0.5 / 1.0 m) when it was not given."""
+    return [t for group in groups for t in group] if groups else list(DEFAULT_THRESHOLDS)
+
+
 def run_score(args: argparse.Namespace) -> int:
     """The ``score`` subcommand: print the table, write --out; on ScoreError exit with code 2."""
-    thresholds = [t for group in args.thresholds for t in group] if args.thresholds else DEFAULT_THRESHOLDS
+    thresholds = flat_thresholds(args.thresholds)
     try:
         metrics = score_files(
             args.pred, args.gt, thresholds, args.baseline, args.bootstrap, args.group, args.seed
@@ -300,7 +306,7 @@ def add_score_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     parser.add_argument("gt", type=Path, help="ground-truth JSON")
     parser.add_argument(
         "--thresholds",
-        type=_thresholds_arg,
+        type=thresholds_arg,
         nargs="+",
         default=None,
         help="chamfer thresholds in metres, space- or comma-separated (default: 0.2 0.5 1.0)",

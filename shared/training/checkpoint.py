@@ -97,3 +97,13 @@ def export(model: V2IHD, path: Path, meta: dict) -> None:
         },
         path,
     )
+
+
+def require_rsu_half(cfg: ModelConfig, path: str | Path, use: str) -> None:
+    """CheckpointError when a network trained vehicle-only (train.mode v) is asked to ``use`` its
+    RSU half, which never learned anything: its numbers would look like results and mean nothing."""
+    if cfg.train.mode == "v":
+        raise CheckpointError(
+            f"{path}: trained vehicle-only (train.mode v), so its RSU half is untrained: "
+            f"it cannot {use} (a vehicle-only run: --mode v / --no-rsu)"
+        )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -11,8 +12,7 @@ from pydantic import ValidationError
 
 from shared.data.format import DatasetError
 from shared.io import validation_message, write_json_atomic
-from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS
-from shared.metrics.score import format_table
+from shared.metrics.score import flat_thresholds, format_table, thresholds_arg
 from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
 from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, options
 from shared.training.checkpoint import CheckpointError
@@ -91,18 +91,29 @@ def evaluation_outputs(out: Path) -> tuple[Path, Path | None]:
     return out, None
 
 
+def folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` could not be made or written, without making it; None when it can."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        return f"{existing} is not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from shared.training.evaluate import run_evaluation
 
     out_dir, metrics_path = evaluation_outputs(args.out)
-    try:  # before any forward pass: a run should not end on a folder it cannot write
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        return fail(f"--out {args.out}: cannot write {out_dir} ({exc.strerror or exc})")
+    unwritable = folder_problem(out_dir)
+    if unwritable:  # before any forward pass: a run should not end on a folder it cannot write
+        return fail(f"--out {args.out}: cannot write {out_dir} ({unwritable})")
     try:
         memory = memory_from(args)
     except ValidationError as exc:
         return fail(validation_message(exc, "v2i evaluate", MEMORY_OPTIONS))
+    except ValueError as exc:
+        return fail(f"v2i evaluate: {exc}")
     try:
         metrics = run_evaluation(
             args.checkpoint,
@@ -110,7 +121,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             args.mode,
             out_dir,
             split=args.split,
-            thresholds=tuple(args.thresholds),
+            thresholds=tuple(flat_thresholds(args.thresholds)),
             pictures=args.pictures,
             device=args.device,
             limit=args.limit,
@@ -212,11 +223,17 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         "--out",
         type=Path,
         default=Path("eval"),
-        help="folder, or a metrics .json path (M.json: the predictions, GT and pictures go into M/)",
+        help="folder (default ./eval), or a metrics .json path (M.json: the predictions, GT and "
+        "pictures go into M/)",
     )
-    ev.add_argument("--thresholds", type=float, nargs="+", default=list(DEFAULT_THRESHOLDS))
+    ev.add_argument(
+        "--thresholds",
+        type=thresholds_arg,
+        nargs="+",
+        help="chamfer thresholds in metres, space- or comma-separated (default: 0.2 0.5 1.0, the paper's)",
+    )
     ev.add_argument("--pictures", type=count, default=4, help="BEV comparison PNGs to render (0: none)")
-    ev.add_argument("--limit", type=count, help="only the first N samples")
+    ev.add_argument("--limit", type=frames_count, help="only the first N samples")
     ev.add_argument("--device")
     ev.add_argument("--precision", choices=PRECISION_NAMES, default="fp32", help="bf16: convolutions in bf16")
     ev.add_argument(

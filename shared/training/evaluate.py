@@ -22,7 +22,7 @@ from shared.model.config import Precision
 from shared.model.inputs import collate, upsampling_note
 from shared.model.v2i_hd import V2IHD
 from shared.rsu_average import RsuAverage
-from shared.training.checkpoint import load_model
+from shared.training.checkpoint import load_model, require_rsu_half
 from shared.training.data import MapDataset
 from shared.training.device import pick_device
 from shared.training.train import forward_batch, to_device
@@ -124,6 +124,8 @@ def run_evaluation(
     model, meta = load_model(checkpoint, dev)
     model.set_precision(precision)
     cfg = model.cfg
+    if mode == "vi":
+        require_rsu_half(cfg, checkpoint, "be evaluated with the RSU")
     seg_power = cfg.decoder.seg_rescore if seg_rescore is None else seg_rescore
     if seg_power < 0:
         raise ValueError(f"seg_rescore must be >= 0, got {seg_power}")
