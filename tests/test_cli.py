@@ -227,3 +227,25 @@ def test_a_vehicle_only_network_is_not_run_with_the_rsu(
     line = one_error_line(capsys, ["evaluate", *common, "--limit", "1", "--out", str(tmp_path / "e")])
     assert line.startswith(f"error: {vehicle_only}: {untrained}: it cannot be evaluated with the RSU")
     assert untrained in one_error_line(capsys, ["rsu", *common, "--connect", "tcp/127.0.0.1:1"])
+
+
+def test_dataset_commands_name_the_bad_setting_or_path(
+    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    settings = tmp_path / "gen.yaml"
+    settings.write_text("no_such_key: 3\n")
+    generate = ["dataset", "generate", str(tmp_path / "new"), "--quiet"]
+    line = one_error_line(capsys, [*generate, "--config", str(settings)])
+    assert (
+        line == f"error: generator settings ({settings}): no_such_key: Extra inputs are not permitted (got 3)"
+    )
+    line = one_error_line(capsys, [*generate, "--intersections", "2", "--val-intersections", "2"])
+    assert line == "error: v2i dataset generate: val_intersections (2) must be < intersections (2)"
+    (tmp_path / "file").write_text("")
+    small = ["--intersections", "3", "--val-intersections", "1", "--train-samples", "2", "--val-samples", "2"]
+    line = one_error_line(capsys, ["dataset", "generate", str(tmp_path / "file" / "ds"), "--quiet", *small])
+    assert line.startswith(f"error: {tmp_path / 'file' / 'ds'}: cannot write the dataset there")
+    show = ["dataset", "show", str(small_dataset), "--index", "0", "--out"]
+    line = one_error_line(capsys, [*show, str(tmp_path / "x.txt")])
+    assert line == f"error: --out {tmp_path / 'x.txt'}: expected an image path (.png / .jpg / .jpeg)"
+    assert not (tmp_path / "new").exists()

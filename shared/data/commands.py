@@ -8,12 +8,14 @@ import time
 from pathlib import Path
 
 import cv2
+from pydantic import ValidationError
 
 from shared.data.dair_v2x import add_import_parser
 from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset, validate_dataset
 from shared.data.synthetic.config import PRESETS, load_config
 from shared.data.synthetic.generate import generate
+from shared.io import validation_message
 from shared.viz import sample_figure
 
 
@@ -22,17 +24,19 @@ def fail(message: str) -> int:
     return 2
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+# generator settings a command-line option may override (--seed, --intersections, ...)
+SIZE_OPTIONS = ("seed", "intersections", "val_intersections", "train_samples", "val_samples")
+
+
 def cmd_generate(args: argparse.Namespace) -> int:
     try:
-        config = load_config(
-            args.preset,
-            args.config,
-            seed=args.seed,
-            intersections=args.intersections,
-            val_intersections=args.val_intersections,
-            train_samples=args.train_samples,
-            val_samples=args.val_samples,
-        )
+        config = load_config(args.preset, args.config, **{k: getattr(args, k) for k in SIZE_OPTIONS})
+    except ValidationError as exc:
+        flags = {k: f"--{k.replace('_', '-')}" for k in SIZE_OPTIONS if getattr(args, k) is not None}
+        what = f"generator settings ({args.config})" if args.config else "v2i dataset generate"
+        return fail(validation_message(exc, what, flags))
     except (ValueError, OSError) as exc:
         return fail(str(exc).replace("\n", " "))
     start = time.perf_counter()
@@ -42,6 +46,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
         )
     except FileExistsError as exc:
         return fail(str(exc))
+    except OSError as exc:
+        return fail(f"{args.out}: cannot write the dataset there ({exc.strerror or exc})")
     seconds = time.perf_counter() - start
     n_train = sum(s.split == "train" for s in index.samples)
     print(
@@ -52,6 +58,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
+    if args.out.suffix.lower() not in IMAGE_SUFFIXES:
+        return fail(f"--out {args.out}: expected an image path ({' / '.join(IMAGE_SUFFIXES)})")
     try:
         ds = V2IDataset(args.dir, split=args.split)
         if not 0 <= args.index < len(ds):
@@ -62,9 +70,13 @@ def cmd_show(args: argparse.Namespace) -> int:
         )
     except DatasetError as exc:
         return fail(str(exc))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(args.out), figure):
-        return fail(f"{args.out}: cannot write image (expected a .png or .jpg path)")
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        written = cv2.imwrite(str(args.out), figure)
+    except (OSError, cv2.error) as exc:
+        return fail(f"--out {args.out}: cannot write the image ({getattr(exc, 'strerror', None) or exc})")
+    if not written:
+        return fail(f"--out {args.out}: cannot write the image")
     print(
         f"wrote {args.out} ({sample.token}: {len(sample.gt)} GT elements, "
         f"{len(sample.roadside)} roadside cameras)"
