@@ -171,7 +171,9 @@ def test_a_scenarios_threads_and_precision_reach_the_node_config(
         assert cfg.average_frames == spec.average_frames
 
 
-def test_train_precision_flag_reaches_the_run(small_dataset: Path, tmp_path: Path) -> None:
+def test_train_precision_flag_reaches_the_run_and_the_run_is_kept(
+    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     run = tmp_path / "run"
     small = ["--config", str(tmp_path / "small.yaml")]
     (tmp_path / "small.yaml").write_text(
@@ -181,6 +183,23 @@ def test_train_precision_flag_reaches_the_run(small_dataset: Path, tmp_path: Pat
     argv = ["train", "--data", str(small_dataset), "--out", str(run), *small, "--max-steps", "1"]
     assert main([*argv, "--precision", "bf16"]) == 0
     assert read(run / "model.pt")["config"]["train"]["precision"] == "bf16"
+    capsys.readouterr()
+    # a second fresh start into the run is refused, as is a --resume of nothing
+    line = one_error_line(capsys, argv)
+    assert line == f"error: --out {run} already holds a run (model.pt, last.pt): " + (
+        "--resume continues it, --overwrite starts it again"
+    )
+    assert read(run / "model.pt")["config"]["train"]["precision"] == "bf16"
+    assert main([*argv, "--overwrite"]) == 0
+    assert read(run / "model.pt")["config"]["train"]["precision"] == "fp32"
+    capsys.readouterr()
+    line = one_error_line(
+        capsys, ["train", "--data", str(small_dataset), "--out", str(tmp_path / "no"), "--resume"]
+    )
+    assert (
+        line
+        == f"error: --resume: {tmp_path / 'no' / 'last.pt'} does not exist (drop --resume to start a run)"
+    )
 
 
 def test_evaluate_to_json_paths_keeps_each_runs_files_apart(

@@ -47,6 +47,21 @@ def this_command() -> str:
     return "v2i " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
+def run_folder_problem(out: Path, resume: bool, overwrite: bool) -> str | None:
+    """Why ``v2i train`` should not start in ``out``: a --resume with nothing to resume, or a
+    fresh run that would write over a run already there. None when it may start."""
+    last = out / "last.pt"
+    if resume:
+        return None if last.is_file() else f"--resume: {last} does not exist (drop --resume to start a run)"
+    there = [name for name in ("model.pt", "last.pt") if (out / name).exists()]
+    if there and not overwrite:
+        return (
+            f"--out {out} already holds a run ({', '.join(there)}): --resume continues it, "
+            "--overwrite starts it again"
+        )
+    return None
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from shared.training.train import train  # torch-heavy; keep `v2i --help` fast
 
@@ -64,6 +79,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         return fail(validation_message(exc, f"model settings ({args.config or 'preset ' + args.preset})"))
     except (ValueError, OSError) as exc:
         return fail(str(exc).replace("\n", " "))
+    refused = run_folder_problem(args.out, args.resume, args.overwrite)
+    if refused:
+        return fail(refused)
     command = this_command()
     try:
         path = train(
@@ -209,6 +227,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--max-steps", type=int, help="stop early (smoke runs)")
     tr.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA when present)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/last.pt where it stopped")
+    tr.add_argument("--overwrite", action="store_true", help="start again in an OUT that already holds a run")
     tr.add_argument("--init", type=Path, help="start from this checkpoint's weights, with a fresh schedule")
     tr.set_defaults(func=cmd_train)
 
