@@ -113,6 +113,8 @@ def test_bad_options_and_baselines_name_what_is_wrong(tmp_path: Path) -> None:
     stranger = write(tmp_path / "b.json", [FrameVectors("elsewhere_f000", [line(0)], np.array([0.5]))])
     with pytest.raises(ScoreError, match=r"^--group: '\(' is not a regular expression"):
         score_files(pred, gt_path, resamples=10, group="(")
+    with pytest.raises(ScoreError, match=r"^--group: 'zzz\(x\)' matches no frame token of .*gt.json"):
+        score_files(pred, gt_path, resamples=10, group="zzz(x)")
     with pytest.raises(ScoreError, match="resamples must be >= 0"):
         score_files(pred, gt_path, resamples=-1)
     with pytest.raises(ScoreError, match=rf"^{stranger}: prediction token 'elsewhere_f000'"):
