@@ -83,15 +83,24 @@ def load_scenario(path: Path, **overrides: object) -> Scenario:
     # caught here, before any process starts, instead of in each child's log
     if not (sc.data / "index.json").is_file():
         raise ValueError(
-            f"{path}: data {sc.data} is not a dataset (no index.json; pass --data DIR or run make demo)"
+            f"{path}: data {sc.data}{relative(sc.data)} is not a dataset "
+            "(no index.json; pass --data DIR or run make demo)"
         )
     if not sc.checkpoint.is_file():
-        raise ValueError(f"{path}: checkpoint {sc.checkpoint} is missing")
+        raise ValueError(
+            f"{path}: checkpoint {sc.checkpoint}{relative(sc.checkpoint)} is missing (pass --checkpoint CKPT)"
+        )
     try:
         check_sequences(V2IDataset(sc.data), [spec.sequence for spec in [*sc.rsus, *sc.vehicles]])
     except DatasetError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return sc
+
+
+def relative(path: Path) -> str:
+    """Where a relative path of a scenario was looked for: the current folder, as for every
+    command (not the scenario file's folder)."""
+    return "" if path.is_absolute() else f" (relative to {Path.cwd()})"
 
 
 def cli(*args: object) -> list[str]:

@@ -67,6 +67,7 @@ def test_evaluate_counts_must_be_whole_and_not_negative(capsys: pytest.CaptureFi
         ("--limit", "0", "0: expected 1 or more"),
         ("--pictures", "two", "'two' is not"),
         ("--thresholds", "-1", "thresholds must be positive metres: '-1'"),
+        ("--seg-rescore", "-1", "-1: expected a number >= 0"),
     ]
     for option, value, says in cases:
         with pytest.raises(SystemExit) as exit_info:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shlex
 import sys
@@ -34,6 +35,17 @@ def frames_count(text: str) -> int:
     value = count(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
+    return value
+
+
+def power(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{text}: expected a number >= 0")
     return value
 
 
@@ -257,7 +269,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--precision", choices=PRECISION_NAMES, default="fp32", help="bf16: convolutions in bf16")
     ev.add_argument(
         "--seg-rescore",
-        type=float,
+        type=power,
         metavar="POWER",
         help="score by the class probability times the BEV line evidence to this power (0: the class "
         "probability alone; default: as the checkpoint scores, by its fitted rescorer if it has one, "
