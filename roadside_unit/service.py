@@ -89,7 +89,7 @@ class Rsu:
             cameras=cams,
             model_id=str(self.cfg.checkpoint.name),
             codec=self.cfg.codec,
-            rate_hz=round(1.0 / self.period_s, 3),
+            rate_hz=round(1.0 / self.period_s, 3) if self.period_s > 0 else 10.0,  # 10: V2X's usual
         )
         return encode_message("meta", header)
 

@@ -63,8 +63,9 @@ def test_service_options_out_of_range_name_the_option(
 def test_evaluate_counts_must_be_whole_and_not_negative(capsys: pytest.CaptureFixture[str]) -> None:
     common = ["evaluate", "--checkpoint", str(CHECKPOINT), "--data", "x"]
     cases = [
-        ("--limit", "-1", "-1: expected 0 or more"),
+        ("--limit", "-1", "-1: expected 1 or more"),
         ("--limit", "0", "0: expected 1 or more"),
+        ("--pictures", "-1", "-1: expected 0 or more"),
         ("--pictures", "two", "'two' is not"),
         ("--thresholds", "-1", "thresholds must be positive metres: '-1'"),
         ("--seg-rescore", "-1", "-1: expected a number >= 0"),
@@ -246,7 +247,8 @@ def test_a_vehicle_only_network_is_not_run_with_the_rsu(
     common = ["--checkpoint", str(vehicle_only), "--data", str(small_dataset)]
     line = one_error_line(capsys, ["evaluate", *common, "--limit", "1", "--out", str(tmp_path / "e")])
     assert line.startswith(f"error: {vehicle_only}: {untrained}: it cannot be evaluated with the RSU")
-    assert untrained in one_error_line(capsys, ["rsu", *common, "--connect", "tcp/127.0.0.1:1"])
+    for service in ("rsu", "vehicle"):  # refused before it connects anywhere
+        assert untrained in one_error_line(capsys, [service, *common, "--connect", "tcp/127.0.0.1:1"])
 
 
 def test_dataset_commands_name_the_bad_setting_or_path(

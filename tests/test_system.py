@@ -90,7 +90,9 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     link = vi["latency_ms"]["stages"]["link"]
     assert link["p50"] >= 23.5 + serialization_ms - 0.5, link
     emulation = vi["link_emulation"]
-    assert emulation["held"] >= vi["rsu_messages"]["used"] and emulation["hold_ms"]["p50"] > 5
+    # a message whose real hop outlasted its emulated latency is handed on at once (overdue)
+    held = emulation["held"] + emulation.get("overdue", 0)
+    assert held >= vi["rsu_messages"]["used"] and emulation["hold_ms"]["p50"] > 5
     assert 0 < emulation["transport_ms"]["p50"] < emulation["model_ms"]["p50"]  # the real hop, inside
     assert link["p50"] >= emulation["model_ms"]["p50"] - 0.1  # never before the model's delivery
     assert "held" not in v.get("link_emulation", {})  # a vehicle-only run has no link to hold for
@@ -189,7 +191,8 @@ def test_a_vi_run_that_fused_nothing_says_why() -> None:
     assert rsu_warning(report(12, 8, 4)) is None and rsu_warning(report(0, 0, 0, use_rsu=False)) is None
     assert rsu_warning(report(0, 0, 0)).startswith("no RSU message arrived")
     late = rsu_warning(report(11, 0, 11))
-    assert late.startswith("none of the 11 RSU messages that arrived was fused (11 too late, 1 rejected)")
+    assert late.startswith("none of the 11 RSU messages that arrived was fused (11 not matched: too late")
+    assert "1 rejected): the map is vehicle-only" in late
 
 
 def test_the_vehicle_skips_an_unreadable_camera_frame_and_counts_it(unseen: Path, tmp_path: Path) -> None:

@@ -3,8 +3,8 @@
 Zenoh callbacks only hand bytes to a newest-frame-wins slot; everything else happens on the
 loop. Each message is decoded once and kept in a short per-RSU history, so a vehicle that
 runs late still finds the frame matching its capture time. Bad messages, and a second copy of
-an (rsu_id, seq) already accepted, are rejected and counted by reason; every time is
-wall-clock microseconds.
+one already accepted (the same rsu_id, seq and capture time), are rejected and counted by
+reason; every time is wall-clock microseconds.
 """
 
 from __future__ import annotations
@@ -51,6 +51,12 @@ class RsuFrame:
     def key(self) -> tuple[str, int]:
         return self.header.rsu_id, self.header.seq
 
+    @property
+    def identity(self) -> tuple[str, int, int]:
+        """What makes a message a copy of another: a restarted RSU counts seq from 0 again, but
+        its frames have new capture times."""
+        return self.header.rsu_id, self.header.seq, self.header.capture_ts_us
+
 
 class RsuFeed:
     """expected_shape / expected_grid: what this vehicle's model can fuse; others are rejected."""
@@ -65,6 +71,7 @@ class RsuFeed:
         self.received = 0
         self.bytes: list[int] = []  # every message that reached the vehicle, accepted or not
         self.accepted: set[tuple[str, int]] = set()
+        self.seen: set[tuple[str, int, int]] = set()  # RsuFrame.identity of every accepted message
         self.used: set[tuple[str, int]] = set()
 
     def drain(self) -> None:
@@ -76,10 +83,11 @@ class RsuFeed:
         self.received += 1
         self.bytes.append(len(item.payload))
         frame = self.decode(item)
-        if frame is not None and frame.key in self.accepted:
-            # a replayed or duplicated (rsu_id, seq) would push real frames out of the history
+        if frame is not None and frame.identity in self.seen:
+            # a second copy of a message would push real frames out of the history
             self.rejected["duplicate"] += 1
         elif frame is not None:
+            self.seen.add(frame.identity)
             self.accepted.add(frame.key)
             self.history.setdefault(frame.header.rsu_id, deque(maxlen=HISTORY)).append(frame)
 

@@ -89,7 +89,6 @@ class Vehicle:
         cfg = self.cfg
         loop = asyncio.get_running_loop()
         worker = ThreadPoolExecutor(1)
-        clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
         slot: LatestSlot[Received] = LatestSlot(loop)
         mcfg = self.model.cfg
         rsu_grid = mcfg.rsu_bev.to_grid()
@@ -117,11 +116,13 @@ class Vehicle:
                     hold=hold,
                 )
                 alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
-            await clock.sleep_until(self.samples[0].timestamp_us)
             if alive is not None:
                 # the tokens of RSUs already up arrive a few ms after the watcher is declared:
                 # without them the first frame would see no RSU and not wait for one
                 await alive.wait_until(bool, LIVELINESS_HISTORY_S)
+            # started after that wait (without a shared start), so that no frame runs behind it
+            clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
+            await clock.sleep_until(self.samples[0].timestamp_us)
             run_start = time.perf_counter()  # the wait for the shared start is not part of the run
             for sample in self.samples:
                 try:

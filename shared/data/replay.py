@@ -43,8 +43,14 @@ def default_sequence(ds: V2IDataset) -> str:
 
 
 def check_sequences(ds: V2IDataset, wanted: list[str]) -> None:
-    """DatasetError naming the first of ``wanted`` that has no samples, and some that do."""
-    have = {s.sequence for s in ds}
+    """DatasetError naming the first of ``wanted`` that has no samples, and some that do. A sample
+    file that cannot be read is passed over here: the process replaying it reports it."""
+    have = set()
+    for i in range(len(ds)):
+        try:
+            have.add(ds[i].sequence)
+        except DatasetError:
+            continue
     for sequence in wanted:
         if sequence not in have:
             raise DatasetError(f"{ds.root}: no samples in sequence '{sequence}' (e.g. {sorted(have)[:8]})")

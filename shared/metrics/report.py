@@ -75,8 +75,9 @@ def rsu_warning(report: dict) -> str | None:
         return "no RSU message arrived (is an RSU of this region up and connected to the router?)"
     rejected = sum(msgs["rejected"].values())
     return (
-        f"none of the {msgs['received']} RSU messages that arrived was fused ({msgs['stale']} too late, "
-        f"{rejected} rejected): the map is vehicle-only; on a slow machine try a lower --speed"
+        f"none of the {msgs['received']} RSU messages that arrived was fused ({msgs['stale']} not "
+        f"matched: too late, superseded or the ego outside the RSU's grid; {rejected} rejected): the map "
+        "is vehicle-only; if they came late (feature age), try a lower --speed"
     )
 
 

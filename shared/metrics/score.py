@@ -184,8 +184,10 @@ def score_files(
     except re.error as exc:
         raise ScoreError(f"--group: {group!r} is not a regular expression ({exc})") from None
     gt = load_frames(gt_path, "gt")
-    if resamples and gt and not any(re.search(group, f.token) for f in gt):
-        # else every frame would be a group of its own: intervals too narrow, and nothing said
+    if resamples and group != DRIVE and gt and not any(re.search(group, f.token) for f in gt):
+        # a pattern asked for that groups nothing: every frame would be a group of its own, the
+        # intervals too narrow, and nothing said (tokens without drives, as DAIR-V2X's, get the
+        # default's one group per frame, which the bootstrap record names)
         raise ScoreError(f"--group: {group!r} matches no frame token of {gt_path} (e.g. {gt[0].token!r})")
     matches = _matched(pred_path, gt, gt_path, thresholds)
     metrics = summarize(matches, thresholds)

@@ -32,7 +32,10 @@ def count(text: str) -> int:
 
 def frames_count(text: str) -> int:
     """An argparse type: a whole number >= 1."""
-    value = count(text)
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
     return value
