@@ -194,6 +194,13 @@ def test_train_precision_flag_reaches_the_run_and_the_run_is_kept(
     assert read(run / "model.pt")["config"]["train"]["precision"] == "bf16"
     assert main([*argv, "--overwrite"]) == 0
     assert read(run / "model.pt")["config"]["train"]["precision"] == "fp32"
+    # --resume without settings flags takes the run's own (its small config, not the tiny preset)
+    assert main(["train", "--data", str(small_dataset), "--out", str(run), "--resume"]) == 0
+    capsys.readouterr()
+    line = one_error_line(
+        capsys, ["train", "--data", str(small_dataset), "--out", str(run), "--resume", "--lr", "1"]
+    )
+    assert line.startswith(f"error: --resume: {run / 'last.pt'} was trained with image_size = [64, 96], not ")
     capsys.readouterr()
     line = one_error_line(
         capsys, ["train", "--data", str(small_dataset), "--out", str(tmp_path / "no"), "--resume"]

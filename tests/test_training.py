@@ -52,6 +52,17 @@ def test_resume_continues_exactly(small_dataset: Path, tmp_path: Path) -> None:
     a, b = weights(straight), weights(resumed)
     for key in a:
         torch.testing.assert_close(a[key], b[key], msg=f"{key} differs after resume")
+    # the run's schedule and history carry over, and a resume cannot quietly become another run
+    assert read(resumed)["meta"]["loss_history"] == read(straight)["meta"]["loss_history"]
+    train(cfg, small_dataset, tmp_path / "c", max_steps=4, stop_after=2, progress=False)
+    other = load_model_config("tiny", overrides={**TINY, "train": {**TINY["train"], "lr": 1.0}})
+    with pytest.raises(ValueError, match=r"^--resume: .*last.pt was trained with train.lr = 0.0005, not 1.0"):
+        train(other, small_dataset, tmp_path / "c", resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"runs 4 steps in all, not --max-steps 3"):
+        train(cfg, small_dataset, tmp_path / "c", max_steps=3, resume=True, progress=False)
+    assert read(tmp_path / "c" / "last.pt")["step"] == 2  # refused runs leave the run as it was
+    assert train(cfg, small_dataset, tmp_path / "c", resume=True, progress=False) is not None
+    assert read(tmp_path / "c" / "last.pt")["step"] == 4  # the stored 4, without --max-steps
 
 
 def test_evaluate_writes_scoreable_predictions(small_dataset: Path, tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ from shared.io import validation_message, write_json_atomic
 from shared.metrics.score import flat_thresholds, format_table, thresholds_arg
 from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
 from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, options
-from shared.training.checkpoint import CheckpointError
+from shared.training.checkpoint import CheckpointError, config_of, read
 
 
 def count(text: str) -> int:
@@ -88,11 +88,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         TrainConfig(**overrides["train"])
     except ValidationError as exc:
         return fail(validation_message(exc, "v2i train", options(TrainConfig)))
+    last = args.out / "last.pt"
+    settings_given = args.preset is not None or args.config is not None or bool(overrides["train"])
     try:
-        cfg = load_model_config(args.preset, args.config, overrides)
+        if args.resume and last.is_file() and not settings_given:  # the run's own settings
+            cfg = config_of(last, read(last))
+        else:
+            cfg = load_model_config(args.preset or "tiny", args.config, overrides)
     except ValidationError as exc:
-        return fail(validation_message(exc, f"model settings ({args.config or 'preset ' + args.preset})"))
-    except (ValueError, OSError) as exc:
+        what = args.config or "preset " + (args.preset or "tiny")
+        return fail(validation_message(exc, f"model settings ({what})"))
+    except (ValueError, OSError, CheckpointError) as exc:
         return fail(str(exc).replace("\n", " "))
     refused = run_folder_problem(args.out, args.resume, args.overwrite)
     if refused:
@@ -227,7 +233,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     tr = subparsers.add_parser("train", help="train the V2I-HD network on a dataset's train split")
     tr.add_argument("--data", type=Path, required=True, help="dataset folder")
     tr.add_argument("--out", type=Path, required=True, help="run folder (model.pt, last.pt)")
-    tr.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    tr.add_argument("--preset", choices=sorted(PRESETS), help="default tiny (with --resume: the run's own)")
     tr.add_argument("--config", type=Path, help="YAML overriding preset keys (nested)")
     tr.add_argument(
         "--mode", choices=["v", "vi", "vi-dropout"], help="vehicle-only, V&I, V&I with RSU drop/delay"

@@ -252,6 +252,31 @@ def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     return np.random.default_rng([seed, epoch, 7]).permutation(n).tolist()
 
 
+def resumed_total(state: dict, cfg: ModelConfig, last: Path, total: int, max_steps: int | None) -> int:
+    """The schedule length a resumed run continues: its own. ValueError (one line) when the
+    settings given now differ from the run's, which would make it another run."""
+    run_cfg, now = state["config"], cfg.model_dump(mode="json")
+    if run_cfg != now:
+        key, then_value, now_value = first_difference(run_cfg, now)
+        raise ValueError(
+            f"--resume: {last} was trained with {key} = {then_value!r}, not {now_value!r}: "
+            "resume with the run's settings (v2i train --resume without settings flags takes them)"
+        )
+    run_total = state.get("total", total)  # files written before it was stored: as computed now
+    if max_steps is not None and min(max_steps, total) != run_total:
+        raise ValueError(f"--resume: {last} runs {run_total} steps in all, not --max-steps {max_steps}")
+    return run_total
+
+
+def first_difference(a: object, b: object, path: str = "") -> tuple[str, object, object]:
+    """The dotted key where two config dicts first differ, and the two values there."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in list(a) + [k for k in b if k not in a]:
+            if a.get(key) != b.get(key):
+                return first_difference(a.get(key), b.get(key), f"{path}.{key}" if path else key)
+    return path or "<config>", a, b
+
+
 def train(
     cfg: ModelConfig,
     data_dir: Path,
@@ -284,21 +309,26 @@ def train(
             f"{data_dir}: {len(dataset)} train samples is fewer than one batch of {t.batch_size}"
         )
     total = t.epochs * steps_per_epoch if max_steps is None else min(max_steps, t.epochs * steps_per_epoch)
+    last = out_dir / "last.pt"
+    state = read(last) if resume and last.is_file() else None
+    if state is not None:
+        total = resumed_total(state, cfg, last, total, max_steps)
     model = build_model(cfg).to(dev)
     model.set_precision(t.precision)
-    lineage = warm_start(model, cfg, init) if init is not None else []
+    lineage = warm_start(model, cfg, init) if init is not None and state is None else []
     criterion = build_criterion(cfg)
     optimizer, scheduler = build_optimizer(model, cfg, total)
     epoch, step_in_epoch, step = 0, 0, 0
-    last = out_dir / "last.pt"
-    if resume and last.is_file():
-        state = read(last)
+    history: list[dict] = []
+    if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         epoch, step_in_epoch, step = state["epoch"], state["step_in_epoch"], state["step"]
         torch.set_rng_state(state["torch_rng"])
-    history: list[dict] = []
+        if state.get("cuda_rng") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])  # the GPU's dropout and link draws
+        lineage, history = state.get("init_from", []), state.get("loss_history", [])
 
     def checkpoint() -> None:
         save_atomic(
@@ -312,7 +342,11 @@ def train(
                 "epoch": epoch,
                 "step_in_epoch": step_in_epoch,
                 "step": step,
+                "total": total,
                 "torch_rng": torch.get_rng_state(),
+                "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+                "init_from": lineage,
+                "loss_history": history,
             },
             last,
         )
