@@ -232,6 +232,9 @@ def test_evaluate_to_json_paths_keeps_each_runs_files_apart(
     (tmp_path / "c").write_text("a file where the run's folder would go")
     line = one_error_line(capsys, [*common, "--pictures", "0", "--out", str(tmp_path / "c.json")])
     assert line.startswith(f"error: --out {tmp_path / 'c.json'}: cannot write {tmp_path / 'c'}")
+    (tmp_path / "d.json").mkdir()
+    line = one_error_line(capsys, [*common, "--pictures", "0", "--out", str(tmp_path / "d.json")])
+    assert line.startswith(f"error: --out {tmp_path / 'd.json'}: is a folder")
 
 
 def test_services_without_a_router_fail_at_start(

@@ -367,3 +367,11 @@ def test_import_dair_subcommand(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert args.func(args) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "yizhuang10" in err and err.count("\n") == 1
+    (tmp_path / "file").write_text("")
+    args = parser.parse_args(["import-dair", str(src), str(tmp_path / "file" / "out"), "--maps", str(maps)])
+    assert args.func(args) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith(f"error: {tmp_path / 'file' / 'out'}: cannot write the dataset there")
+        and err.count("\n") == 1
+    )

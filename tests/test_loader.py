@@ -11,9 +11,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from shared.cli import main
-from shared.data.format import DatasetError
+from shared.data.format import DatasetError, ElementModel, PoseModel
 from shared.data.loader import V2IDataset, validate_dataset
 from shared.data.sample import Sample
 
@@ -100,6 +101,23 @@ def test_validate_reports_missing_and_broken_images(dataset_copy: Path) -> None:
     assert any(str(broken) in p and "cannot be decoded" in p for p in problems)
 
 
+def test_validate_reads_maps_and_the_index_and_refuses_nan(dataset_copy: Path) -> None:
+    index = json.loads((dataset_copy / "index.json").read_text())
+    first = index["intersections"][0]
+    (dataset_copy / first["map"]).write_text("{not json")
+    index["samples"].append(index["samples"][0])  # listed twice
+    (dataset_copy / "index.json").write_text(json.dumps(index))
+    sample_path = dataset_copy / index["samples"][1]["path"]
+    sample = json.loads(sample_path.read_text())
+    sample["gt"][0]["pts"][0][0] = float("nan")  # written by json.dumps as NaN
+    sample_path.write_text(json.dumps(sample))
+    problems = validate_dataset(dataset_copy, check_images=False)
+    assert any(p.startswith(str(dataset_copy / first["map"])) and "corrupt JSON" in p for p in problems)
+    token = index["samples"][0]["token"]
+    assert f"{dataset_copy / 'index.json'}: sample token '{token}' listed more than once" in problems
+    assert any(p.startswith(f"{sample_path}: field 'gt.0.pts.0.0'") for p in problems), problems
+
+
 def test_cli_show_writes_a_picture(small_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "sample.png"
     assert main(["dataset", "show", str(small_dataset), "--index", "1", "--out", str(out)]) == 0
@@ -124,3 +142,13 @@ def test_cli_errors_are_one_line(small_dataset: Path, tmp_path: Path) -> None:
     )
     assert result.returncode == 2 and "--overwrite" in result.stderr
     assert validate_dataset(small_dataset) == [], "a refused run must not touch the existing dataset"
+
+
+def test_elements_and_poses_are_checked_as_they_are_read() -> None:
+    with pytest.raises(ValidationError, match=r"points mix \[x, y\] and \[x, y, z\]"):
+        ElementModel(cls="divider", pts=[[0.0, 0.0], [1.0, 1.0, 0.0]])
+    skewed = [[1.0, 0.1, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    with pytest.raises(ValidationError, match="rotation is not orthonormal"):
+        PoseModel(rotation=skewed, translation=[0.0, 0.0, 0.0])
+    with pytest.raises(ValidationError, match="finite number"):
+        PoseModel(rotation=np.eye(3).tolist(), translation=[float("inf"), 0.0, 0.0])

@@ -19,7 +19,15 @@ from shared.metrics.chamfer_ap import (
     match_frame,
     resample_elements,
 )
-from shared.metrics.score import ScoreError, format_table, load_frames, main, score_files, write_metrics
+from shared.metrics.score import (
+    ScoreError,
+    format_table,
+    load_frames,
+    main,
+    score_files,
+    vector_json,
+    write_metrics,
+)
 from shared.training.checkpoint import save_atomic
 from shared.training.evaluate import frames_json
 
@@ -260,6 +268,8 @@ def test_bad_files_give_one_line_error_naming_file(tmp_path: Path, files: tuple[
     bad_preds = {
         "missing.json": (None, "file is missing"),
         "corrupt.json": ("{not json", "corrupt JSON"),
+        "digits.json": ('{"frames": ' + "9" * 5000 + "}", "unreadable JSON (ValueError"),
+        "deep.json": ("[" * 100_000 + "]" * 100_000, "unreadable JSON (RecursionError"),
         "root.json": ("[1, 2]", "<root>"),
         "nan.json": (
             '{"frames": [{"token": "t0", "vectors": [{"cls": "divider", "pts": [[0, NaN], [1, 1]], '
@@ -350,3 +360,8 @@ def test_atomic_writes_leave_files_as_readable_as_a_plain_write(tmp_path: Path) 
     mode = stat.S_IMODE(plain.stat().st_mode)
     assert stat.S_IMODE((tmp_path / "m.json").stat().st_mode) == mode
     assert stat.S_IMODE((tmp_path / "c.pt").stat().st_mode) == mode
+
+
+def test_vector_json_writes_ground_plane_points() -> None:
+    element = MapElement(MapClass.DIVIDER, np.array([[0.0, 0.0, 0.3], [1.0, 1.0, 0.3]]))
+    assert vector_json(element) == {"cls": "divider", "pts": [[0.0, 0.0], [1.0, 1.0]]}

@@ -269,6 +269,9 @@ def run_import(args: argparse.Namespace) -> int:
     except DatasetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"error: {args.dst}: cannot write the dataset there ({exc.strerror or exc})", file=sys.stderr)
+        return 2
     print(f"converted {n} samples from {args.src} into {args.dst}")
     return 0
 

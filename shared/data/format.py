@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.geometry import PinholeCamera, Pose
 from shared.geometry.bev import BevGridModel
@@ -22,10 +22,11 @@ from shared.map_elements import MapClass, MapElement
 FORMAT_NAME = "v2i-hd-dataset"
 FORMAT_VERSION = 1
 
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]  # JSON's NaN / Infinity are refused
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
 M = TypeVar("M", bound=BaseModel)
-Point = Annotated[list[float], Field(min_length=2, max_length=3)]
+Point = Annotated[list[Finite], Field(min_length=2, max_length=3)]
 
 
 class DatasetError(Exception):
@@ -39,6 +40,12 @@ class Strict(BaseModel):
 class PoseModel(Strict):
     rotation: Mat3
     translation: Vec3
+
+    @model_validator(mode="after")
+    def _rigid(self) -> PoseModel:
+        if not self.to_pose().is_valid():
+            raise ValueError("rotation is not orthonormal with determinant +1")
+        return self
 
     def to_pose(self) -> Pose:
         return Pose(self.rotation, self.translation)
@@ -72,6 +79,12 @@ class RoadsideCameraModel(CameraModel):
 class ElementModel(Strict):
     cls: MapClass
     pts: Annotated[list[Point], Field(min_length=2)]
+
+    @model_validator(mode="after")
+    def _one_point_size(self) -> ElementModel:
+        if len({len(p) for p in self.pts}) > 1:
+            raise ValueError("points mix [x, y] and [x, y, z]")
+        return self
 
     def to_element(self) -> MapElement:
         return MapElement(self.cls, self.pts)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -122,15 +123,30 @@ def validate_dataset(root: str | Path, check_images: bool = True) -> list[str]:
     except DatasetError as exc:
         return [str(exc)]
     problems = []
+    index = ds.root / "index.json"
     for inter in ds.index.intersections:
         if not (ds.root / inter.map).is_file():
             problems.append(f"{ds.root / inter.map}: map file of intersection '{inter.id}' is missing")
+            continue
+        try:
+            ds.world_map(inter.id)
+        except DatasetError as exc:
+            problems.append(str(exc))
+    for what, values in (("token", [r.token for r in ds.refs]), ("path", [r.path for r in ds.refs])):
+        repeated = [v for v, n in Counter(values).items() if n > 1]
+        if repeated:
+            problems.append(f"{index}: sample {what} '{repeated[0]}' listed more than once")
+    known = {inter.id for inter in ds.index.intersections}
     for i in range(len(ds)):
         try:
             sample = ds[i]
         except DatasetError as exc:
             problems.append(str(exc))
             continue
+        if sample.intersection not in known:
+            problems.append(
+                f"{ds.root / ds.refs[i].path}: intersection '{sample.intersection}' is not in {index}"
+            )
         if check_images:
             for view in [sample.front] + [r.view for r in sample.roadside]:
                 try:

@@ -19,7 +19,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError, field_validator
 
-from shared.io import first_error, read_text, write_json_atomic
+from shared.io import first_error, one_line, read_text, write_json_atomic
 from shared.map_elements import CLASSES, MapElement
 from shared.metrics.bootstrap import DRIVE, bootstrap
 from shared.metrics.chamfer_ap import (
@@ -91,7 +91,8 @@ POINT_DECIMALS, SCORE_DECIMALS = 4, 6
 
 def vector_json(element: MapElement, score: float | None = None) -> dict:
     """One element as the files hold it: {"cls", "pts"[, "score"]} (ego frame, metres)."""
-    out: dict = {"cls": element.cls.value, "pts": np.round(element.points, POINT_DECIMALS).tolist()}
+    # ground-plane [x, y] only, as the score format holds them (a 3-D GT element keeps its z elsewhere)
+    out: dict = {"cls": element.cls.value, "pts": np.round(element.points[:, :2], POINT_DECIMALS).tolist()}
     if score is not None:
         out["score"] = round(float(score), SCORE_DECIMALS)
     return out
@@ -127,6 +128,8 @@ def _read_json(path: Path) -> object:
         raise ScoreError(
             f"{path}: corrupt JSON ({exc.msg} at line {exc.lineno} column {exc.colno})"
         ) from None
+    except (ValueError, RecursionError) as exc:  # an integer of thousands of digits, deep nesting
+        raise ScoreError(f"{path}: unreadable JSON ({type(exc).__name__}: {one_line(exc, 80)})") from None
 
 
 def load_frames(path: str | Path, kind: Kind) -> list[FrameVectors]:

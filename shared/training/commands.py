@@ -144,6 +144,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from shared.training.evaluate import run_evaluation
 
     out_dir, metrics_path = evaluation_outputs(args.out)
+    if metrics_path is not None and metrics_path.is_dir():
+        return fail(f"--out {args.out}: is a folder (a metrics .json path or a folder without .json)")
     unwritable = folder_problem(out_dir)
     if unwritable:  # before any forward pass: a run should not end on a folder it cannot write
         return fail(f"--out {args.out}: cannot write {out_dir} ({unwritable})")
