@@ -113,7 +113,9 @@ def timed(model: nn.Module, mode: str, device: str) -> float:
 
 
 def cuda_peak_mb(model: nn.Module, mode: str, device: str) -> float:
-    model.zero_grad(set_to_none=True)
+    """Peak growth over one call, with the timed calls' parameter gradients already held (as the
+    CPU measurement, which resets its high-water mark after a warm-up, holds them too)."""
+    step(model, mode)  # a warm-up: the gradients it leaves count as held, not as the call's
     sync(device)
     before = torch.cuda.memory_allocated(device)
     torch.cuda.reset_peak_memory_stats(device)

@@ -46,8 +46,9 @@ def row(profile: str, codec: str, report: dict) -> dict:
     prof = get_profile(profile)
     nbytes = report["bandwidth"]["bytes_per_message"]
     serialization_ms = nbytes * 8 / (prof.bandwidth_mbps * 1e6) * 1e3 if prof.bandwidth_mbps else 0.0
-    # plus the configured latency and the mean of the half-normal jitter, sigma * sqrt(2 / pi)
-    limit_ms = serialization_ms + prof.latency_ms + 0.798 * prof.jitter_ms
+    # plus the configured latency and the median of the half-normal jitter, sigma * 0.674, as the
+    # delay it is compared with is a median (files before 2026-12-17 added the mean, 0.798 sigma)
+    limit_ms = serialization_ms + prof.latency_ms + 0.674 * prof.jitter_ms
     return {
         "profile": profile,
         "codec": codec,

@@ -15,6 +15,7 @@ from shared.model.config import load_model_config
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.projection import project_points
 from shared.model.v2i_hd import build_model
+from shared.training.train import build_optimizer
 
 SMALL = {
     "image_size": (64, 96),
@@ -318,3 +319,44 @@ def test_channels_last_weights_compute_what_contiguous_ones_do(kind: str) -> Non
         plain = model(*args, model.encode_rsu(*rsu), x["grid_from_ego"])[-1]
     for key in ("pred_logits", "pred_points", "bev_seg"):
         torch.testing.assert_close(fast[key], plain[key], atol=1e-4, rtol=1e-4)
+
+
+def test_paper_presets_are_the_papers_network_at_maptrs_widths() -> None:
+    for preset, resnet in (("paper-r18", "resnet18"), ("paper-r50", "resnet50")):
+        cfg = load_model_config(preset)
+        assert (cfg.backbone.name, cfg.backbone.channels, cfg.image_size) == (resnet, 256, (1080, 1920))
+        d = cfg.decoder
+        assert (d.instances, d.points, d.layers, d.heads, d.ffn, d.self_attn) == (
+            50,
+            20,
+            6,
+            8,
+            512,
+            "decoupled",
+        )
+        t = cfg.train
+        assert (t.lr, t.backbone_lr_mult, t.weight_decay, t.milestones, t.gamma) == (
+            2e-4,
+            0.1,
+            1e-4,
+            (0.7, 0.9),
+            1 / 3,
+        )
+
+
+def test_only_the_resnet_learns_at_the_backbone_rate() -> None:
+    model = build_model(small_cfg())
+    optimizer, _ = build_optimizer(model, model.cfg, total_steps=10)
+    slow = {id(p) for p in optimizer.param_groups[1]["params"]}
+    assert slow == {id(p) for p in model.backbone.body.parameters()}
+    assert not slow & {id(p) for p in [*model.backbone.fpn.parameters(), *model.backbone.mix.parameters()]}
+
+
+def test_an_absent_rsu_does_not_enter_the_decompressors_batch_statistics() -> None:
+    model = build_model(small_cfg()).train()
+    features = torch.randn(4, model.cfg.bottleneck_channels, 20, 20)
+    features[1:] = 0.0  # three items whose link dropped
+    alone = model.decompress(features[:1], torch.tensor([True]))
+    mixed = model.decompress(features, torch.tensor([True, False, False, False]))
+    torch.testing.assert_close(mixed[:1], alone)
+    assert mixed[1:].abs().max() == 0

@@ -187,9 +187,16 @@ class ModelConfig(Strict):
         return self.rsu_image_size or self.image_size
 
 
+# the paper's network at MapTR's sizes (256 channels, 8 heads, a 512-wide FFN); the paper does
+# not give them itself
+PAPER_WIDTHS: dict = {"decoder": {"heads": 8, "ffn": 512}, "bev_encoder": {"blocks": 2}}
 PRESETS: dict[str, dict] = {
-    "paper-r18": {"bev_encoder": {"blocks": 2}},
-    "paper-r50": {"backbone": {"name": "resnet50"}, "image_size": (1080, 1920), "bev_encoder": {"blocks": 2}},
+    "paper-r18": {"backbone": {"channels": 256}, **PAPER_WIDTHS},
+    "paper-r50": {
+        "backbone": {"name": "resnet50", "channels": 256},
+        "image_size": (1080, 1920),
+        **PAPER_WIDTHS,
+    },
     "tiny": {
         "image_size": (144, 256),
         "backbone": {"channels": 64, "stages": ("layer2", "layer3")},

@@ -40,6 +40,10 @@ class GKTTransform(nn.Module):
         # kernel offsets in input-image pixels: one feature cell apart
         offsets = torch.stack([dx, dy], dim=-1).reshape(-1, 2).float() * feat_stride
         self.register_buffer("offsets", offsets, persistent=False)  # (K, 2)
+        # the cells' normalized positions, which the query position embedding reads: made once
+        # here, so that no forward copies them from host memory (a blocking copy on a GPU)
+        normalized = torch.as_tensor(grid.normalize(grid.cell_centers()), dtype=torch.float32)
+        self.register_buffer("cells_norm", normalized.reshape(-1, 2), persistent=False)  # (L, 2)
         hb, wb = grid.shape
         self.query = nn.Parameter(torch.randn(channels, hb, wb) * 0.02)
         self.query_pos = nn.Sequential(
@@ -88,10 +92,7 @@ class GKTTransform(nn.Module):
         kv = kv.unflatten(2, (2, h, d))
         keys = kv[:, :, 0] + self.kernel_pos.t().reshape(h, d, 1, -1)  # which kernel tap
         values = kv[:, :, 1]
-        cells_norm = torch.as_tensor(self.grid.normalize(self.grid.cell_centers()), dtype=feats.dtype)
-        query = (
-            self.query.flatten(1) + self.query_pos(cells_norm.to(feats.device).reshape(-1, 2)).t()
-        )  # (C, L)
+        query = self.query.flatten(1) + self.query_pos(self.cells_norm.to(feats.dtype)).t()  # (C, L)
         q = self.to_q(query.t()).t().reshape(h, d, -1, 1)  # (h, d, L, 1)
         logits = (keys * q).sum(dim=3) / d**0.5  # (B, N, h, L, K)
         logits = logits.masked_fill(~valid[:, :, None, :, None], float("-inf"))

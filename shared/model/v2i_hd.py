@@ -139,6 +139,18 @@ class V2IHD(nn.Module):
         bev = self.side_bev(self.rsu_view, self.rsu_detail, images, intrinsics, cam_from_grid, cam_mask)
         return self.compressor(bev)
 
+    def decompress(self, features: Tensor, present: Tensor | None) -> Tensor:
+        """Received features (B, C', Hr, Wr) -> (B, C, Hr, Wr). Only the items that really have a
+        message go through: the all-zero stand-ins of a dropped link would otherwise enter the
+        batch statistics in training (their cells are masked out of the fusion anyway)."""
+        if present is None or bool(present.all()):
+            return self.decompressor(features)
+        keep = present.to(device=features.device, dtype=torch.bool)
+        out = features.new_zeros((features.shape[0], self.cfg.backbone.channels, *features.shape[-2:]))
+        if bool(keep.any()):
+            out[keep] = self.decompressor(features[keep])
+        return out
+
     def rsu_lines(self, message: Tensor) -> Tensor:
         """RSU message (B, C' + 1, Hr, Wr) -> per-class line logits (B, K, Hr, Wr) in the RSU grid
         (the auxiliary head; needs cfg.rsu_line_head)."""
@@ -178,7 +190,7 @@ class V2IHD(nn.Module):
             fused = self.fusion(ego, None, None, None)
         else:
             features, confidence = rsu_message[:, :-1], rsu_message[:, -1:]
-            warped, valid = self.warp(self.decompressor(features), grid_from_ego)
+            warped, valid = self.warp(self.decompress(features, rsu_present), grid_from_ego)
             conf, _ = self.warp(confidence, grid_from_ego)
             if rsu_present is not None:
                 valid = valid * rsu_present.to(valid.dtype)[:, None, None, None]

@@ -166,7 +166,8 @@ def build_criterion(cfg: ModelConfig) -> SetCriterion:
 
 def build_optimizer(model: V2IHD, cfg: ModelConfig, total_steps: int):
     t = cfg.train
-    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    # the ResNet only: the FPN and the mixing conv start from random weights at any preset
+    backbone = [p for p in model.backbone.body.parameters() if p.requires_grad]
     ids = {id(p) for p in backbone}
     rest = [p for p in model.parameters() if id(p) not in ids and p.requires_grad]
     opt = torch.optim.AdamW(
