@@ -94,3 +94,13 @@ def validation_message(exc: ValidationError, what: str, names: dict[str, str] | 
     count = len(exc.errors())
     more = f" (+{count - 1} more)" if count > 1 else ""
     return f"{what}: {field}: {msg}{given}{more}" if loc else f"{what}: {msg}{more}"
+
+
+def folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` could not be made or written, without making it; None when it can."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        return f"{existing} is not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None

@@ -12,8 +12,9 @@ from pathlib import Path
 from pydantic import BaseModel, ValidationError
 
 from shared.data.format import DatasetError
-from shared.io import validation_message
+from shared.io import folder_problem, validation_message
 from shared.model.config import PRECISION_NAMES
+from shared.transport.link import PROFILES
 from shared.wire import CodecSpec
 
 
@@ -139,6 +140,12 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         return fail(validation_message(exc, "v2i vehicle", names))
     except ValueError as exc:  # options that only go together (memory_from)
         return fail(f"v2i vehicle: {exc}")
+    # before the model loads and the drive runs: the outputs must have somewhere to go
+    outputs = [("--out", config.out)] + ([("--report", config.report.parent)] if config.report else [])
+    for option, folder in outputs:
+        problem = folder_problem(folder)
+        if problem:
+            return fail(f"v2i vehicle: {option}: cannot write {folder} ({problem})")
     try:
         report = run_vehicle(config)
     except ValidationError as exc:  # a header built from the data (an RSU id, a grid) it rejects
@@ -162,7 +169,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--connect", nargs="+", help="router endpoints, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--speed", type=float, default=1.0, help="1 = recorded rate, 0 = as fast as possible")
-    p.add_argument("--start-wall-us", type=int, help="shared replay start (the launcher sets it)")
+    p.add_argument(
+        "--start-wall-us",
+        type=int,
+        help="shared replay start, wall-clock µs (v2i launch sets it; by hand, give the RSU and the "
+        "vehicle the same time a few seconds ahead, or they replay out of step)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--precision", choices=PRECISION_NAMES, help="bf16: convolutions under bf16 autocast")
 
@@ -181,9 +193,7 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     rsu.add_argument("--sparse", type=float, help="send only cells with confidence >= this (0-1)")
     rsu.add_argument("--compression", choices=["none", "zstd", "lz4"], default=codec.compression)
     rsu.add_argument("--level", type=int, default=codec.level, help="compression level (zstd 1-22, lz4 0-16)")
-    rsu.add_argument(
-        "--link", default="ideal", help="link profile: ideal, dsrc-6mbps, dsrc-27mbps, cv2x, lte, 5g"
-    )
+    rsu.add_argument("--link", default="ideal", help=f"link profile: {', '.join(PROFILES)}")
     rsu.add_argument(
         "--average-frames",
         type=int,

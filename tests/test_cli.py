@@ -281,3 +281,21 @@ def test_dataset_commands_name_the_bad_setting_or_path(
     line = one_error_line(capsys, [*show, str(tmp_path / "x.txt")])
     assert line == f"error: --out {tmp_path / 'x.txt'}: expected an image path (.png / .jpg / .jpeg)"
     assert not (tmp_path / "new").exists()
+
+
+def test_outputs_that_cannot_be_written_are_refused_first(
+    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "file").write_text("")
+    common = ["--data", str(small_dataset), "--checkpoint", str(CHECKPOINT), "--no-rsu", "--speed", "0"]
+    line = one_error_line(capsys, ["vehicle", *common, "--report", str(tmp_path / "file" / "r.json")])
+    where = tmp_path / "file"
+    assert line == f"error: v2i vehicle: --report: cannot write {where} ({where} is not a folder)"
+    assert not (tmp_path / "eval").exists()
+    show = ["dataset", "show", str(small_dataset), "--index", "0", "--out", str(tmp_path / "file" / "x.png")]
+    assert one_error_line(capsys, show).endswith(f"({tmp_path / 'file'} is not a folder)")
+    assert main(["dataset", "validate", str(tmp_path / "file")]) == 1  # validate: 1 = problems found
+    assert capsys.readouterr().out.startswith(f"{tmp_path / 'file'}: is a file, not a dataset folder")
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--data", "d", "--out", "o", "--resume", "--overwrite"])
+    assert "not allowed with argument --resume" in capsys.readouterr().err

@@ -15,7 +15,7 @@ from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset, validate_dataset
 from shared.data.synthetic.config import PRESETS, load_config
 from shared.data.synthetic.generate import generate
-from shared.io import validation_message
+from shared.io import folder_problem, validation_message
 from shared.viz import sample_figure
 
 
@@ -70,6 +70,9 @@ def cmd_show(args: argparse.Namespace) -> int:
         )
     except DatasetError as exc:
         return fail(str(exc))
+    problem = folder_problem(args.out.parent)
+    if problem:
+        return fail(f"--out {args.out}: cannot write the image ({problem})")
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         written = cv2.imwrite(str(args.out), figure)
@@ -79,7 +82,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         return fail(f"--out {args.out}: cannot write the image")
     print(
         f"wrote {args.out} ({sample.token}: {len(sample.gt)} GT elements, "
-        f"{len(sample.roadside)} roadside cameras)"
+        f"{len(sample.roadside)} roadside camera{'s' if len(sample.roadside) != 1 else ''})"
     )
     return 0
 

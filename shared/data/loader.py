@@ -25,7 +25,10 @@ class V2IDataset:
     def __init__(self, root: str | Path, split: str | None = None) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
-            raise DatasetError(f"{self.root}: dataset folder does not exist")
+            what = (
+                "is a file, not a dataset folder" if self.root.exists() else "dataset folder does not exist"
+            )
+            raise DatasetError(f"{self.root}: {what}")
         self.index: IndexFile = read_model(self.root / "index.json", IndexFile)
         self.bev: BevGrid = self.index.bev.to_grid()
         self.rsu_grids: dict[str, list[RsuGrid]] = {

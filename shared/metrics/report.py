@@ -77,7 +77,8 @@ def rsu_warning(report: dict) -> str | None:
     return (
         f"none of the {msgs['received']} RSU messages that arrived was fused ({msgs['stale']} not "
         f"matched: too late, superseded or the ego outside the RSU's grid; {rejected} rejected): the map "
-        "is vehicle-only; if they came late (feature age), try a lower --speed"
+        "is vehicle-only; if they came late (feature age): RSU and vehicle started by hand need the same "
+        "--start-wall-us, and a slow machine a lower --speed"
     )
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import shlex
 import sys
 from pathlib import Path
@@ -12,7 +11,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from shared.data.format import DatasetError
-from shared.io import validation_message, write_json_atomic
+from shared.io import folder_problem, validation_message, write_json_atomic
 from shared.metrics.score import flat_thresholds, format_table, thresholds_arg
 from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
 from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, options
@@ -130,16 +129,6 @@ def evaluation_outputs(out: Path) -> tuple[Path, Path | None]:
     return out, None
 
 
-def folder_problem(folder: Path) -> str | None:
-    """Why ``folder`` could not be made or written, without making it; None when it can."""
-    existing = next(p for p in (folder, *folder.parents) if p.exists())
-    if not existing.is_dir():
-        return f"{existing} is not a folder"
-    if not os.access(existing, os.W_OK | os.X_OK):
-        return f"{existing} is not writable"
-    return None
-
-
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from shared.training.evaluate import run_evaluation
 
@@ -249,8 +238,11 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     )
     tr.add_argument("--max-steps", type=int, help="stop early (smoke runs)")
     tr.add_argument("--device", help="cpu, cuda, cuda:1 (default: CUDA when present)")
-    tr.add_argument("--resume", action="store_true", help="continue from OUT/last.pt where it stopped")
-    tr.add_argument("--overwrite", action="store_true", help="start again in an OUT that already holds a run")
+    again = tr.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from OUT/last.pt where it stopped")
+    again.add_argument(
+        "--overwrite", action="store_true", help="start again in an OUT that already holds a run"
+    )
     tr.add_argument("--init", type=Path, help="start from this checkpoint's weights, with a fresh schedule")
     tr.set_defaults(func=cmd_train)
 
@@ -259,7 +251,9 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     )
     ev.add_argument("--checkpoint", type=Path, required=True)
     ev.add_argument("--data", type=Path, required=True)
-    ev.add_argument("--mode", choices=["v", "vi"], default="vi")
+    ev.add_argument(
+        "--mode", choices=["v", "vi"], default="vi", help="vi (default): with the RSU; v: vehicle only"
+    )
     ev.add_argument("--split", default="val")
     ev.add_argument(
         "--out",
