@@ -184,6 +184,13 @@ class Rsu:
             session.close()
             worker.shutdown(wait=False)
             self.write_stats(sender)
+            counts = self.tally(sender)
+            print(
+                f"{self.rsu_id}: {counts['published']} of {len(self.samples)} frames published "
+                f"({counts['lost_on_link']} lost on the link, {counts['dropped_backlog']} dropped for its "
+                f"backlog, {counts['frame_errors']} unreadable)",
+                flush=True,
+            )
 
     @property
     def period_s(self) -> float:

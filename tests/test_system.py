@@ -78,6 +78,8 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     assert rsu["average_frames"] == 3 and rsu["published"] >= 8
     # every frame handed to the link was published by the time the drive ended
     assert rsu["scheduled"] == rsu["published"] and rsu["publish_errors"] == rsu["unsent"] == 0
+    said = f"{rsu['published']} of 12 frames published ({rsu['lost_on_link']} lost on the link"
+    assert said in (tmp_path / "rsu0.log").read_text()  # the RSU's own last word
     assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0
     assert frames(tmp_path / "vehicle0" / "frames.jsonl")[0]["rsu"] is not None, "the first frame fused"
     assert vi["bandwidth"]["bytes_per_message"] > 1000
