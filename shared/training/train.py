@@ -33,6 +33,7 @@ from shared.model.v2i_hd import V2IHD, build_model
 from shared.training.checkpoint import FORMAT, CheckpointError, config_of, export, read, save_atomic
 from shared.training.data import MapDataset
 from shared.training.device import pick_device
+from shared.training.resume import resumed_total
 from shared.wire.codec import DROPPED_LOGIT
 
 
@@ -251,31 +252,6 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
 
 def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     return np.random.default_rng([seed, epoch, 7]).permutation(n).tolist()
-
-
-def resumed_total(state: dict, cfg: ModelConfig, last: Path, total: int, max_steps: int | None) -> int:
-    """The schedule length a resumed run continues: its own. ValueError (one line) when the
-    settings given now differ from the run's, which would make it another run."""
-    run_cfg, now = state["config"], cfg.model_dump(mode="json")
-    if run_cfg != now:
-        key, then_value, now_value = first_difference(run_cfg, now)
-        raise ValueError(
-            f"--resume: {last} was trained with {key} = {then_value!r}, not {now_value!r}: "
-            "resume with the run's settings (v2i train --resume without settings flags takes them)"
-        )
-    run_total = state.get("total", total)  # files written before it was stored: as computed now
-    if max_steps is not None and min(max_steps, total) != run_total:
-        raise ValueError(f"--resume: {last} runs {run_total} steps in all, not --max-steps {max_steps}")
-    return run_total
-
-
-def first_difference(a: object, b: object, path: str = "") -> tuple[str, object, object]:
-    """The dotted key where two config dicts first differ, and the two values there."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        for key in list(a) + [k for k in b if k not in a]:
-            if a.get(key) != b.get(key):
-                return first_difference(a.get(key), b.get(key), f"{path}.{key}" if path else key)
-    return path or "<config>", a, b
 
 
 def train(
