@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import time
 from concurrent.futures import ThreadPoolExecutor
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -183,8 +184,8 @@ class Rsu:
                 handle.undeclare()
             session.close()
             worker.shutdown(wait=False)
-            self.write_stats(sender)
             counts = self.tally(sender)
+            self.write_stats(counts)
             print(
                 f"{self.rsu_id}: {counts['published']} of {len(self.samples)} frames published "
                 f"({counts['lost_on_link']} lost on the link, {counts['dropped_backlog']} dropped for its "
@@ -192,7 +193,7 @@ class Rsu:
                 flush=True,
             )
 
-    @property
+    @cached_property
     def period_s(self) -> float:
         """Replayed frame period (seconds of wall time) the link must keep up with."""
         ts = [s.roadside[0].view.timestamp_us for s in self.samples]
@@ -205,7 +206,8 @@ class Rsu:
         done = {"published": sender.published, "publish_errors": sender.publish_errors}
         return {**self.counts, **done, "unsent": self.counts["scheduled"] - sum(done.values())}
 
-    def write_stats(self, sender: LinkSender) -> None:
+    def write_stats(self, counts: dict[str, int]) -> None:
+        """The run's counts (``tally``) and stage timings, to ``cfg.stats`` if asked for."""
         if self.cfg.stats is None:
             return
         summary = {
@@ -213,7 +215,7 @@ class Rsu:
             "sequence": self.sequence,
             "frames": len(self.samples),
             "average_frames": self.cfg.average_frames,
-            **self.tally(sender),
+            **counts,
         }
         for key in (
             "load_ms",

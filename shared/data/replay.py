@@ -28,8 +28,7 @@ def sequence_samples(ds: V2IDataset, sequence: str) -> list[Sample]:
     """The samples of one drive, in capture order."""
     picked = sorted((s for s in ds if s.sequence == sequence), key=lambda s: s.timestamp_us)
     if not picked:
-        sequences = sorted({ds[i].sequence for i in range(min(len(ds), 200))})[:8]
-        raise DatasetError(f"{ds.root}: no samples in sequence '{sequence}' (e.g. {sequences})")
+        check_sequences(ds, [sequence])  # raises, naming drives the data has
     return picked
 
 

@@ -18,26 +18,26 @@ from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, opt
 from shared.training.checkpoint import CheckpointError, config_of, read
 
 
-def count(text: str) -> int:
-    """An argparse type: a whole number >= 0 (argparse names the option in its one-line error)."""
+def whole_number(text: str, minimum: int) -> int:
+    """``text`` as a whole number >= ``minimum``; ArgumentTypeError (argparse names the option
+    in its one-line error) otherwise."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value}: expected 0 or more")
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"{value}: expected {minimum} or more")
     return value
+
+
+def count(text: str) -> int:
+    """An argparse type: a whole number >= 0."""
+    return whole_number(text, 0)
 
 
 def frames_count(text: str) -> int:
     """An argparse type: a whole number >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
-    return value
+    return whole_number(text, 1)
 
 
 def power(text: str) -> float:
