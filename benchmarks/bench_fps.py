@@ -94,13 +94,14 @@ def bench(
         msg = model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
 
         heard, alone = torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)
+        camera = (x["front"], x["front_intrinsics"], x["cam_from_ego"])
 
-        def vehicle() -> None:
-            outputs = model(x["front"], x["front_intrinsics"], x["cam_from_ego"], msg, x["grid_from_ego"])
-            model.vector_maps(outputs, heard)
+        def vehicle() -> None:  # as the vehicle runs: placed by the refiner, where one is fitted
+            outputs = model(*camera, msg, x["grid_from_ego"])
+            model.refined(model.vector_maps(outputs, heard), *camera)
 
         def vehicle_only() -> None:
-            model.vector_maps(model(x["front"], x["front_intrinsics"], x["cam_from_ego"]), alone)
+            model.refined(model.vector_maps(model(*camera), alone), *camera)
 
         def rsu() -> None:
             model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
@@ -120,6 +121,10 @@ def bench(
             t = statistics.median(timed(fn, device, iters))
             result[name] = {"ms": round(t * 1e3, 2), "fps": round(1 / t, 2)}
         result["scoring_ms"] = scoring_ms(model, vehicle_outputs(model, x, msg), heard, device, iters)
+        if model.refiner is not None:
+            maps = model.vector_maps(vehicle_outputs(model, x, msg), heard)
+            t = statistics.median(timed(lambda: model.refined(maps, *camera), device, iters))
+            result["refiner_ms"] = round(t * 1e3, 2)
     return result
 
 

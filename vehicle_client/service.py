@@ -59,18 +59,22 @@ class Vehicle:
         self.gts: list[FrameVectors] = []
         self.frame_errors = 0  # frames skipped: their camera image is missing or unreadable
 
-    def encode_front(self, sample: Sample) -> tuple[torch.Tensor, float]:
-        """Front camera -> ego BEV (1, C, He, We) and its ms; runs in the worker thread."""
+    def encode_front(self, sample: Sample) -> tuple[torch.Tensor, dict, float]:
+        """Front camera -> ego BEV (1, C, He, We), the camera's inputs (``front_inputs``, which the
+        refiner reads again) and the ms; runs in the worker thread."""
         start = time.perf_counter()
         x = front_inputs(sample, self.ds.load_image(sample.front), self.model.cfg)
         with torch.no_grad():
             ego = self.model.encode_ego(
                 x["front"][None], x["front_intrinsics"][None], x["cam_from_ego"][None]
             )
-        return ego, (time.perf_counter() - start) * 1e3
+        return ego, x, (time.perf_counter() - start) * 1e3
 
-    def decode(self, sample: Sample, ego: torch.Tensor, rsu: RsuFrame | None) -> tuple[list, float]:
-        """Ego BEV (+ RSU message) -> fused BEV -> top-k map elements and the ms; worker thread."""
+    def decode(
+        self, sample: Sample, ego: torch.Tensor, front: dict, rsu: RsuFrame | None
+    ) -> tuple[list, float]:
+        """Ego BEV (+ RSU message) -> fused BEV -> top-k map elements, placed by the network's
+        refiner if it has one, and the ms; worker thread."""
         start = time.perf_counter()
         with torch.no_grad():
             if rsu is None:
@@ -82,7 +86,9 @@ class Vehicle:
                 ).float()
                 message = torch.from_numpy(rsu.tensor)[None]
                 outputs = self.model.decode_map(ego, message, grid_from_ego[None])
-            items = self.model.vector_maps(outputs, torch.tensor([rsu is not None]))[0]
+            items = self.model.vector_maps(outputs, torch.tensor([rsu is not None]))
+            camera = (front[k][None] for k in ("front", "front_intrinsics", "cam_from_ego"))
+            items = self.model.refined(items, *camera)[0]
         return items, (time.perf_counter() - start) * 1e3
 
     async def run(self) -> dict:
@@ -172,8 +178,8 @@ class Vehicle:
                 await feed.wait_for_match(ego_us, window, cfg.deadline_ms / 1e3, ego_xy, live)
             rsu, stale = feed.best(ego_us, cfg.staleness_ms, window, ego_xy, live)
         waited_ms = (now_us() - start) / 1e3
-        ego, encode_ms = await encoding
-        items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, rsu)
+        ego, front, encode_ms = await encoding
+        items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, front, rsu)
         if self.memory is not None:  # in the worker too: chamfer distances, not loop work
             begin = time.perf_counter()
             items = await loop.run_in_executor(worker, with_remembered, self.memory, sample, items)

@@ -83,6 +83,16 @@ class RescorerConfig(Strict):
     )
 
 
+class RefinerConfig(Strict):
+    """Ground-strip refinement of the decoded elements from the front image
+    (shared/model/refiner.py), fitted after training by ``v2i refine``; off in every preset."""
+
+    width: int = Field(0, ge=0, description="channels of the refiner's CNN (0: none)")
+    points: int = Field(20, ge=2, description="points along each element that the refiner moves")
+    reach_m: float = Field(1.6, gt=0, description="how far along the normal each strip looks, each way")
+    step_m: float = Field(0.1, gt=0, description="ground spacing of the strip's samples")
+
+
 class OneToManyConfig(Strict):
     """Hybrid matching (H-DETR; MapTRv2's one-to-many): a training-only group of ``instances``
     extra queries, matched one-to-one against every GT repeated ``repeats`` times, its losses
@@ -165,6 +175,7 @@ class ModelConfig(Strict):
     rsu_line_head: bool = False
     decoder: DecoderConfig = DecoderConfig()
     rescorer: RescorerConfig = RescorerConfig()
+    refiner: RefinerConfig = RefinerConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
 

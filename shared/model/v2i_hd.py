@@ -29,6 +29,7 @@ from shared.model.ground_detail import GroundDetail
 from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
 from shared.model.predict import line_scores, top_elements
+from shared.model.refiner import StripRefiner
 from shared.model.rescorer import Rescorer, num_features, pair_features
 
 
@@ -81,6 +82,9 @@ class V2IHD(nn.Module):
         rescored = cfg.rescorer
         features = num_features(c, rescored.network_features)
         self.rescorer = Rescorer(rescored.hidden, features) if rescored.hidden > 0 else None
+        # element placement from the front image, fitted after training (v2i refine)
+        r = cfg.refiner
+        self.refiner = StripRefiner(r.width, r.points, r.reach_m, r.step_m) if r.width > 0 else None
         self.ego_grid = cfg.ego_bev.to_grid()  # where the vector maps are drawn
 
     def set_precision(self, precision: Precision) -> None:
@@ -243,6 +247,25 @@ class V2IHD(nn.Module):
         first, in the ego frame (metres), scored by ``pair_scores``."""
         scores = self.pair_scores(outputs, rsu_present, seg_power)
         return top_elements(scores, outputs[-1]["pred_points"], self.ego_grid)
+
+    def refined(
+        self,
+        maps: list[list[tuple[MapElement, float]]],
+        front: Tensor,
+        intrinsics: Tensor,
+        cam_from_ego: Tensor,
+    ) -> list[list[tuple[MapElement, float]]]:
+        """``vector_maps``' output and the batch's front cameras (front (B, 3, H, W), intrinsics
+        (B, 3, 3), cam_from_ego (B, 4, 4), as ``front_inputs`` makes them) -> the same maps with
+        each element moved where the image places it (shared/model/refiner.py), the scores kept;
+        unchanged for a network without a fitted refiner."""
+        if self.refiner is None:
+            return maps
+        out = []
+        for items, image, k, cam in zip(maps, front, intrinsics, cam_from_ego, strict=True):
+            moved = self.refiner.refine([e for e, _ in items], image, k, cam)
+            out.append([(m, s) for m, (_, s) in zip(moved, items, strict=True)])
+        return out
 
 
 def build_model(cfg: ModelConfig) -> V2IHD:

@@ -99,6 +99,27 @@ def export(model: V2IHD, path: Path, meta: dict) -> None:
     )
 
 
+def save_with_fitted(
+    payload: dict, out: Path, name: str, module: torch.nn.Module, settings: dict, fitted: dict
+) -> None:
+    """Write ``payload`` (a read checkpoint) to ``out`` atomically with a part fitted after
+    training: ``module``'s weights under "``name``.", its config section ``name`` = ``settings``
+    and ``meta[name]`` = ``fitted``; an earlier fit of that part is replaced, everything else kept."""
+    prefix = name + "."
+    weights = {k: v for k, v in payload["model"].items() if not k.startswith(prefix)}
+    weights.update({prefix + k: v for k, v in module.state_dict().items()})
+    save_atomic(
+        {
+            "format": FORMAT,
+            "version": payload.get("version", 1),
+            "config": {**payload["config"], name: settings},
+            "model": weights,
+            "meta": {**payload.get("meta", {}), name: fitted},
+        },
+        out,
+    )
+
+
 def require_rsu_half(cfg: ModelConfig, path: str | Path, use: str) -> None:
     """CheckpointError when a network trained vehicle-only (train.mode v) is asked to ``use`` its
     RSU half, which never learned anything: its numbers would look like results and mean nothing."""

@@ -1,4 +1,4 @@
-"""`v2i train`, `v2i evaluate`, `v2i average` and `v2i rescore`."""
+"""`v2i train`, `v2i evaluate`, `v2i average`, `v2i rescore` and `v2i refine`."""
 
 from __future__ import annotations
 
@@ -159,6 +159,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             seg_rescore=args.seg_rescore,
             memory=memory,
             rsu_average=args.rsu_average,
+            refine=args.refine,
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
@@ -218,6 +219,64 @@ def cmd_rescore(args: argparse.Namespace) -> int:
         f"BCE {fitted['bce']}, true-positive rates {fitted['positive_rate']}"
     )
     return 0
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    from shared.model.config import RefinerConfig
+    from shared.training.refine import refine_checkpoint
+
+    try:
+        settings = RefinerConfig(width=args.width, points=args.points, reach_m=args.reach, step_m=args.step)
+    except ValidationError as exc:
+        return fail(validation_message(exc, "v2i refine", REFINER_OPTIONS))
+    try:
+        fitted = refine_checkpoint(
+            args.checkpoint,
+            args.data,
+            args.out,
+            this_command(),
+            settings,
+            steps=args.steps,
+            stride=args.every,
+            precision=args.precision,
+            device=args.device,
+        )
+    except (DatasetError, CheckpointError, ValueError) as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        return fail(f"--out {args.out}: cannot write ({exc.strerror or exc})")
+    error = fitted["offset_error_m"]
+    print(
+        f"wrote {args.out}: refiner fitted on {fitted['elements']} elements ({', '.join(fitted['modes'])}), "
+        f"mean offset to the GT {error['before']} m -> {error['after']} m"
+    )
+    return 0
+
+
+# the refiner settings' fields as v2i refine names them on the command line
+REFINER_OPTIONS = {"width": "--width", "points": "--points", "reach_m": "--reach", "step_m": "--step"}
+
+
+def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
+    rf = subparsers.add_parser(
+        "refine", help="fit a trained network's ground-strip refiner on datasets it was not trained on"
+    )
+    rf.add_argument("--checkpoint", type=Path, required=True)
+    rf.add_argument(
+        "--data", type=Path, nargs="+", required=True, help="datasets whose train split to fit on"
+    )
+    rf.add_argument("--out", type=Path, required=True, help="the checkpoint to write, with the refiner")
+    rf.add_argument("--width", type=int, default=24, help="channels of the refiner's CNN")
+    rf.add_argument("--points", type=int, default=20, help="points along each element that it moves")
+    rf.add_argument(
+        "--reach", type=float, default=1.6, help="metres each strip looks along the normal, each way"
+    )
+    rf.add_argument("--step", type=float, default=0.1, help="metres between the strip's samples")
+    rf.add_argument("--steps", type=int, default=2000, help="optimizer steps of 128 elements")
+    rf.add_argument("--every", type=int, default=2, help="use every N-th train sample")
+    rf.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
+    rf.add_argument("--device")
+    rf.set_defaults(func=cmd_refine)
 
 
 def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
@@ -280,6 +339,13 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         "probability alone; default: as the checkpoint scores, by its fitted rescorer if it has one, "
         "else with its decoder.seg_rescore)",
     )
+    ev.add_argument(
+        "--refine",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="place the elements with the checkpoint's fitted refiner if it has one (default; "
+        "--no-refine: as the decoder placed them)",
+    )
     add_memory_options(ev)
     ev.add_argument(
         "--rsu-average",
@@ -319,3 +385,4 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     )
     rs.add_argument("--device")
     rs.set_defaults(func=cmd_rescore)
+    add_refine_parser(subparsers)

@@ -41,11 +41,14 @@ def frames_json(frames: list[FrameVectors]) -> dict:
 
 
 def frame_vectors(
-    model: V2IHD, outputs: list[dict], batch: dict, seg_power: float | None = None
+    model: V2IHD, outputs: list[dict], batch: dict, seg_power: float | None = None, refine: bool = True
 ) -> list[FrameVectors]:
     """One batch's network outputs (every decoder layer) -> one scored vector map per token, as
-    ``v2i evaluate`` writes and scores them (``V2IHD.vector_maps``)."""
+    ``v2i evaluate`` writes and scores them (``V2IHD.vector_maps``), placed by the network's
+    fitted refiner unless ``refine`` is False (``V2IHD.refined``)."""
     items = model.vector_maps(outputs, batch["rsu_present"], seg_power)
+    if refine:
+        items = model.refined(items, batch["front"], batch["front_intrinsics"], batch["cam_from_ego"])
     tokens = batch["tokens"]
     return [
         FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame]))
@@ -104,6 +107,7 @@ def run_evaluation(
     seg_rescore: float | None = None,
     memory: MapMemoryConfig | None = None,
     rsu_average: int = 1,
+    refine: bool = True,
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).
@@ -117,6 +121,8 @@ def run_evaluation(
     memory: carry each drive's earlier predictions forward (shared.map_memory); None: single frames.
     rsu_average: the RSU sends the mean of its last this many messages of the drive
     (shared.rsu_average), before the codec, as ``v2i rsu --average-frames`` does; 1: each frame's own.
+    refine: place the elements with the checkpoint's fitted refiner if it has one
+    (shared.model.refiner); False: as the decoder placed them.
     """
     if rsu_average < 1:
         raise ValueError(f"rsu_average must be >= 1, got {rsu_average}")
@@ -164,7 +170,7 @@ def run_evaluation(
                 drives = [drive_of[t] for t in batch["tokens"]]
                 link = averaged_link(average, drives, batch["rsu_present"], link)
             outputs = forward_batch(model, batch, link)
-            frames = frame_vectors(model, outputs, batch, seg_rescore)
+            frames = frame_vectors(model, outputs, batch, seg_rescore, refine)
             compute_s += time.perf_counter() - start
             preds += frames
     gts = [FrameVectors(sample.token, sample.gt) for sample in samples]
@@ -179,6 +185,7 @@ def run_evaluation(
     metrics["precision"] = precision
     metrics["scores"] = model.scoring(seg_rescore)
     metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
+    metrics["refined"] = refine and model.refiner is not None
     if memory is not None:
         metrics["memory"] = memory.model_dump(mode="json")
     metrics["rsu_average"] = rsu_average if average is not None else 1  # what the RSU messages had

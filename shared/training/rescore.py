@@ -24,9 +24,9 @@ from shared.map_elements import CLASSES, MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, match_frame, resample_elements
 from shared.model.config import Precision
 from shared.model.inputs import collate
-from shared.model.rescorer import FITTED_PREFIX, THRESHOLDS, Rescorer, pair_parts
+from shared.model.rescorer import THRESHOLDS, Rescorer, pair_parts
 from shared.model.v2i_hd import V2IHD
-from shared.training.checkpoint import FORMAT, model_from, read, save_atomic
+from shared.training.checkpoint import model_from, read, save_with_fitted
 from shared.training.data import MapDataset
 from shared.training.device import pick_device
 from shared.training.train import forward_batch, to_device
@@ -228,18 +228,6 @@ def rescore_checkpoint(
         "bce": round(loss, 5),
         "command": command,
     }
-    weights = {k: v for k, v in payload["model"].items() if not k.startswith(FITTED_PREFIX)}
-    weights.update({FITTED_PREFIX + k: v for k, v in rescorer.state_dict().items()})
-    config = {**payload["config"], "rescorer": {"hidden": hidden, "network_features": network_features}}
-    meta = {**payload.get("meta", {}), "rescorer": fitted}
-    save_atomic(
-        {
-            "format": FORMAT,
-            "version": payload.get("version", 1),
-            "config": config,
-            "model": weights,
-            "meta": meta,
-        },
-        out,
-    )
+    settings = {"hidden": hidden, "network_features": network_features}
+    save_with_fitted(payload, out, "rescorer", rescorer, settings, fitted)
     return fitted

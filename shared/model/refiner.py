@@ -1,0 +1,136 @@
+"""Ground-strip refinement: move each decoded element's points along their normals to where the
+vehicle's own camera image puts the marking.
+
+The decoder places elements from the fused BEV, whose cells are 0.5 m and whose backbone features
+span 0.8-1.6 m across a marking at the tiny input (docs/RESULTS.md, ``bench_resolution``), while
+one input pixel spans 0.1-0.2 m of ground near the vehicle: the 0.2 m and 0.5 m thresholds ask for
+placement finer than the BEV holds. This small CNN, fitted after training on the network's own
+predictions for samples it was not trained on (``v2i refine``), looks at the front image along
+each element: at each of P points spread along it, T pixels sampled on the ground along the
+element's normal (``strip_points``), and predicts where on that strip the marking lies (a softmax
+over the T offsets, read out as its expectation). Points the camera does not see keep the
+network's placement. The scores are not changed.
+Shapes: elements E, points along an element P, offsets along the normal T.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from shared.map_elements import CLASSES, MapElement, resample
+from shared.model.projection import project_points, to_sample_grid
+
+# weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
+FITTED_PREFIX = "refiner."
+MIN_CONFIDENCE = 0.1  # peak probability over the strip under which a point keeps its placement
+
+
+def offsets(reach_m: float, step_m: float) -> Tensor:
+    """(T,) metres along the normal: -reach .. +reach in steps (T odd, 0 in the middle)."""
+    half = round(reach_m / step_m)
+    return torch.arange(-half, half + 1, dtype=torch.float32) * step_m
+
+
+def element_normals(points: Tensor, closed: Tensor) -> Tensor:
+    """(E, P, 2) metres, closed (E,) bool -> (E, P, 2) unit normals, to the left of the direction
+    of travel; central differences, wrapping around for a closed ring, one-sided at a line's ends."""
+    nxt = points.roll(-1, dims=1)
+    prev = points.roll(1, dims=1)
+    open_ = ~closed[:, None, None]
+    index = torch.arange(points.shape[1], device=points.device)[None, :, None]
+    nxt = torch.where(open_ & (index == points.shape[1] - 1), points, nxt)
+    prev = torch.where(open_ & (index == 0), points, prev)
+    tangent = F.normalize(nxt - prev, dim=-1, eps=1e-6)
+    return torch.stack([-tangent[..., 1], tangent[..., 0]], dim=-1)
+
+
+def strip_points(points: Tensor, normals: Tensor, along_normal: Tensor) -> Tensor:
+    """(E, P, 2), (E, P, 2), (T,) -> (E, P, T, 2): each point moved by each offset along its normal."""
+    return points[:, :, None] + along_normal[None, None, :, None] * normals[:, :, None]
+
+
+def sample_strips(image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor, strips: Tensor) -> Tensor:
+    """One camera: image (3, H, W) as the network sees it, intrinsics (3, 3) for that size,
+    cam_from_ego (4, 4), strips (E, P, T, 2) ego-frame ground points (z = 0) -> (E, 4, P, T):
+    the image there (zero where unseen) and whether the camera sees the point."""
+    e, p, t, _ = strips.shape
+    flat = strips.reshape(-1, 2)
+    ground = torch.cat([flat, flat.new_zeros(len(flat), 1)], dim=1)  # (E P T, 3)
+    hw = tuple(image.shape[-2:])
+    uv, valid = project_points(ground, intrinsics[None, None], cam_from_ego[None, None], hw)
+    grid = to_sample_grid(uv[0], hw)  # (1, E P T, 2)
+    pixels = F.grid_sample(image[None].float(), grid[:, None], align_corners=False)[0, :, 0]  # (3, E P T)
+    seen = valid[0].float()  # (1, E P T)
+    out = torch.cat([pixels * seen, seen], dim=0).view(4, e, p, t)
+    return out.permute(1, 0, 2, 3).contiguous()
+
+
+class StripRefiner(nn.Module):
+    """(E, 4, P, T) strips, classes (E,) -> (E, P, T) logits over the offsets along the normal.
+
+    Convolutions over the (P, T) strip image, dilated along the element so that each point also
+    sees where its neighbours' marking lies (a line's offset changes smoothly along it)."""
+
+    def __init__(self, width: int, points: int, reach_m: float, step_m: float) -> None:
+        super().__init__()
+        self.points = points
+        self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
+        layers, channels = [], 4 + len(CLASSES)
+        for d in (1, 1, 2, 4, 8, 1):
+            dt = min(d, 4)
+            layers += [
+                nn.Conv2d(channels, width, 3, padding=(d, dt), dilation=(d, dt)),
+                nn.BatchNorm2d(width),
+            ]
+            layers.append(nn.ReLU())
+            channels = width
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Conv2d(width, 1, 1)
+
+    def forward(self, strips: Tensor, classes: Tensor) -> Tensor:
+        e, _, p, t = strips.shape
+        onehot = F.one_hot(classes, len(CLASSES)).to(strips.dtype)[:, :, None, None].expand(e, -1, p, t)
+        return self.head(self.body(torch.cat([strips, onehot], dim=1)))[:, 0]
+
+    def shifts(self, logits: Tensor, seen: Tensor) -> Tensor:
+        """(E, P, T) logits, seen (E, P) bool -> (E, P) metres along the normal: the expected
+        offset where the camera sees the point and the strip has a clear peak, else 0."""
+        prob = logits.softmax(-1)
+        expected = (prob * self.along_normal).sum(-1)
+        sure = seen & (prob.max(-1).values > MIN_CONFIDENCE)
+        return torch.where(sure, expected, torch.zeros_like(expected))
+
+    def resampled(self, elements: list[MapElement]) -> tuple[Tensor, Tensor, Tensor]:
+        """Elements -> points (E, P, 2) metres evenly along each, closed (E,), classes (E,)."""
+        pts = torch.from_numpy(
+            np.stack([resample(e.points[:, :2], self.points, e.closed) for e in elements])
+        ).float()
+        closed = torch.tensor([e.closed for e in elements])
+        classes = torch.tensor([e.cls.index for e in elements])
+        return pts.view(len(elements), self.points, 2), closed, classes
+
+    def strips_of(
+        self, elements: list[MapElement], image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Elements and one camera -> points (E, P, 2), normals (E, P, 2), classes (E,) and the
+        strips (E, 4, P, T) the CNN reads."""
+        pts, closed, classes = (t.to(image.device) for t in self.resampled(elements))
+        normals = element_normals(pts, closed)
+        strips = sample_strips(image, intrinsics, cam_from_ego, strip_points(pts, normals, self.along_normal))
+        return pts, normals, classes, strips
+
+    @torch.no_grad()
+    def refine(
+        self, elements: list[MapElement], image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor
+    ) -> list[MapElement]:
+        """One frame's elements (ego metres) and its front camera (``front_inputs``' tensors) ->
+        the same elements, each as P points moved along their normals where the image says."""
+        if not elements:
+            return []
+        pts, normals, classes, strips = self.strips_of(elements, image, intrinsics, cam_from_ego)
+        seen = strips[:, 3, :, strips.shape[-1] // 2] > 0.5  # (E, P): the point itself is in view
+        moved = pts + self.shifts(self.forward(strips, classes).float(), seen)[..., None] * normals
+        return [MapElement(e.cls, m.double().cpu().numpy()) for e, m in zip(elements, moved, strict=True)]

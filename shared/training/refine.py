@@ -1,0 +1,251 @@
+"""`v2i refine`: fit a trained network's ground-strip refiner (shared/model/refiner.py).
+
+The network runs over the train split of datasets it was not trained on, as the vehicle runs it
+(a V&I network with the RSU and with the link down, ``modes_for``), and keeps its top-k elements
+as ``v2i evaluate`` does. Each element that lies within MATCH_M chamfer of a GT element of its
+class becomes a fitting example: its P points, the front image along their normals, and for each
+point the signed distance along its normal to that GT element. Only the refiner learns; the
+network's weights, and its rescorer's, are copied unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import shapely
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
+
+from shared.data.loader import V2IDataset
+from shared.map_elements import MapElement
+from shared.metrics.chamfer_ap import chamfer_scores, resample_elements
+from shared.model.config import Precision, RefinerConfig
+from shared.model.inputs import collate
+from shared.model.refiner import StripRefiner
+from shared.model.v2i_hd import V2IHD
+from shared.training.checkpoint import model_from, read, save_with_fitted
+from shared.training.data import MapDataset
+from shared.training.device import pick_device
+from shared.training.rescore import modes_for
+from shared.training.train import forward_batch, to_device
+
+MATCH_M = 1.5  # chamfer distance within which a prediction is the GT element it should become
+ALONG_M = 0.3  # a point whose nearest GT point lies further along the element has no target
+MIN_POINTS = 3  # an element with fewer points that have a target is not an example
+
+
+@dataclass
+class StripExamples:
+    """strips (E, 4, P, T) float16, classes (E,), offsets (E, P) metres, usable (E, P) bool."""
+
+    strips: Tensor
+    classes: Tensor
+    offsets: Tensor
+    usable: Tensor
+
+    def __len__(self) -> int:
+        return len(self.classes)
+
+
+def normal_offsets(
+    points: np.ndarray, normals: np.ndarray, truth: MapElement, reach_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 2) points and their normals, the GT element -> the signed distance along each normal
+    to the GT's nearest point (P,), and whether that is a target (P,): within the strip, and not
+    further along the element than ALONG_M (a point past the GT's end has no place on it)."""
+    ring = truth.points[:, :2]
+    line = shapely.LineString(np.concatenate([ring, ring[:1]]) if truth.closed else ring)
+    nearest = shapely.get_coordinates(
+        shapely.line_interpolate_point(line, shapely.line_locate_point(line, shapely.points(points)))
+    )
+    d = nearest - points
+    across = (d * normals).sum(1)
+    along = np.abs(d[:, 0] * normals[:, 1] - d[:, 1] * normals[:, 0])
+    return across, (np.abs(across) < reach_m - 0.05) & (along < ALONG_M)
+
+
+def examples_of(
+    refiner: StripRefiner,
+    elements: list[MapElement],
+    gt: list[MapElement],
+    camera: tuple[Tensor, Tensor, Tensor],
+    match_m: float = MATCH_M,
+) -> StripExamples | None:
+    """One frame's predicted elements, its GT and its front camera (image, intrinsics,
+    cam_from_ego) -> the examples among them: the elements within ``match_m`` chamfer of a GT
+    element of their class (None if there is none)."""
+    picked, offsets, usable = [], [], []
+    reach = float(refiner.along_normal[-1])
+    pts, normals, classes, strips = refiner.strips_of(elements, *camera)
+    pts_np, normals_np = pts.cpu().double().numpy(), normals.cpu().double().numpy()
+    for i, e in enumerate(elements):
+        same = [g for g in gt if g.cls == e.cls]
+        if not same:
+            continue
+        distance = -chamfer_scores(resample_elements([e]), resample_elements(same))[0]
+        j = int(np.argmin(distance))
+        if distance[j] >= match_m:
+            continue
+        across, ok = normal_offsets(pts_np[i], normals_np[i], same[j], reach)
+        if ok.sum() >= MIN_POINTS:
+            picked.append(i)
+            offsets.append(torch.from_numpy(across).float())
+            usable.append(torch.from_numpy(ok))
+    if not picked:
+        return None
+    keep = torch.tensor(picked)
+    return StripExamples(
+        strips[keep.to(strips.device)].cpu().half(),
+        classes[keep.to(classes.device)].cpu(),
+        torch.stack(offsets),
+        torch.stack(usable),
+    )
+
+
+def collect(
+    model: V2IHD,
+    refiner: StripRefiner,
+    datasets: list[V2IDataset],
+    stride: int,
+    device: torch.device,
+    match_m: float = MATCH_M,
+    progress: bool = True,
+) -> StripExamples:
+    """The examples (``examples_of``) of every ``stride``-th train sample of each dataset, in each
+    of ``modes_for(model)``."""
+    found: list[StripExamples] = []
+    for ds in datasets:
+        indices = list(range(0, len(ds), stride))
+        gts = {s.token: s.gt for s in (ds[i] for i in indices)}
+        for mode in modes_for(model):
+            view = Subset(MapDataset(ds, model.cfg, mode, augment=False), indices)
+            loader = DataLoader(view, batch_size=4, collate_fn=collate)
+            for batch in tqdm(loader, disable=not progress, desc=f"refine {ds.root.name} {mode}"):
+                batch = to_device(batch, device)
+                with torch.no_grad():
+                    maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
+                cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
+                for token, items, camera in zip(batch["tokens"], maps, cameras, strict=True):
+                    got = examples_of(refiner, [e for e, _ in items], gts[token], camera, match_m)
+                    if got is not None:
+                        found.append(got)
+    if not found:
+        raise ValueError("no prediction lies near a GT element in these datasets: nothing to fit")
+    return StripExamples(
+        *(torch.cat([getattr(f, k) for f in found]) for k in ("strips", "classes", "offsets", "usable"))
+    )
+
+
+def strip_loss(refiner: StripRefiner, logits: Tensor, offsets: Tensor, usable: Tensor) -> Tensor:
+    """(E, P, T) logits, (E, P) target offsets, (E, P) usable -> the mean over usable points of the
+    cross-entropy of the nearest offset bin plus twice the L1 error of the expected offset (m)."""
+    grid = refiner.along_normal
+    step = float(grid[1] - grid[0])
+    bins = ((offsets - grid[0]) / step).round().clamp(0, len(grid) - 1).long()
+    ce = F.cross_entropy(logits.flatten(0, 1), bins.flatten(), reduction="none").view_as(offsets)
+    l1 = ((logits.softmax(-1) * grid).sum(-1) - offsets).abs()
+    weight = usable.float()
+    return ((ce + 2.0 * l1) * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def normalized(strips: Tensor) -> Tensor:
+    """Stored strips -> what the CNN reads: float32 (the image is already normalized)."""
+    return strips.float()
+
+
+def fit(
+    refiner: StripRefiner,
+    examples: StripExamples,
+    steps: int,
+    batch: int = 128,
+    lr: float = 2e-3,
+    seed: int = 0,
+) -> float:
+    """Fit the refiner to the examples (AdamW, one-cycle schedule; each batch mirrored across the
+    element half the time, which flips the offsets' signs) -> the mean L1 error (m) of the
+    expected offset over all usable points after the fit."""
+    torch.manual_seed(seed)
+    opt = torch.optim.AdamW(refiner.parameters(), lr / 2, weight_decay=1e-4)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
+    refiner.train()
+    for _ in range(steps):
+        picked = torch.randint(0, len(examples), (min(batch, len(examples)),))
+        strips, offsets = normalized(examples.strips[picked]), examples.offsets[picked]
+        flip = torch.rand(len(picked)) < 0.5
+        strips = torch.where(flip[:, None, None, None], strips.flip(3), strips)
+        offsets = torch.where(flip[:, None], -offsets, offsets)
+        loss = strip_loss(
+            refiner, refiner(strips, examples.classes[picked]), offsets, examples.usable[picked]
+        )
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+    refiner.eval()
+    return mean_error(refiner, examples)
+
+
+@torch.no_grad()
+def mean_error(refiner: StripRefiner, examples: StripExamples, chunk: int = 1024) -> float:
+    """Mean |expected offset - target| (m) over the usable points."""
+    total, count = 0.0, 0
+    for start in range(0, len(examples), chunk):
+        part = slice(start, start + chunk)
+        logits = refiner(normalized(examples.strips[part]), examples.classes[part])
+        error = ((logits.softmax(-1) * refiner.along_normal).sum(-1) - examples.offsets[part]).abs()
+        total += float(error[examples.usable[part]].sum())
+        count += int(examples.usable[part].sum())
+    return total / max(count, 1)
+
+
+def refine_checkpoint(
+    checkpoint: Path,
+    data_dirs: list[Path],
+    out: Path,
+    command: str,
+    settings: RefinerConfig,
+    steps: int = 2000,
+    stride: int = 2,
+    precision: Precision = "bf16",
+    match_m: float = MATCH_M,
+    device: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Fit ``checkpoint``'s refiner on ``data_dirs`` and write checkpoint + refiner to ``out`` in
+    the shipped form (atomically; as ``v2i rescore`` writes it). match_m: how near (chamfer) a
+    prediction must lie to a GT element to become an example. Returns what the metadata records."""
+    if settings.width < 1 or steps < 1 or stride < 1:
+        raise ValueError(
+            f"--width, --steps and --every must be >= 1, got {settings.width}, {steps}, {stride}"
+        )
+    payload = read(checkpoint)
+    datasets = [V2IDataset(d, split="train") for d in data_dirs]  # every folder checked before the passes
+    if "optimizer" in payload and Path(out).resolve() == Path(checkpoint).resolve():
+        raise ValueError(
+            f"{checkpoint} is a training checkpoint (resumable state): write the refined file elsewhere"
+        )
+    model, _ = model_from(checkpoint, payload, pick_device(device))
+    model.set_precision(precision)
+    on = next(model.parameters()).device
+    model.refiner = None  # the examples are the network's own placements, not an earlier refiner's
+    refiner = StripRefiner(settings.width, settings.points, settings.reach_m, settings.step_m)
+    examples = collect(model, refiner, datasets, stride, on, match_m, progress)
+    before = float((examples.offsets.abs() * examples.usable).sum() / examples.usable.sum())
+    after = fit(refiner, examples, steps)
+    fitted = {
+        "data": [str(d) for d in data_dirs],
+        "modes": modes_for(model),
+        "elements": len(examples),
+        "steps": steps,
+        "precision": precision,
+        "match_m": match_m,
+        "offset_error_m": {"before": round(before, 4), "after": round(after, 4)},
+        "command": command,
+    }
+    save_with_fitted(payload, out, "refiner", refiner, settings.model_dump(mode="json"), fitted)
+    return fitted

@@ -1,0 +1,161 @@
+"""Ground-strip refinement: the strip geometry, the sampling, the fit, and `v2i refine` end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from shared.cli import main
+from shared.map_elements import MapClass, MapElement
+from shared.model.config import RefinerConfig
+from shared.model.projection import project_points
+from shared.model.refiner import StripRefiner, element_normals, offsets, sample_strips, strip_points
+from shared.training.average import average_checkpoints
+from shared.training.checkpoint import load_model, read
+from shared.training.evaluate import run_evaluation
+from shared.training.refine import StripExamples, fit, mean_error, normal_offsets, refine_checkpoint
+from shared.training.train import train
+from tests.test_training import tiny_cfg
+
+# a camera 1.5 m over the ego origin looking along x (OpenCV optical frame: x right, y down)
+ROTATION = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+CAM_FROM_EGO = torch.eye(4)
+CAM_FROM_EGO[:3, :3] = ROTATION
+CAM_FROM_EGO[:3, 3] = -ROTATION @ torch.tensor([0.0, 0.0, 1.5])
+INTRINSICS = torch.tensor([[80.0, 0.0, 64.0], [0.0, 80.0, 32.0], [0.0, 0.0, 1.0]])  # a 128 x 64 image
+
+
+def test_offsets_are_symmetric_with_zero_in_the_middle() -> None:
+    grid = offsets(1.6, 0.1)
+    assert len(grid) == 33 and grid[16] == 0 and torch.allclose(grid, -grid.flip(0))
+
+
+def test_normals_are_unit_and_left_of_the_direction_of_travel() -> None:
+    line = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]])
+    square = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]])  # counter-clockwise
+    along = element_normals(line, torch.tensor([False]))
+    assert torch.allclose(along, torch.tensor([0.0, 1.0]).expand(1, 3, 2))  # ends too: one-sided
+    ring = element_normals(square, torch.tensor([True]))
+    assert torch.allclose(ring.norm(dim=-1), torch.ones(1, 4))
+    inward = (square.mean(1, keepdim=True) - square) * ring
+    assert (inward.sum(-1) > 0).all()  # left of a counter-clockwise ring is its inside
+    strips = strip_points(line, along, offsets(0.2, 0.1))
+    assert strips.shape == (1, 3, 5, 2) and torch.allclose(strips[0, 1, :, 1], torch.arange(-2, 3) * 0.1)
+
+
+def test_strips_sample_the_pixels_the_points_project_to() -> None:
+    h, w = 64, 128
+    v, u = torch.meshgrid(torch.arange(h).float() + 0.5, torch.arange(w).float() + 0.5, indexing="ij")
+    image = torch.stack([u, v, torch.zeros_like(u)])  # each pixel holds its own centre
+    points = torch.tensor([[[6.0, -1.0], [8.0, 0.0], [10.0, 1.0]], [[-5.0, 0.0], [-6.0, 0.0], [-7.0, 0.0]]])
+    strips = strip_points(points, element_normals(points, torch.tensor([False, False])), offsets(0.2, 0.1))
+    got = sample_strips(image, INTRINSICS, CAM_FROM_EGO, strips)  # (E, 4, P, T)
+    assert got.shape == (2, 4, 3, 5)
+    ground = torch.cat([strips[0].reshape(-1, 2), torch.zeros(15, 1)], 1)
+    uv, seen = project_points(ground, INTRINSICS[None, None], CAM_FROM_EGO[None, None], (h, w))
+    assert seen.all()
+    torch.testing.assert_close(got[0, :2].permute(1, 2, 0).reshape(-1, 2), uv[0, 0], atol=1e-3, rtol=0)
+    assert (got[0, 3] == 1).all() and (got[1] == 0).all()  # behind the camera: unseen and zero
+
+
+def test_shifts_read_the_peak_and_leave_unseen_or_flat_points() -> None:
+    refiner = StripRefiner(4, 3, 0.2, 0.1)
+    logits = torch.full((1, 3, 5), -20.0)
+    logits[0, :, 4] = 20.0  # every point: the marking 0.2 m to the left
+    logits[0, 2] = 0.0  # a flat strip: no clear peak
+    shifts = refiner.shifts(logits, torch.tensor([[True, False, True]]))
+    torch.testing.assert_close(shifts, torch.tensor([[0.2, 0.0, 0.0]]))
+
+
+def test_normal_offsets_measure_across_and_refuse_points_past_the_end() -> None:
+    truth = MapElement(MapClass.DIVIDER, np.array([[0.0, 0.5], [10.0, 0.5]]))
+    points = np.array([[2.0, 0.0], [5.0, 0.0], [12.0, 0.0]])
+    across, usable = normal_offsets(points, np.tile([0.0, 1.0], (3, 1)), truth, 1.6)
+    np.testing.assert_allclose(across[:2], [0.5, 0.5])
+    assert usable.tolist() == [True, True, False]  # 2 m past the GT's end: no place on it
+
+
+def synthetic_examples(count: int, refiner: StripRefiner, seed: int = 0) -> StripExamples:
+    """Strips of a dark road with one bright column: the marking, at a random offset per element."""
+    gen = torch.Generator().manual_seed(seed)
+    t = len(refiner.along_normal)
+    bins = torch.randint(2, t - 2, (count,), generator=gen)
+    strips = torch.randn(count, 4, refiner.points, t, generator=gen) * 0.2
+    strips[:, 3] = 1.0
+    strips[torch.arange(count), :3, :, bins] += 2.0
+    return StripExamples(
+        strips.half(),
+        torch.randint(0, 3, (count,), generator=gen),
+        refiner.along_normal[bins][:, None].expand(count, refiner.points).clone(),
+        torch.ones(count, refiner.points, dtype=torch.bool),
+    )
+
+
+def test_fit_learns_where_the_marking_lies() -> None:
+    torch.manual_seed(0)
+    refiner = StripRefiner(8, 6, 0.8, 0.1)
+    examples = synthetic_examples(256, refiner)
+    before = mean_error(refiner.eval(), examples)
+    after = fit(refiner, examples, steps=150, batch=64)
+    held_out = mean_error(refiner, synthetic_examples(64, refiner, seed=1))
+    assert before > 0.3 and after < 0.1 and held_out < 0.1, (before, after, held_out)
+
+
+def vectors(out_dir: Path) -> list:
+    return json.loads((out_dir / "predictions.json").read_text())["frames"]
+
+
+def test_refine_writes_a_checkpoint_that_places_with_it(small_dataset: Path, tmp_path: Path) -> None:
+    ckpt = train(tiny_cfg(), small_dataset, tmp_path / "run", max_steps=2, progress=False)
+    out = tmp_path / "refined.pt"
+    settings = RefinerConfig(width=4, points=8)
+    # a network two steps old places nothing near the GT: every element counts as an example
+    fitted = refine_checkpoint(
+        ckpt, [small_dataset], out, "test", settings, steps=5, stride=1, match_m=1e3, progress=False
+    )
+    assert fitted["modes"] == ["vi", "v"] and fitted["elements"] > 0
+    model, meta = load_model(out)
+    assert model.refiner is not None and model.cfg.refiner == settings and meta["refiner"]["steps"] == 5
+    original, _ = load_model(ckpt)
+    for key, value in original.state_dict().items():  # the network itself is unchanged
+        torch.testing.assert_close(model.state_dict()[key], value, msg=key)
+    refined = run_evaluation(out, small_dataset, "vi", tmp_path / "refined", pictures=0, progress=False)
+    run_evaluation(out, small_dataset, "vi", tmp_path / "plain", pictures=0, progress=False, refine=False)
+    run_evaluation(ckpt, small_dataset, "vi", tmp_path / "before", pictures=0, progress=False)
+    assert refined["refined"] and not json.loads((tmp_path / "plain" / "metrics.json").read_text())["refined"]
+    assert vectors(tmp_path / "plain") == vectors(tmp_path / "before")  # --no-refine: as decoded
+    first = vectors(tmp_path / "refined")[0]["vectors"][0]
+    assert len(first["pts"]) == settings.points and first != vectors(tmp_path / "before")[0]["vectors"][0]
+    # a fine-tune or an average starts from the network, not from its fitted refiner
+    again = train(tiny_cfg(), small_dataset, tmp_path / "again", max_steps=1, init=out, progress=False)
+    assert load_model(again)[0].refiner is None
+    soup = average_checkpoints([out, ckpt], tmp_path / "soup.pt", "test")
+    assert load_model(soup)[0].refiner is None and not any(
+        k.startswith("refiner.") for k in read(soup)["model"]
+    )
+    with pytest.raises(ValueError, match="nothing to fit"):  # nothing within 1 mm
+        refine_checkpoint(
+            ckpt, [small_dataset], tmp_path / "x.pt", "t", settings, 1, 1, match_m=1e-3, progress=False
+        )
+
+
+def test_training_refuses_a_refiner_in_its_config(small_dataset: Path, tmp_path: Path) -> None:
+    cfg = tiny_cfg().model_copy(update={"refiner": RefinerConfig(width=4)})
+    with pytest.raises(ValueError, match="fitted after training"):
+        train(cfg, small_dataset, tmp_path / "run", max_steps=1, progress=False)
+
+
+def test_cli_refine_reports_bad_input_in_one_line(
+    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["refine", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(small_dataset)]
+    assert main([*args, "--out", str(tmp_path / "o.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "missing.pt" in err and "\n" not in err
+    assert main([*args, "--out", str(tmp_path / "o.pt"), "--reach", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--reach" in err and "\n" not in err
