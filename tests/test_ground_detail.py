@@ -120,3 +120,19 @@ def test_the_detail_runs_in_bf16_and_returns_fp32() -> None:
         bf16 = model.dense(model.ego_detail, images, k, pose, mask)
     assert fp32.abs().max() > 0 and bf16.dtype == torch.float32 and torch.isfinite(bf16).all()
     torch.testing.assert_close(bf16, fp32, atol=0.05 * float(fp32.abs().max()), rtol=0.05)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_on_a_cpu_without_native_bf16_says_it_will_be_slow(
+    native: bool, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # which CPU runs the suite decides the real answer; both answers are exercised here
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: native)
+    model = build_model(load_model_config("tiny", overrides=MODEL))
+    model.set_precision("fp32")
+    model.set_precision("bf16")
+    err = capsys.readouterr().err
+    if native:
+        assert err == ""
+    else:
+        assert err.count("\n") == 1 and "bf16" in err and "--precision fp32" in err

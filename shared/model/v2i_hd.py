@@ -13,6 +13,8 @@ Data path (shapes for batch B, RSU cameras Nr):
 
 from __future__ import annotations
 
+import sys
+
 import torch
 from torch import Tensor, nn
 
@@ -95,6 +97,15 @@ class V2IHD(nn.Module):
         """
         if precision not in PRECISIONS:
             raise ValueError(f"precision: '{precision}', expected one of {sorted(PRECISIONS)}")
+        on_cpu = next(self.parameters()).device.type == "cpu"
+        if precision == "bf16" and on_cpu and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            # without AVX-512 bf16 / AMX, torch emulates bf16 convolutions many times slower than fp32
+            capability = torch.backends.cpu.get_cpu_capability()
+            print(
+                f"warning: precision bf16 on a CPU without native bf16 ({capability}): it runs "
+                "emulated, far slower than fp32 (--precision fp32)",
+                file=sys.stderr,
+            )
         self.dense_dtype = PRECISIONS[precision]
 
     def dense(self, module: nn.Module, x: Tensor, *more: Tensor) -> Tensor:
