@@ -18,21 +18,17 @@ import shapely
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.utils.data import DataLoader, Subset
-from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
 from shared.map_elements import MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, resample_elements
 from shared.model.config import Precision, RefinerConfig
-from shared.model.inputs import collate
 from shared.model.refiner import StripRefiner
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import model_from, read, save_with_fitted
-from shared.training.data import MapDataset
 from shared.training.device import pick_device
-from shared.training.rescore import modes_for
-from shared.training.train import forward_batch, to_device
+from shared.training.rescore import modes_for, service_batches
+from shared.training.train import forward_batch
 
 MATCH_M = 1.5  # chamfer distance within which a prediction is the GT element it should become
 ALONG_M = 0.3  # a point whose nearest GT point lies further along the element has no target
@@ -119,21 +115,14 @@ def collect(
     """The examples (``examples_of``) of every ``stride``-th train sample of each dataset, in each
     of ``modes_for(model)``."""
     found: list[StripExamples] = []
-    for ds in datasets:
-        indices = list(range(0, len(ds), stride))
-        gts = {s.token: s.gt for s in (ds[i] for i in indices)}
-        for mode in modes_for(model):
-            view = Subset(MapDataset(ds, model.cfg, mode, augment=False), indices)
-            loader = DataLoader(view, batch_size=4, collate_fn=collate)
-            for batch in tqdm(loader, disable=not progress, desc=f"refine {ds.root.name} {mode}"):
-                batch = to_device(batch, device)
-                with torch.no_grad():
-                    maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
-                cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
-                for token, items, camera in zip(batch["tokens"], maps, cameras, strict=True):
-                    got = examples_of(refiner, [e for e, _ in items], gts[token], camera, match_m)
-                    if got is not None:
-                        found.append(got)
+    for batch, gts in service_batches(model, datasets, stride, device, "refine", progress):
+        with torch.no_grad():
+            maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
+        cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
+        for token, items, camera in zip(batch["tokens"], maps, cameras, strict=True):
+            got = examples_of(refiner, [e for e, _ in items], gts[token], camera, match_m)
+            if got is not None:
+                found.append(got)
     if not found:
         raise ValueError("no prediction lies near a GT element in these datasets: nothing to fit")
     return StripExamples(

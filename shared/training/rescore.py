@@ -10,6 +10,7 @@ weights are copied unchanged.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,6 +57,21 @@ def modes_for(model: V2IHD) -> list[str]:
     vehicle decodes alone when no RSU frame arrives in time), so its rescorer learns both; a
     vehicle-only network never had an RSU and is fitted without one."""
     return ["v"] if model.cfg.train.mode == "v" else ["vi", "v"]
+
+
+def service_batches(
+    model: V2IHD, datasets: list[V2IDataset], stride: int, device: torch.device, task: str, progress: bool
+) -> Iterator[tuple[dict, dict[str, list[MapElement]]]]:
+    """Every ``stride``-th train sample of each dataset, in each of ``modes_for(model)``, as
+    batches of 4 on ``device``, each with its dataset's GT by token; ``task`` names the bar."""
+    for ds in datasets:
+        indices = list(range(0, len(ds), stride))
+        gts = {s.token: s.gt for s in (ds[i] for i in indices)}
+        for mode in modes_for(model):
+            view = Subset(MapDataset(ds, model.cfg, mode, augment=False), indices)
+            loader = DataLoader(view, batch_size=4, collate_fn=collate)
+            for batch in tqdm(loader, disable=not progress, desc=f"{task} {ds.root.name} {mode}"):
+                yield to_device(batch, device), gts
 
 
 @dataclass
@@ -120,25 +136,16 @@ def collect(
     grid = model.ego_grid
     power = model.cfg.decoder.seg_rescore
     instance, per_class, labels = [], [], []
-    for ds in datasets:
-        indices = list(range(0, len(ds), stride))
-        gts = {s.token: s.gt for s in (ds[i] for i in indices)}
-        for mode in modes_for(model):
-            view = Subset(MapDataset(ds, model.cfg, mode, augment=False), indices)
-            loader = DataLoader(view, batch_size=4, collate_fn=collate)
-            for batch in tqdm(loader, disable=not progress, desc=f"rescore {ds.root.name} {mode}"):
-                batch = to_device(batch, device)
-                with torch.no_grad():
-                    outputs = forward_batch(model, batch)
-                    present = batch["rsu_present"]
-                    shared, own, base = pair_parts(outputs, grid, present, power, network_features)
-                points = grid.denormalize(outputs[-1]["pred_points"].float().cpu().numpy())
-                for i, token in enumerate(batch["tokens"]):
-                    labels.append(
-                        torch.from_numpy(greedy_labels(points[i], base[i].cpu().numpy(), gts[token]))
-                    )
-                instance.append(shared.cpu().flatten(0, 1))
-                per_class.append(own.cpu().flatten(0, 2))
+    for batch, gts in service_batches(model, datasets, stride, device, "rescore", progress):
+        with torch.no_grad():
+            outputs = forward_batch(model, batch)
+            present = batch["rsu_present"]
+            shared, own, base = pair_parts(outputs, grid, present, power, network_features)
+        points = grid.denormalize(outputs[-1]["pred_points"].float().cpu().numpy())
+        for i, token in enumerate(batch["tokens"]):
+            labels.append(torch.from_numpy(greedy_labels(points[i], base[i].cpu().numpy(), gts[token])))
+        instance.append(shared.cpu().flatten(0, 1))
+        per_class.append(own.cpu().flatten(0, 2))
     rows = PairRows(torch.cat(instance), torch.cat(per_class), own.shape[2])
     return rows, torch.stack(labels).flatten(0, 2).float()
 
