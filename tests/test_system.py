@@ -51,7 +51,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
         data=unseen,
         checkpoint=CHECKPOINT,
         port=free_port(),
-        start_delay_s=12,
+        start_delay_s=20,  # every process up (models loaded, RSU heard) before the first frame on 2 cores
         timeout_s=120,
         # 5g: no loss, 23.5 ms latency + jitter, so the emulated link's receiving end holds
         # every message the loopback hop delivers early
