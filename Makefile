@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --record gap-tiny
 	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --memory 0.8 --record gap-memory-tiny
+	$(BIN)/python -m benchmarks.bench_refine_top_k --data data/tiny --record refine-top-k-tiny
 	$(BIN)/python -m benchmarks.bench_coverage
 	$(BIN)/python -m benchmarks.bench_resolution
 	$(BIN)/python -m benchmarks.bench_bev_seg

@@ -123,9 +123,26 @@ def bench(
         result["scoring_ms"] = scoring_ms(model, vehicle_outputs(model, x, msg), heard, device, iters)
         if model.refiner is not None:
             maps = model.vector_maps(vehicle_outputs(model, x, msg), heard)
-            t = statistics.median(timed(lambda: model.refined(maps, *camera), device, iters))
-            result["refiner_ms"] = round(t * 1e3, 2)
+            result["refiner_ms"] = refiner_ms(model, maps, camera, device, iters)
     return result
+
+
+def refiner_ms(
+    model: V2IHD, maps: list, camera: tuple[torch.Tensor, ...], device: torch.device, iters: int
+) -> dict:
+    """The refiner on one frame's kept elements: the file's best ``refiner.top_k`` (as the vehicle
+    runs it) and all of them, timed in alternating rounds so that both see the same minutes."""
+    top_k = model.cfg.refiner.top_k
+    fns = {
+        "as_shipped": lambda: model.refined(maps, *camera),
+        "all_elements": lambda: model.refined(maps, *camera, top_k=0),
+    }
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(3):
+        for key, fn in fns.items():
+            times[key] += timed(fn, device, iters)
+    out = {k: round(statistics.median(v) * 1e3, 2) for k, v in times.items()}
+    return {**out, "top_k": top_k, "elements": len(maps[0])}
 
 
 def vehicle_outputs(model: V2IHD, x: dict, msg: torch.Tensor) -> list[dict]:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.bench_refine_top_k import top_k_scores
 from shared.cli import main
 from shared.map_elements import MapClass, MapElement
 from shared.model.config import RefinerConfig
@@ -124,12 +125,26 @@ def test_refine_writes_a_checkpoint_that_places_with_it(small_dataset: Path, tmp
     for key, value in original.state_dict().items():  # the network itself is unchanged
         torch.testing.assert_close(model.state_dict()[key], value, msg=key)
     refined = run_evaluation(out, small_dataset, "vi", tmp_path / "refined", pictures=0, progress=False)
-    run_evaluation(out, small_dataset, "vi", tmp_path / "plain", pictures=0, progress=False, refine=False)
+    plain = run_evaluation(
+        out, small_dataset, "vi", tmp_path / "plain", pictures=0, progress=False, refine=False
+    )
     run_evaluation(ckpt, small_dataset, "vi", tmp_path / "before", pictures=0, progress=False)
     assert refined["refined"] and not json.loads((tmp_path / "plain" / "metrics.json").read_text())["refined"]
     assert vectors(tmp_path / "plain") == vectors(tmp_path / "before")  # --no-refine: as decoded
     first = vectors(tmp_path / "refined")[0]["vectors"][0]
     assert len(first["pts"]) == settings.points and first != vectors(tmp_path / "before")[0]["vectors"][0]
+    # only each frame's best k are moved; the rest stay as decoded, and every score stays
+    one = run_evaluation(
+        out, small_dataset, "vi", tmp_path / "one", pictures=0, progress=False, refine_top_k=1
+    )
+    assert one["refine_top_k"] == 1 and refined["refine_top_k"] == settings.top_k
+    for moved, decoded in zip(vectors(tmp_path / "one"), vectors(tmp_path / "before"), strict=True):
+        assert moved["vectors"][1:] == decoded["vectors"][1:]
+        assert len(moved["vectors"][0]["pts"]) == settings.points
+        assert [v["score"] for v in moved["vectors"]] == [v["score"] for v in decoded["vectors"]]
+    # bench_refine_top_k scores the same placements from one network pass
+    scores = top_k_scores(out, small_dataset, "vi", [1, 0])
+    assert scores == {k: round(m["mAP"], 2) for k, m in (("none", plain), ("1", one), ("0", refined))}
     # a fine-tune or an average starts from the network, not from its fitted refiner
     again = train(tiny_cfg(), small_dataset, tmp_path / "again", max_steps=1, init=out, progress=False)
     assert load_model(again)[0].refiner is None
@@ -159,3 +174,6 @@ def test_cli_refine_reports_bad_input_in_one_line(
     assert main([*args, "--out", str(tmp_path / "o.pt"), "--reach", "-1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--reach" in err and "\n" not in err
+    assert main([*args, "--out", str(tmp_path / "o.pt"), "--top-k", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--top-k" in err and "\n" not in err

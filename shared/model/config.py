@@ -91,6 +91,10 @@ class RefinerConfig(Strict):
     points: int = Field(20, ge=2, description="points along each element that the refiner moves")
     reach_m: float = Field(1.6, gt=0, description="how far along the normal each strip looks, each way")
     step_m: float = Field(0.1, gt=0, description="ground spacing of the strip's samples")
+    # a frame holds about 8 GT elements; the elements ranked below its best 10 are near-duplicates
+    # and false positives, whose placement moved the mAP by 0.06 or less on three val sets, and the
+    # refiner's cost grows with the elements it moves (docs/RESULTS.md, stage 18)
+    top_k: int = Field(10, ge=0, description="refine a frame's best this many elements (0: all of them)")
 
 
 class OneToManyConfig(Strict):

@@ -265,17 +265,21 @@ class V2IHD(nn.Module):
         front: Tensor,
         intrinsics: Tensor,
         cam_from_ego: Tensor,
+        top_k: int | None = None,
     ) -> list[list[tuple[MapElement, float]]]:
         """``vector_maps``' output and the batch's front cameras (front (B, 3, H, W), intrinsics
         (B, 3, 3), cam_from_ego (B, 4, 4), as ``front_inputs`` makes them) -> the same maps with
-        each element moved where the image places it (shared/model/refiner.py), the scores kept;
-        unchanged for a network without a fitted refiner."""
+        each frame's best ``top_k`` elements (None: ``refiner.top_k``; 0: all) moved where the
+        image places them (shared/model/refiner.py), the rest and all scores kept; unchanged for a
+        network without a fitted refiner."""
         if self.refiner is None:
             return maps
+        top_k = self.cfg.refiner.top_k if top_k is None else top_k
         out = []
         for items, image, k, cam in zip(maps, front, intrinsics, cam_from_ego, strict=True):
-            moved = self.refiner.refine([e for e, _ in items], image, k, cam)
-            out.append([(m, s) for m, (_, s) in zip(moved, items, strict=True)])
+            best = items[:top_k] if top_k > 0 else items  # vector_maps ranks best first
+            moved = self.refiner.refine([e for e, _ in best], image, k, cam)
+            out.append([(m, s) for m, (_, s) in zip(moved, best, strict=True)] + items[len(best) :])
         return out
 
 

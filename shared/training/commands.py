@@ -160,6 +160,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             memory=memory,
             rsu_average=args.rsu_average,
             refine=args.refine,
+            refine_top_k=args.refine_top_k,
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
@@ -226,7 +227,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
     from shared.training.refine import refine_checkpoint
 
     try:
-        settings = RefinerConfig(width=args.width, points=args.points, reach_m=args.reach, step_m=args.step)
+        settings = RefinerConfig(
+            width=args.width, points=args.points, reach_m=args.reach, step_m=args.step, top_k=args.top_k
+        )
     except ValidationError as exc:
         return fail(validation_message(exc, "v2i refine", REFINER_OPTIONS))
     try:
@@ -254,7 +257,13 @@ def cmd_refine(args: argparse.Namespace) -> int:
 
 
 # the refiner settings' fields as v2i refine names them on the command line
-REFINER_OPTIONS = {"width": "--width", "points": "--points", "reach_m": "--reach", "step_m": "--step"}
+REFINER_OPTIONS = {
+    "width": "--width",
+    "points": "--points",
+    "reach_m": "--reach",
+    "step_m": "--step",
+    "top_k": "--top-k",
+}
 
 
 def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -272,6 +281,12 @@ def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
         "--reach", type=float, default=1.6, help="metres each strip looks along the normal, each way"
     )
     rf.add_argument("--step", type=float, default=0.1, help="metres between the strip's samples")
+    rf.add_argument(
+        "--top-k",
+        type=int,
+        default=10,
+        help="in service, refine each frame's best this many elements (0: all)",
+    )
     rf.add_argument("--steps", type=int, default=2000, help="optimizer steps of 128 elements")
     rf.add_argument("--every", type=int, default=2, help="use every N-th train sample")
     rf.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
@@ -345,6 +360,12 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         default=True,
         help="place the elements with the checkpoint's fitted refiner if it has one (default; "
         "--no-refine: as the decoder placed them)",
+    )
+    ev.add_argument(
+        "--refine-top-k",
+        type=count,
+        metavar="K",
+        help="refine each frame's best K elements (0: all; default: the checkpoint's refiner.top_k)",
     )
     add_memory_options(ev)
     ev.add_argument(

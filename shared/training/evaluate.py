@@ -41,14 +41,20 @@ def frames_json(frames: list[FrameVectors]) -> dict:
 
 
 def frame_vectors(
-    model: V2IHD, outputs: list[dict], batch: dict, seg_power: float | None = None, refine: bool = True
+    model: V2IHD,
+    outputs: list[dict],
+    batch: dict,
+    seg_power: float | None = None,
+    refine: bool = True,
+    refine_top_k: int | None = None,
 ) -> list[FrameVectors]:
     """One batch's network outputs (every decoder layer) -> one scored vector map per token, as
     ``v2i evaluate`` writes and scores them (``V2IHD.vector_maps``), placed by the network's
-    fitted refiner unless ``refine`` is False (``V2IHD.refined``)."""
+    fitted refiner unless ``refine`` is False (``V2IHD.refined``, its best ``refine_top_k``)."""
     items = model.vector_maps(outputs, batch["rsu_present"], seg_power)
     if refine:
-        items = model.refined(items, batch["front"], batch["front_intrinsics"], batch["cam_from_ego"])
+        camera = batch["front"], batch["front_intrinsics"], batch["cam_from_ego"]
+        items = model.refined(items, *camera, top_k=refine_top_k)
     tokens = batch["tokens"]
     return [
         FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame]))
@@ -108,6 +114,7 @@ def run_evaluation(
     memory: MapMemoryConfig | None = None,
     rsu_average: int = 1,
     refine: bool = True,
+    refine_top_k: int | None = None,
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).
@@ -123,6 +130,8 @@ def run_evaluation(
     (shared.rsu_average), before the codec, as ``v2i rsu --average-frames`` does; 1: each frame's own.
     refine: place the elements with the checkpoint's fitted refiner if it has one
     (shared.model.refiner); False: as the decoder placed them.
+    refine_top_k: refine each frame's best this many elements (0: all); None: the checkpoint's
+    ``refiner.top_k``.
     """
     if rsu_average < 1:
         raise ValueError(f"rsu_average must be >= 1, got {rsu_average}")
@@ -170,7 +179,7 @@ def run_evaluation(
                 drives = [drive_of[t] for t in batch["tokens"]]
                 link = averaged_link(average, drives, batch["rsu_present"], link)
             outputs = forward_batch(model, batch, link)
-            frames = frame_vectors(model, outputs, batch, seg_rescore, refine)
+            frames = frame_vectors(model, outputs, batch, seg_rescore, refine, refine_top_k)
             compute_s += time.perf_counter() - start
             preds += frames
     gts = [FrameVectors(sample.token, sample.gt) for sample in samples]
@@ -186,6 +195,8 @@ def run_evaluation(
     metrics["scores"] = model.scoring(seg_rescore)
     metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
     metrics["refined"] = refine and model.refiner is not None
+    if metrics["refined"]:
+        metrics["refine_top_k"] = cfg.refiner.top_k if refine_top_k is None else refine_top_k
     if memory is not None:
         metrics["memory"] = memory.model_dump(mode="json")
     metrics["rsu_average"] = rsu_average if average is not None else 1  # what the RSU messages had
