@@ -266,15 +266,23 @@ REFINER_OPTIONS = {
 }
 
 
+def add_fitting_arguments(p: argparse.ArgumentParser, part: str, steps: int, unit: str) -> None:
+    """The options ``v2i rescore`` and ``v2i refine`` share: the network, what to fit its
+    ``part`` on and where to write it, and how long (``steps`` of ``unit``) and how to run."""
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="datasets whose train split to fit on")
+    p.add_argument("--out", type=Path, required=True, help=f"the checkpoint to write, with the {part}")
+    p.add_argument("--steps", type=int, default=steps, help=f"optimizer steps of {unit}")
+    p.add_argument("--every", type=int, default=2, help="use every N-th train sample")
+    p.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
+    p.add_argument("--device")
+
+
 def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
     rf = subparsers.add_parser(
         "refine", help="fit a trained network's ground-strip refiner on datasets it was not trained on"
     )
-    rf.add_argument("--checkpoint", type=Path, required=True)
-    rf.add_argument(
-        "--data", type=Path, nargs="+", required=True, help="datasets whose train split to fit on"
-    )
-    rf.add_argument("--out", type=Path, required=True, help="the checkpoint to write, with the refiner")
+    add_fitting_arguments(rf, "refiner", steps=2000, unit="128 elements")
     rf.add_argument("--width", type=int, default=24, help="channels of the refiner's CNN")
     rf.add_argument("--points", type=int, default=20, help="points along each element that it moves")
     rf.add_argument(
@@ -287,10 +295,6 @@ def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
         default=10,
         help="in service, refine each frame's best this many elements (0: all)",
     )
-    rf.add_argument("--steps", type=int, default=2000, help="optimizer steps of 128 elements")
-    rf.add_argument("--every", type=int, default=2, help="use every N-th train sample")
-    rf.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
-    rf.add_argument("--device")
     rf.set_defaults(func=cmd_refine)
 
 
@@ -388,15 +392,8 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     rs = subparsers.add_parser(
         "rescore", help="fit a trained network's pair scores on datasets it was not trained on"
     )
-    rs.add_argument("--checkpoint", type=Path, required=True)
-    rs.add_argument(
-        "--data", type=Path, nargs="+", required=True, help="datasets whose train split to fit on"
-    )
-    rs.add_argument("--out", type=Path, required=True, help="the checkpoint to write, with the rescorer")
+    add_fitting_arguments(rs, "rescorer", steps=3000, unit="8192 pairs")
     rs.add_argument("--hidden", type=int, default=64, help="width of the rescorer's two hidden layers")
-    rs.add_argument("--steps", type=int, default=3000, help="optimizer steps of 8192 pairs")
-    rs.add_argument("--every", type=int, default=2, help="use every N-th train sample")
-    rs.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
     rs.add_argument(
         "--network-features",
         action=argparse.BooleanOptionalAction,
@@ -404,6 +401,5 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         help="also read the last decoder layer's instance feature and the fused BEV along each "
         "element (default; --no-network-features: the 28 cues alone, as stage 15 fitted)",
     )
-    rs.add_argument("--device")
     rs.set_defaults(func=cmd_rescore)
     add_refine_parser(subparsers)

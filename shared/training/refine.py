@@ -25,9 +25,8 @@ from shared.metrics.chamfer_ap import chamfer_scores, resample_elements
 from shared.model.config import Precision, RefinerConfig
 from shared.model.refiner import StripRefiner
 from shared.model.v2i_hd import V2IHD
-from shared.training.checkpoint import model_from, read, save_with_fitted
-from shared.training.device import pick_device
-from shared.training.rescore import modes_for, service_batches
+from shared.training.checkpoint import save_with_fitted
+from shared.training.rescore import fitting_inputs, modes_for, service_batches
 from shared.training.train import forward_batch
 
 MATCH_M = 1.5  # chamfer distance within which a prediction is the GT element it should become
@@ -212,13 +211,7 @@ def refine_checkpoint(
         raise ValueError(
             f"--width, --steps and --every must be >= 1, got {settings.width}, {steps}, {stride}"
         )
-    payload = read(checkpoint)
-    datasets = [V2IDataset(d, split="train") for d in data_dirs]  # every folder checked before the passes
-    if "optimizer" in payload and Path(out).resolve() == Path(checkpoint).resolve():
-        raise ValueError(
-            f"{checkpoint} is a training checkpoint (resumable state): write the refined file elsewhere"
-        )
-    model, _ = model_from(checkpoint, payload, pick_device(device))
+    payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "refined", device)
     model.set_precision(precision)
     on = next(model.parameters()).device
     model.refiner = None  # the examples are the network's own placements, not an earlier refiner's

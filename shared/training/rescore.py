@@ -186,6 +186,22 @@ def fit(
     return rescorer, total / labels.numel()
 
 
+def fitting_inputs(
+    checkpoint: Path, data_dirs: list[Path], out: Path, what: str, device: str | None
+) -> tuple[dict, V2IHD, list[V2IDataset]]:
+    """What ``v2i rescore`` and ``v2i refine`` fit on -> (the checkpoint's payload, its network on
+    the device, the datasets' train splits). Every folder is checked before the first pass, and a
+    training checkpoint is not overwritten: the shipped form drops its resumable state."""
+    payload = read(checkpoint)
+    datasets = [V2IDataset(d, split="train") for d in data_dirs]
+    if "optimizer" in payload and Path(out).resolve() == Path(checkpoint).resolve():
+        raise ValueError(
+            f"{checkpoint} is a training checkpoint (resumable state): write the {what} file elsewhere"
+        )
+    model, _ = model_from(checkpoint, payload, pick_device(device))
+    return payload, model, datasets
+
+
 def rescore_checkpoint(
     checkpoint: Path,
     data_dirs: list[Path],
@@ -209,13 +225,7 @@ def rescore_checkpoint(
     records of the fit."""
     if hidden < 1 or steps < 1 or stride < 1:
         raise ValueError(f"--hidden, --steps and --every must be >= 1, got {hidden}, {steps}, {stride}")
-    payload = read(checkpoint)
-    datasets = [V2IDataset(d, split="train") for d in data_dirs]  # every folder checked before the passes
-    if "optimizer" in payload and Path(out).resolve() == Path(checkpoint).resolve():
-        raise ValueError(
-            f"{checkpoint} is a training checkpoint (resumable state): write the rescored file elsewhere"
-        )
-    model, _ = model_from(checkpoint, payload, pick_device(device))
+    payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "rescored", device)
     if model.cfg.loss.seg == 0:
         raise ValueError(
             f"{checkpoint}: the rescorer reads the BEV line head, which this network never trained"
