@@ -11,7 +11,8 @@ near, in and past the intersection. The written files give ``v2i evaluate``'s ow
 ``--rsu-average K`` has the RSU send the mean of its last K messages (``v2i evaluate
 --rsu-average``; only the V&I run hears the RSU).
 
-    python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000] [--memory 0.8]
+    python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000] [--memory 0.8
+        [--memory-confirm C] [--memory-fuse W]]
         [--rsu-average 8]
 """
 
@@ -22,13 +23,15 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 from benchmarks.common import record
 from shared.data.loader import V2IDataset
-from shared.map_memory import MapMemoryConfig
+from shared.io import validation_message
 from shared.metrics.bootstrap import DRIVE, bootstrap
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameMatches, match_frames, pooled_ap, summarize
 from shared.metrics.score import load_frames
+from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from
 from shared.training.commands import frames_count
 from shared.training.evaluate import run_evaluation
 
@@ -114,9 +117,7 @@ def main() -> None:
         help="results/<name>.json to write (default gap, gap-memory, gap-rsu-average or "
         "gap-memory-rsu-average, as the options ask, so that a variant never overwrites gap.json)",
     )
-    parser.add_argument(
-        "--memory", type=float, metavar="DECAY", help="with the map memory (shared/map_memory.py)"
-    )
+    add_memory_options(parser)  # --memory DECAY and its settings, as v2i evaluate takes them
     parser.add_argument(
         "--rsu-average",
         type=frames_count,
@@ -128,11 +129,16 @@ def main() -> None:
     if args.record is None:
         args.record = (
             "gap"
-            + ("-memory" if args.memory is not None else "")
+            + ("-memory" if args.memory_decay is not None else "")
             + ("-rsu-average" if args.rsu_average > 1 else "")
         )
     files = {"vi": args.vi, "v": args.v}
-    memory = MapMemoryConfig(decay=args.memory) if args.memory is not None else None
+    try:
+        memory = memory_from(args)
+    except ValidationError as exc:
+        parser.error(validation_message(exc, "bench_gap", MEMORY_OPTIONS))
+    except ValueError as exc:
+        parser.error(str(exc))
     sets = {}
     with tempfile.TemporaryDirectory() as tmp:
         for data in args.data:

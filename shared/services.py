@@ -80,7 +80,12 @@ def cmd_rsu(args: argparse.Namespace) -> int:
 
 
 # the map memory's fields -> the options that set them, for `v2i evaluate` and `v2i vehicle`
-MEMORY_OPTIONS = {"decay": "--memory", "merge_m": "--memory-merge-m"}
+MEMORY_OPTIONS = {
+    "decay": "--memory",
+    "merge_m": "--memory-merge-m",
+    "confirm": "--memory-confirm",
+    "fuse": "--memory-fuse",
+}
 
 
 def add_memory_options(p: argparse.ArgumentParser) -> None:
@@ -99,18 +104,37 @@ def add_memory_options(p: argparse.ArgumentParser) -> None:
         help="with --memory: drop a remembered element within M chamfer of a current one of its class "
         "(default 1.0)",
     )
+    p.add_argument(
+        "--memory-confirm",
+        type=float,
+        metavar="C",
+        help="with --memory: a current element that a remembered one scoring r covers gets its score "
+        "s raised to 1 - (1 - s)(1 - C r) (default 1; 0: unchanged)",
+    )
+    p.add_argument(
+        "--memory-fuse",
+        type=float,
+        metavar="W",
+        help="with --memory: place a current element at the point mean of itself and the remembered "
+        "ones that cover it, weighted by its score and W times theirs (default 0.5; 0: as predicted)",
+    )
 
 
 def memory_from(args: argparse.Namespace) -> BaseModel | None:
     """The MapMemoryConfig of ``add_memory_options`` (None without --memory; raises ValidationError)."""
     from shared.map_memory import MapMemoryConfig
 
+    given = {
+        field: getattr(args, f"memory_{field}")
+        for field in MEMORY_OPTIONS
+        if field != "decay" and getattr(args, f"memory_{field}") is not None
+    }
     if args.memory_decay is None:
-        if args.memory_merge_m is not None:
-            raise ValueError("--memory-merge-m: only with --memory DECAY (the map memory is off without it)")
+        if given:
+            option = MEMORY_OPTIONS[next(iter(given))]
+            raise ValueError(f"{option}: only with --memory DECAY (the map memory is off without it)")
         return None
-    merge = {} if args.memory_merge_m is None else {"merge_m": args.memory_merge_m}
-    return MapMemoryConfig(decay=args.memory_decay, **merge)
+    return MapMemoryConfig(decay=args.memory_decay, **given)
 
 
 def vehicle_config(args: argparse.Namespace) -> BaseModel:

@@ -15,7 +15,7 @@ from shared.geometry.bev import BevGrid
 from shared.geometry.pose import Pose
 from shared.launch import VehicleSpec, vehicle_command
 from shared.map_elements import MapElement, transform_elements
-from shared.map_memory import MapMemory, MapMemoryConfig, with_memory
+from shared.map_memory import MapMemory, MapMemoryConfig, aligned, with_memory
 from shared.metrics.chamfer_ap import FrameVectors
 from shared.services import vehicle_config
 from shared.training.evaluate import run_evaluation
@@ -63,7 +63,7 @@ def test_ages_count_frames_not_steps_and_a_pitched_pose_keeps_the_ground() -> No
 
 
 def test_what_the_frame_already_predicts_is_not_added_twice() -> None:
-    memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0), BEV)
+    memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0, confirm=0, fuse=0), BEV)
     memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
     near = MapElement("stop_line", stop_line_seen_from(10.0).points + [0.3, 0.0])  # 0.3 m off
     divider = MapElement("divider", stop_line_seen_from(10.0).points)  # same place, other class
@@ -74,6 +74,38 @@ def test_what_the_frame_already_predicts_is_not_added_twice() -> None:
     memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=0.0), BEV)
     memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
     assert len(memory.step(ego_at(10.0), FrameVectors("f1", [near], np.array([0.6])), 1).elements) == 2
+
+
+def test_a_remembered_element_confirms_and_places_the_one_that_matches_it() -> None:
+    memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0, confirm=0.5, fuse=1.0), BEV)
+    memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
+    # drawn the other way round and 0.3 m off: the same line, remembered at 0.8 * 0.5 = 0.4
+    near = MapElement("stop_line", stop_line_seen_from(10.0).points[::-1] + [0.3, 0.0])
+    far = MapElement("stop_line", stop_line_seen_from(10.0).points + [1.5, 0.0])  # past merge_m
+    divider = MapElement("divider", stop_line_seen_from(10.0).points)  # other class: untouched
+    frame = FrameVectors("f1", [near, far, divider], np.array([0.6, 0.6, 0.5]))
+    merged = memory.step(ego_at(10.0), frame, 1)
+    assert len(merged.elements) == 3  # covered by the near one, so nothing is added
+    assert merged.scores.tolist() == pytest.approx([1 - (1 - 0.6) * (1 - 0.5 * 0.4), 0.6, 0.5])
+    # the point mean with weights 0.6 (its own score) and 1.0 * 0.4, point for point: x 0.3 * 0.6
+    fused = merged.elements[0].points
+    np.testing.assert_allclose(fused[:, 0], STOP_LINE_X - 10.0 + 0.3 * 0.6, atol=1e-9)
+    assert fused[0, 1] > fused[-1, 1]  # kept its own direction: aligned, not averaged across
+    np.testing.assert_allclose(fused[[0, -1], 1], [1.0, -1.0], atol=1e-9)
+    np.testing.assert_array_equal(merged.elements[1].points, far.points)
+    np.testing.assert_array_equal(merged.elements[2].points, divider.points)
+    # the defaults: the two scores as independent evidence, 1 - (1 - 0.6)(1 - 0.4)
+    memory = MapMemory(MapMemoryConfig(decay=0.5, merge_m=1.0), BEV)
+    memory.step(ego_at(0.0), FrameVectors("f0", [stop_line_seen_from(0.0)], np.array([0.8])), 0)
+    assert memory.step(ego_at(10.0), frame, 1).scores[0] == pytest.approx(0.76)
+
+
+def test_aligned_reverses_lines_and_rotates_rings() -> None:
+    line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    np.testing.assert_array_equal(aligned(line, line[::-1], closed=False), line)
+    ring = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    shifted = np.roll(ring[::-1], 1, axis=0) + 0.05
+    np.testing.assert_allclose(aligned(ring, shifted, closed=True), ring + 0.05)
 
 
 def test_with_memory_steps_each_drive_in_frame_order_and_keeps_the_file_order() -> None:
@@ -134,9 +166,19 @@ def test_vehicle_command_line_takes_the_memory(capsys: pytest.CaptureFixture[str
     assert vehicle_config(build_parser().parse_args(base)).memory is None
     cfg = vehicle_config(build_parser().parse_args([*base, "--memory", "0.8", "--memory-merge-m", "2"]))
     assert cfg.memory == MapMemoryConfig(decay=0.8, merge_m=2.0)
+    more = [*base, "--memory", "0.8", "--memory-confirm", "0", "--memory-fuse", "0.25"]
+    assert vehicle_config(build_parser().parse_args(more)).memory == MapMemoryConfig(
+        decay=0.8, confirm=0, fuse=0.25
+    )
     assert main([*base, "--memory", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: v2i vehicle: --memory") and "\n" not in err
+    assert main([*base, "--memory", "0.8", "--memory-confirm", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--memory-confirm" in err and "\n" not in err
+    assert main([*base, "--memory-fuse", "0.5"]) == 2  # without --memory the memory is off
+    err = capsys.readouterr().err.strip()
+    assert "--memory-fuse" in err and "only with --memory" in err and "\n" not in err
 
 
 def test_a_scenario_vehicle_passes_its_memory_on(tmp_path: Path) -> None:

@@ -171,7 +171,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(format_table(metrics))
     if memory is not None:
         print(
-            f"with the map memory (decay {memory.decay}, merge {memory.merge_m} m): "
+            f"with the map memory (decay {memory.decay}, merge {memory.merge_m} m, confirm "
+            f"{memory.confirm}, fuse {memory.fuse}): "
             "the drive's earlier predictions included"
         )
     if args.rsu_average > 1 and args.mode == "vi":
