@@ -1,4 +1,4 @@
-"""The map memory's settings, on predictions already made: mAP for every combination asked.
+"""The map memory's settings, on predictions already made: mAP and time for every combination asked.
 
 The memory runs after the network (shared/map_memory.py), so one ``v2i evaluate`` per model
 gives the single-frame predictions and this script replays them through each setting; no
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import time
 from pathlib import Path
 
 from benchmarks.common import record
@@ -30,7 +31,8 @@ def settings_table(
     data: Path, predictions: list[Path], grid: dict[str, list[float]], bev: BevGrid
 ) -> list[dict]:
     """Each combination of ``grid``'s values -> a row: the settings, each predictions file's mAP
-    with them, and their sum (the rows best first; "single" is each file without the memory)."""
+    with them, their sum, and the memory's mean time a frame (the rows best first; "single" is
+    each file without the memory)."""
     ds = V2IDataset(data, split="val")
     samples = [ds[i] for i in range(len(ds))]
     gts = [FrameVectors(s.token, s.gt) for s in samples]
@@ -45,9 +47,15 @@ def settings_table(
     rows = [{"settings": "single", "mAP": [round(evaluate(r, gts)["mAP"], 2) for r in runs]}]
     for values in itertools.product(*grid.values()):
         cfg = MapMemoryConfig(**dict(zip(grid, values, strict=True)))
-        scores = [round(evaluate(with_memory(r, drives, cfg, bev), gts)["mAP"], 2) for r in runs]
-        rows.append({"settings": cfg.model_dump(mode="json"), "mAP": scores})
-        print(f"{scores} {cfg.model_dump(mode='json')}", flush=True)
+        scores, seconds = [], 0.0
+        for frames in runs:
+            start = time.perf_counter()
+            remembered = with_memory(frames, drives, cfg, bev)
+            seconds += time.perf_counter() - start
+            scores.append(round(evaluate(remembered, gts)["mAP"], 2))
+        ms = round(seconds / (len(runs) * max(len(samples), 1)) * 1e3, 2)
+        rows.append({"settings": cfg.model_dump(mode="json"), "mAP": scores, "ms_per_frame": ms})
+        print(f"{scores} {ms} ms a frame {cfg.model_dump(mode='json')}", flush=True)
     for row in rows:
         row["sum"] = round(sum(row["mAP"]), 2)
     return sorted(rows, key=lambda r: -r["sum"])
@@ -70,7 +78,7 @@ def main() -> None:
     rows = settings_table(args.data, args.predictions, grid, load_model(args.checkpoint)[0].ego_grid)
     print("best first (mAP of each predictions file, their sum):")
     for row in rows[:8]:
-        print(f"  {row['mAP']} {row['sum']:.2f}  {row['settings']}")
+        print(f"  {row['mAP']} {row['sum']:.2f}  {row.get('ms_per_frame', '-')} ms  {row['settings']}")
     result = {"data": str(args.data), "predictions": [str(p) for p in args.predictions], "rows": rows}
     print(f"recorded {record(args.record, result)}")
 
