@@ -23,4 +23,7 @@ class RsuConfig(NodeConfig):
         1, ge=1, description="send the mean of the last K messages (shared.rsu_average; 1: each frame's own)"
     )
     stats: Path | None = Field(None, description="write stage timings and counters here at exit")
+    heartbeat_s: float = Field(
+        1.0, gt=0, le=3600, description="period of the status heartbeat, sent whether or not frames flow"
+    )
     seed: int = 0

@@ -70,6 +70,8 @@ class Rsu:
         # per camera frame: handed to the link, lost by its radio model, dropped for its backlog,
         # skipped as unreadable; what the link then published comes from its sender (tally)
         self.counts = {"scheduled": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
+        self.state, self.last_seq = "starting", 0  # what the heartbeat says: see heartbeats()
+        self.beats = 0
 
     def meta_bytes(self) -> bytes:
         cams = [
@@ -145,16 +147,20 @@ class Rsu:
         sender = LinkSender.for_profile(cfg.link, seed=cfg.seed)
         session = open_session(cfg.zenoh_config or deploy_config("rsu"), connect=cfg.connect)
         handles: list = []
+        beating: asyncio.Task | None = None
         try:
             pub = session.declare_publisher(bev_key(cfg.region, self.rsu_id), **block_qos())
             beat = session.declare_publisher(heartbeat_key(cfg.region, self.rsu_id))
             handles.append(serve_queryable(session, meta_key(cfg.region, self.rsu_id), lambda _params: meta))
             handles.append(declare_alive(session, alive_key(cfg.region, self.rsu_id)))
+            beating = asyncio.create_task(self.heartbeats(beat, sender))
             for seq, sample in enumerate(self.samples):
                 capture = sample.roadside[0].view.timestamp_us
                 await clock.sleep_until(capture)
+                self.last_seq = seq
                 if sender.backlog_s() > self.period_s:  # rate control at the source: the link is behind
                     self.counts["dropped_backlog"] += 1
+                    self.state = "backlog"
                     continue
                 try:
                     header, payload = await loop.run_in_executor(
@@ -163,20 +169,21 @@ class Rsu:
                     data = self.message(header, payload)
                 except (DatasetError, ValueError, WireError) as exc:  # a bad frame is skipped, not fatal
                     self.counts["frame_errors"] += 1
+                    self.state = "frame_error"
                     print(f"frame {seq} skipped: {str(exc).splitlines()[0]}", flush=True)
                     continue
                 delivered = await sender.send(data, lambda payload, stamp: pub.put(payload, attachment=stamp))
                 self.counts["scheduled" if delivered is not None else "lost_on_link"] += 1
-                status = HeartbeatHeader(
-                    rsu_id=self.rsu_id,
-                    seq=seq,
-                    ts_us=now_us(),
-                    status="ok",
-                    stats={k: float(v) for k, v in self.tally(sender).items()},
-                )
-                beat.put(encode_message("heartbeat", status))
+                self.state = "ok"
             await sender.drain()
         finally:
+            if beating is not None:
+                beating.cancel()
+                self.state = "stopped"  # the last word: a monitor need not wait out a missed beat
+                try:
+                    self.beat(beat, sender)
+                except zenoh.ZError as exc:  # the session may be what failed; it must not mask that
+                    print(f"last heartbeat not sent: {exc}", flush=True)
             self.stats["link_late_ms"] = [t * 1e3 for t in sender.late_s]
             self.stats["publish_ms"] = [t * 1e3 for t in sender.publish_s]
             await sender.aclose()
@@ -192,6 +199,22 @@ class Rsu:
                 f"backlog, {counts['frame_errors']} unreadable)",
                 flush=True,
             )
+
+    async def heartbeats(self, beat: zenoh.Publisher, sender: LinkSender) -> None:
+        """Every ``heartbeat_s`` from the session's start, frames or not: the RSU's state (starting;
+        ok; frame_error or backlog when its latest frame was skipped), that frame's seq and its
+        counts. A stalled camera or a link that cannot keep up then shows as such, not as silence."""
+        while True:
+            self.beat(beat, sender)
+            await asyncio.sleep(self.cfg.heartbeat_s)
+
+    def beat(self, beat: zenoh.Publisher, sender: LinkSender) -> None:
+        stats = {k: float(v) for k, v in self.tally(sender).items()}
+        status = HeartbeatHeader(
+            rsu_id=self.rsu_id, seq=self.last_seq, ts_us=now_us(), status=self.state, stats=stats
+        )
+        beat.put(encode_message("heartbeat", status))
+        self.beats += 1
 
     @cached_property
     def period_s(self) -> float:
@@ -215,6 +238,7 @@ class Rsu:
             "sequence": self.sequence,
             "frames": len(self.samples),
             "average_frames": self.cfg.average_frames,
+            "heartbeats": self.beats,
             **counts,
         }
         for key in (

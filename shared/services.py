@@ -225,6 +225,12 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
         help="send the mean of the last K messages (shared/rsu_average.py; default 1: each frame's own)",
     )
     rsu.add_argument("--stats", type=Path, help="write stage timings here at exit")
+    rsu.add_argument(
+        "--heartbeat-s",
+        type=float,
+        metavar="S",
+        help="seconds between status heartbeats, sent whether or not frames flow (default 1)",
+    )
     rsu.set_defaults(func=cmd_rsu)
 
     veh = sub.add_parser(

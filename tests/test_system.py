@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from shared.cli import build_parser
 from shared.data.loader import V2IDataset
@@ -20,7 +21,9 @@ from shared.data.synthetic.generate import generate
 from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, read_report
 from shared.metrics.report import rsu_warning
 from shared.services import vehicle_config
-from shared.wire import CodecSpec
+from shared.transport import region_wildcard
+from shared.transport.session import TransportConfigError, deploy_config, open_session
+from shared.wire import CodecSpec, decode_message
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 SEQUENCE = "int000_d000"
@@ -158,6 +161,50 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
     assert all(len(f["vectors"]) > 0 for f in got)
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["memory"]["decay"] == 0.8 and report["scores"] == "rescorer"  # the shipped file's
+
+
+def client_of(endpoint: str, wait_s: float = 30.0) -> zenoh.Session:
+    """A client session of the router at ``endpoint``, once that router process listens."""
+    deadline = time.time() + wait_s
+    while True:
+        try:
+            return open_session(deploy_config("vehicle"), connect=[endpoint])
+        except TransportConfigError:
+            if time.time() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def test_the_rsu_heartbeat_runs_on_a_timer_not_on_its_frames(unseen: Path, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rsu_args = ["--data", unseen, "--checkpoint", CHECKPOINT, "--connect", endpoint, "--sequence", SEQUENCE]
+    rsu_args += ["--heartbeat-s", "0.25", "--stats", tmp_path / "rsu.json"]
+    beats: list = []
+    router = subprocess.Popen(cli("router", "--listen", endpoint), stdout=subprocess.DEVNULL)
+    try:
+        with client_of(endpoint) as session:
+            sub = session.declare_subscriber(
+                region_wildcard("demo", "heartbeat"),
+                lambda s: beats.append(decode_message(s.payload.to_bytes()).header),
+            )
+            start = now_us() + 12_000_000  # loaded in a few seconds, the RSU then waits: still beating
+            rsu = subprocess.run(
+                cli("rsu", *rsu_args, "--start-wall-us", start), capture_output=True, text=True, timeout=90
+            )
+            time.sleep(0.5)  # the last beat's way through the router
+            sub.undeclare()
+    finally:
+        router.kill()
+        router.wait(timeout=10)
+    assert rsu.returncode == 0, rsu.stderr[-2000:]
+    stats = json.loads((tmp_path / "rsu.json").read_text())
+    states = [b.status for b in beats]
+    # beats while it waited for its first frame, then ok as frames go out, and a last word
+    assert states[0] == "starting" and "ok" in states and states[-1] == "stopped", states
+    assert states.count("starting") >= 8, "4 a second while it waits, not one a frame"
+    assert len(beats) == stats["heartbeats"] and stats["published"] == 12
+    assert beats[-1].seq == 11 and beats[-1].stats["published"] == 12.0
+    assert all(b.rsu_id == beats[0].rsu_id for b in beats)
 
 
 def test_vehicle_command_line_maps_to_its_config() -> None:
