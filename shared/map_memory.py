@@ -169,10 +169,11 @@ def aligned(reference: np.ndarray, other: np.ndarray, closed: bool) -> np.ndarra
     """(P, 2) points, (P, 2) points of the same element from another frame, both resampled evenly
     along it -> ``other`` re-ordered point for point onto ``reference``: reversed if that lies
     closer and, for a closed ring, rotated to the best starting point as well."""
-    orders = [other, other[::-1]]
-    if closed:
-        orders = [np.roll(o, k, axis=0) for o in orders for k in range(len(other))]
-    errors = [np.linalg.norm(o - reference, axis=1).mean() for o in orders]
+    n = len(other)
+    starts = np.arange(n) if closed else np.zeros(1, dtype=int)
+    index = (starts[:, None] + np.arange(n)[None, :]) % n  # (S, P): each starting point's order
+    orders = np.concatenate([other[index], other[::-1][index]])  # (2 S, P, 2)
+    errors = np.linalg.norm(orders - reference, axis=2).mean(axis=1)
     return orders[int(np.argmin(errors))]
 
 
