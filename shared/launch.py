@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset
@@ -50,6 +50,7 @@ class RsuSpec(NodeSpec):
     link: LinkName = "ideal"
     codec: CodecSpec = CodecSpec()
     average_frames: int = Field(1, ge=1, description="v2i rsu --average-frames")
+    heartbeat_s: float = Field(1.0, gt=0, le=3600, description="v2i rsu --heartbeat-s")
 
 
 class VehicleSpec(NodeSpec):
@@ -61,6 +62,16 @@ class VehicleSpec(NodeSpec):
     memory: float | None = Field(
         None, gt=0, lt=1, description="the map memory's decay (v2i vehicle --memory)"
     )
+    memory_confirm: float | None = Field(None, ge=0, le=1, description="v2i vehicle --memory-confirm")
+    memory_fuse: float | None = Field(None, ge=0, description="v2i vehicle --memory-fuse")
+
+    @model_validator(mode="after")
+    def memory_settings_need_the_memory(self) -> VehicleSpec:
+        if self.memory is None and (self.memory_confirm is not None or self.memory_fuse is not None):
+            raise ValueError(
+                "memory_confirm and memory_fuse: only with memory (its decay); it is off without"
+            )
+        return self
 
 
 class Scenario(Strict):
@@ -127,6 +138,8 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
         *codec_options(r.codec),
         "--average-frames",
         r.average_frames,
+        "--heartbeat-s",
+        r.heartbeat_s,
         *r.compute_options(),
         "--stats",
         stats,
@@ -140,6 +153,9 @@ def vehicle_command(v: VehicleSpec, common: list[object], out: Path) -> list[str
         flags.append("--no-rsu")
     if v.memory is not None:
         flags += ["--memory", v.memory]
+    for flag, value in (("--memory-confirm", v.memory_confirm), ("--memory-fuse", v.memory_fuse)):
+        if value is not None:
+            flags += [flag, value]
     return cli("vehicle", *common, "--sequence", v.sequence, *flags, *v.compute_options(), "--out", out)
 
 

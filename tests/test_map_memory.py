@@ -189,3 +189,9 @@ def test_a_scenario_vehicle_passes_its_memory_on(tmp_path: Path) -> None:
     assert vehicle_config(build_parser().parse_args(argv[3:])).memory is None
     with pytest.raises(ValidationError, match="memory"):  # refused at the scenario, not in the vehicle
         VehicleSpec(sequence="s", memory=1.5)
+    spec = VehicleSpec(sequence="s", memory=0.8, memory_confirm=0.0, memory_fuse=0.25)
+    argv = vehicle_command(spec, common, tmp_path / "vehicle")
+    expected = MapMemoryConfig(decay=0.8, confirm=0.0, fuse=0.25)
+    assert vehicle_config(build_parser().parse_args(argv[3:])).memory == expected
+    with pytest.raises(ValidationError, match="only with memory"):
+        VehicleSpec(sequence="s", memory_fuse=0.5)
