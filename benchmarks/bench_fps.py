@@ -132,17 +132,24 @@ def refiner_ms(
 ) -> dict:
     """The refiner on one frame's kept elements: the file's best ``refiner.top_k`` (as the vehicle
     runs it) and all of them, timed in alternating rounds so that both see the same minutes."""
-    top_k = model.cfg.refiner.top_k
     fns = {
         "as_shipped": lambda: model.refined(maps, *camera),
         "all_elements": lambda: model.refined(maps, *camera, top_k=0),
     }
+    out = alternating_ms(fns, device, iters, rounds=3)
+    return {**out, "top_k": model.cfg.refiner.top_k, "elements": len(maps[0])}
+
+
+def alternating_ms(
+    fns: dict[str, Callable[[], object]], device: torch.device, iters: int, rounds: int
+) -> dict[str, float]:
+    """Median ms of each function, timed in ``rounds`` alternating rounds of ``iters`` calls, so
+    that all of them see the same minutes of a noisy machine."""
     times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(3):
+    for _ in range(rounds):
         for key, fn in fns.items():
             times[key] += timed(fn, device, iters)
-    out = {k: round(statistics.median(v) * 1e3, 2) for k, v in times.items()}
-    return {**out, "top_k": top_k, "elements": len(maps[0])}
+    return {k: round(statistics.median(v) * 1e3, 2) for k, v in times.items()}
 
 
 def vehicle_outputs(model: V2IHD, x: dict, msg: torch.Tensor) -> list[dict]:
@@ -159,12 +166,7 @@ def scoring_ms(
         "as_shipped": lambda: model.vector_maps(outputs, heard),
         "line_evidence": lambda: model.vector_maps(outputs, heard, power),
     }
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(5):
-        for key, fn in fns.items():
-            times[key] += timed(fn, device, iters)
-    out = {k: round(statistics.median(v) * 1e3, 2) for k, v in times.items()}
-    return {**out, "rescorer": model.rescorer is not None}
+    return {**alternating_ms(fns, device, iters, rounds=5), "rescorer": model.rescorer is not None}
 
 
 def main() -> None:

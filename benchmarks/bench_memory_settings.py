@@ -24,7 +24,7 @@ from shared.geometry.bev import BevGrid
 from shared.map_memory import MapMemoryConfig, with_memory
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.score import load_frames
-from shared.training.checkpoint import load_model
+from shared.training.checkpoint import config_of, read
 
 
 def settings_table(
@@ -75,7 +75,8 @@ def main() -> None:
     parser.add_argument("--record", default="memory-settings")
     args = parser.parse_args()
     grid = {"decay": args.decay, "merge_m": args.merge_m, "confirm": args.confirm, "fuse": args.fuse}
-    rows = settings_table(args.data, args.predictions, grid, load_model(args.checkpoint)[0].ego_grid)
+    bev = config_of(args.checkpoint, read(args.checkpoint)).ego_bev.to_grid()  # no network needed
+    rows = settings_table(args.data, args.predictions, grid, bev)
     print("best first (mAP of each predictions file, their sum):")
     for row in rows[:8]:
         print(f"  {row['mAP']} {row['sum']:.2f}  {row.get('ms_per_frame', '-')} ms  {row['settings']}")

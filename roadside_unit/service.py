@@ -181,7 +181,7 @@ class Rsu:
                 beating.cancel()
                 self.state = "stopped"  # the last word: a monitor need not wait out a missed beat
                 try:
-                    self.beat(beat, sender)
+                    self.send_heartbeat(beat, sender)
                 except zenoh.ZError as exc:  # the session may be what failed; it must not mask that
                     print(f"last heartbeat not sent: {exc}", flush=True)
             self.stats["link_late_ms"] = [t * 1e3 for t in sender.late_s]
@@ -205,10 +205,10 @@ class Rsu:
         ok; frame_error or backlog when its latest frame was skipped), that frame's seq and its
         counts. A stalled camera or a link that cannot keep up then shows as such, not as silence."""
         while True:
-            self.beat(beat, sender)
+            self.send_heartbeat(beat, sender)
             await asyncio.sleep(self.cfg.heartbeat_s)
 
-    def beat(self, beat: zenoh.Publisher, sender: LinkSender) -> None:
+    def send_heartbeat(self, beat: zenoh.Publisher, sender: LinkSender) -> None:
         stats = {k: float(v) for k, v in self.tally(sender).items()}
         status = HeartbeatHeader(
             rsu_id=self.rsu_id, seq=self.last_seq, ts_us=now_us(), status=self.state, stats=stats

@@ -6,6 +6,7 @@ import argparse
 import math
 import shlex
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -195,27 +196,34 @@ def cmd_average(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_rescore(args: argparse.Namespace) -> int:
-    from shared.training.rescore import rescore_checkpoint
-
-    command = this_command()
+def fit_part(fit: Callable[..., dict], args: argparse.Namespace, **settings: object) -> dict | int:
+    """``rescore_checkpoint`` or ``refine_checkpoint`` with the options ``add_fitting_arguments``
+    gave and the part's own ``settings`` -> what the fit recorded, or the exit code of its one-line
+    error."""
     try:
-        fitted = rescore_checkpoint(
+        return fit(
             args.checkpoint,
             args.data,
             args.out,
-            command,
-            hidden=args.hidden,
+            this_command(),
             steps=args.steps,
             stride=args.every,
             precision=args.precision,
-            network_features=args.network_features,
             device=args.device,
+            **settings,
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
     except OSError as exc:
         return fail(f"--out {args.out}: cannot write ({exc.strerror or exc})")
+
+
+def cmd_rescore(args: argparse.Namespace) -> int:
+    from shared.training.rescore import rescore_checkpoint
+
+    fitted = fit_part(rescore_checkpoint, args, hidden=args.hidden, network_features=args.network_features)
+    if isinstance(fitted, int):
+        return fitted
     print(
         f"wrote {args.out}: rescorer fitted on {fitted['pairs']} pairs ({', '.join(fitted['modes'])}), "
         f"BCE {fitted['bce']}, true-positive rates {fitted['positive_rate']}"
@@ -233,22 +241,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
         )
     except ValidationError as exc:
         return fail(validation_message(exc, "v2i refine", REFINER_OPTIONS))
-    try:
-        fitted = refine_checkpoint(
-            args.checkpoint,
-            args.data,
-            args.out,
-            this_command(),
-            settings,
-            steps=args.steps,
-            stride=args.every,
-            precision=args.precision,
-            device=args.device,
-        )
-    except (DatasetError, CheckpointError, ValueError) as exc:
-        return fail(str(exc))
-    except OSError as exc:
-        return fail(f"--out {args.out}: cannot write ({exc.strerror or exc})")
+    fitted = fit_part(refine_checkpoint, args, settings=settings)
+    if isinstance(fitted, int):
+        return fitted
     error = fitted["offset_error_m"]
     print(
         f"wrote {args.out}: refiner fitted on {fitted['elements']} elements ({', '.join(fitted['modes'])}), "
