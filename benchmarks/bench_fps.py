@@ -95,10 +95,11 @@ def bench(
 
         heard, alone = torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)
         camera = (x["front"], x["front_intrinsics"], x["cam_from_ego"])
+        tiles = model.ground_tiles({**x, "rsu_present": heard})  # rendered by the RSU: not timed here
 
         def vehicle() -> None:  # as the vehicle runs: placed by the refiner, where one is fitted
             outputs = model(*camera, msg, x["grid_from_ego"])
-            model.refined(model.vector_maps(outputs, heard), *camera)
+            model.refined(model.vector_maps(outputs, heard), *camera, tiles=tiles)
 
         def vehicle_only() -> None:
             model.refined(model.vector_maps(model(*camera), alone), *camera)
@@ -123,18 +124,24 @@ def bench(
         result["scoring_ms"] = scoring_ms(model, vehicle_outputs(model, x, msg), heard, device, iters)
         if model.refiner is not None:
             maps = model.vector_maps(vehicle_outputs(model, x, msg), heard)
-            result["refiner_ms"] = refiner_ms(model, maps, camera, device, iters)
+            result["refiner_ms"] = refiner_ms(model, maps, camera, tiles, device, iters)
     return result
 
 
 def refiner_ms(
-    model: V2IHD, maps: list, camera: tuple[torch.Tensor, ...], device: torch.device, iters: int
+    model: V2IHD,
+    maps: list,
+    camera: tuple[torch.Tensor, ...],
+    tiles: list | None,
+    device: torch.device,
+    iters: int,
 ) -> dict:
-    """The refiner on one frame's kept elements: the file's best ``refiner.top_k`` (as the vehicle
-    runs it) and all of them, timed in alternating rounds so that both see the same minutes."""
+    """The refiner on one frame's kept elements (reading the RSU's ground tile where it was
+    fitted to): the file's best ``refiner.top_k`` (as the vehicle runs it) and all of them, timed
+    in alternating rounds so that both see the same minutes."""
     fns = {
-        "as_shipped": lambda: model.refined(maps, *camera),
-        "all_elements": lambda: model.refined(maps, *camera, top_k=0),
+        "as_shipped": lambda: model.refined(maps, *camera, tiles=tiles),
+        "all_elements": lambda: model.refined(maps, *camera, top_k=0, tiles=tiles),
     }
     out = alternating_ms(fns, device, iters, rounds=3)
     return {**out, "top_k": model.cfg.refiner.top_k, "elements": len(maps[0])}

@@ -26,4 +26,10 @@ class RsuConfig(NodeConfig):
     heartbeat_s: float = Field(
         1.0, gt=0, le=3600, description="period of the status heartbeat, sent whether or not frames flow"
     )
+    tile_every_s: float = Field(
+        1.0, ge=0, le=3600, description="seconds between ground tiles (shared/model/ground_tile.py); 0: none"
+    )
+    tile_m: float | None = Field(
+        None, gt=0, le=5, description="tile cells, metres (default: what the checkpoint's refiner reads)"
+    )
     seed: int = 0

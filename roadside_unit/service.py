@@ -1,5 +1,6 @@
 """`v2i rsu`: replay one intersection's roadside cameras, run the roadside half of the model,
-encode and publish BEV messages over Zenoh through an emulated radio link.
+encode and publish BEV messages over Zenoh through an emulated radio link; every
+``tile_every_s`` also its ground tile (shared/model/ground_tile.py), through the same link.
 
 The loop runs on asyncio (uvloop); the network and the codec run off the loop in one worker
 thread, so the Zenoh callbacks (meta queries) are never blocked by inference.
@@ -23,12 +24,13 @@ from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.metrics.report import percentiles
+from shared.model.ground_tile import TileRenderer, tile_grid
 from shared.model.inputs import rsu_inputs
 from shared.node import load_node
 from shared.rsu_average import RsuAverage
 from shared.training.checkpoint import require_rsu_half
 from shared.transport.bridge import declare_alive, serve_queryable
-from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key
+from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key, tile_key
 from shared.transport.link import LinkSender
 from shared.transport.session import deploy_config, open_session
 from shared.wire import (
@@ -38,9 +40,11 @@ from shared.wire import (
     HeartbeatHeader,
     MetaHeader,
     PoseSpec,
+    TileHeader,
     WireError,
     encode_message,
     encode_tensor,
+    encode_tile,
 )
 
 
@@ -64,6 +68,8 @@ class Rsu:
             "handover_ms": [],  # encoded (worker thread) -> handed to the link (loop)
             "link_late_ms": [],  # emulated departure (end of serialization) -> publish started
             "publish_ms": [],  # the Zenoh put
+            "tile_ms": [],  # rendering the ground tile and its PNG
+            "tile_bytes": [],
         }
         self.encoded_us = 0
         self.average = RsuAverage(cfg.average_frames)  # K = 1: each frame's own message
@@ -72,6 +78,13 @@ class Rsu:
         self.counts = {"scheduled": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
         self.state, self.last_seq = "starting", 0  # what the heartbeat says: see heartbeats()
         self.beats = 0
+        # the ground tile: its cells (None: no tiles), its renderer, when the last one was captured
+        tile_m = cfg.tile_m or self.model.cfg.refiner.rsu_tile_m
+        rsu_grid = self.model.cfg.rsu_bev.to_grid()
+        self.tile_grid = tile_grid(rsu_grid, tile_m) if tile_m > 0 and cfg.tile_every_s > 0 else None
+        self.renderer: TileRenderer | None = None
+        self.last_tile_us: int | None = None
+        self.tiles = {"tiles_scheduled": 0, "tiles_lost_on_link": 0, "tile_errors": 0}
 
     def meta_bytes(self) -> bytes:
         cams = [
@@ -96,8 +109,11 @@ class Rsu:
         )
         return encode_message("meta", header)
 
-    def encode_frame(self, sample: Sample, seq: int, capture_wall_us: int) -> tuple[BevHeader, bytes]:
-        """Cameras -> model -> codec -> (header without its send time, payload); worker thread."""
+    def encode_frame(
+        self, sample: Sample, seq: int, capture_wall_us: int
+    ) -> tuple[BevHeader, bytes, dict[str, torch.Tensor]]:
+        """Cameras -> model -> codec -> (header without its send time, payload, the cameras'
+        inputs, which the ground tile is rendered from); worker thread."""
         t0 = time.perf_counter()
         views = [r.view for r in sample.roadside]
         images = [self.ds.load_image(v) for v in views]
@@ -127,7 +143,56 @@ class Rsu:
             stages_ms=stages,
         )
         self.encoded_us = now_us()
-        return header, payload
+        return header, payload, x
+
+    def tile_due(self, capture_wall_us: int) -> bool:
+        every_us = self.cfg.tile_every_s * 1e6
+        last = self.last_tile_us
+        return self.tile_grid is not None and (last is None or capture_wall_us - last >= every_us)
+
+    def encode_tile(self, x: dict[str, torch.Tensor], seq: int, capture_wall_us: int) -> bytes:
+        """The cameras' inputs (``rsu_inputs``) -> one ``tile`` message; worker thread. The
+        renderer is built once, and again only if the calibration changes."""
+        assert self.tile_grid is not None
+        start = time.perf_counter()
+        calibration = (x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
+        if self.renderer is None or not self.renderer.matches(*calibration):
+            self.renderer = TileRenderer(*calibration, self.tile_grid, self.model.cfg.rsu_input_size)
+        payload = encode_tile(self.renderer(x["rsu_images"]).numpy())
+        header = TileHeader(
+            rsu_id=self.rsu_id,
+            seq=seq,
+            capture_ts_us=capture_wall_us,
+            grid=GridSpec.of(self.tile_grid),
+            world_from_grid=self.world_from_grid,
+        )
+        data = encode_message("tile", header, payload)
+        self.stats["tile_ms"].append(round((time.perf_counter() - start) * 1e3, 3))
+        self.stats["tile_bytes"].append(len(data))
+        return data
+
+    async def send_tile(
+        self,
+        sender: LinkSender,
+        publisher: zenoh.Publisher,
+        worker: ThreadPoolExecutor,
+        x: dict[str, torch.Tensor],
+        frame: BevHeader,
+    ) -> None:
+        """The tile of the frame ``x`` and ``frame`` describe, through the same radio link as the
+        BEV messages: the tile takes its share of it."""
+        self.last_tile_us = frame.capture_ts_us
+        loop = asyncio.get_running_loop()
+        try:
+            data = await loop.run_in_executor(worker, self.encode_tile, x, frame.seq, frame.capture_ts_us)
+        except WireError as exc:
+            self.tiles["tile_errors"] += 1
+            print(f"tile of frame {frame.seq} not sent: {exc}", flush=True)
+            return
+        delivered = await sender.send(
+            data, lambda payload, stamp: publisher.put(payload, attachment=stamp), tag="tile"
+        )
+        self.tiles["tiles_scheduled" if delivered is not None else "tiles_lost_on_link"] += 1
 
     def message(self, header: BevHeader, payload: bytes) -> bytes:
         """The envelope, stamped now: the link stage the vehicle measures (recv - send) then
@@ -151,6 +216,7 @@ class Rsu:
         try:
             pub = session.declare_publisher(bev_key(cfg.region, self.rsu_id), **block_qos())
             beat = session.declare_publisher(heartbeat_key(cfg.region, self.rsu_id))
+            tiles = session.declare_publisher(tile_key(cfg.region, self.rsu_id), **block_qos())
             handles.append(serve_queryable(session, meta_key(cfg.region, self.rsu_id), lambda _params: meta))
             handles.append(declare_alive(session, alive_key(cfg.region, self.rsu_id)))
             beating = asyncio.create_task(self.heartbeats(beat, sender))
@@ -163,7 +229,7 @@ class Rsu:
                     self.state = "backlog"
                     continue
                 try:
-                    header, payload = await loop.run_in_executor(
+                    header, payload, x = await loop.run_in_executor(
                         worker, self.encode_frame, sample, seq, clock.wall_us(capture)
                     )
                     data = self.message(header, payload)
@@ -175,6 +241,8 @@ class Rsu:
                 delivered = await sender.send(data, lambda payload, stamp: pub.put(payload, attachment=stamp))
                 self.counts["scheduled" if delivered is not None else "lost_on_link"] += 1
                 self.state = "ok"
+                if self.tile_due(header.capture_ts_us):  # after the frame's BEV: it never waits for a tile
+                    await self.send_tile(sender, tiles, worker, x, header)
             await sender.drain()
         finally:
             if beating is not None:
@@ -226,8 +294,9 @@ class Rsu:
     def tally(self, sender: LinkSender) -> dict[str, int]:
         """The frame counts, and what became of the scheduled ones: published (the Zenoh put
         returned), publish_errors (it raised), unsent (still queued, or discarded at a stop)."""
-        done = {"published": sender.published, "publish_errors": sender.publish_errors}
-        return {**self.counts, **done, "unsent": self.counts["scheduled"] - sum(done.values())}
+        done = {"published": sender.published_by["bev"], "publish_errors": sender.errors_by["bev"]}
+        tiles = {"tiles_published": sender.published_by["tile"], **self.tiles}
+        return {**self.counts, **done, "unsent": self.counts["scheduled"] - sum(done.values()), **tiles}
 
     def write_stats(self, counts: dict[str, int]) -> None:
         """The run's counts (``tally``) and stage timings, to ``cfg.stats`` if asked for."""
@@ -249,6 +318,8 @@ class Rsu:
             "handover_ms",
             "link_late_ms",
             "publish_ms",
+            "tile_ms",
+            "tile_bytes",
         ):
             summary[key] = percentiles(list(self.stats[key]))
         write_json_atomic(self.cfg.stats, summary, indent=2)

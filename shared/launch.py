@@ -51,6 +51,7 @@ class RsuSpec(NodeSpec):
     codec: CodecSpec = CodecSpec()
     average_frames: int = Field(1, ge=1, description="v2i rsu --average-frames")
     heartbeat_s: float = Field(1.0, gt=0, le=3600, description="v2i rsu --heartbeat-s")
+    tile_every_s: float = Field(1.0, ge=0, le=3600, description="v2i rsu --tile-every-s (0: no ground tiles)")
 
 
 class VehicleSpec(NodeSpec):
@@ -140,6 +141,8 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
         r.average_frames,
         "--heartbeat-s",
         r.heartbeat_s,
+        "--tile-every-s",
+        r.tile_every_s,
         *r.compute_options(),
         "--stats",
         stats,

@@ -231,6 +231,19 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="seconds between status heartbeats, sent whether or not frames flow (default 1)",
     )
+    rsu.add_argument(
+        "--tile-every-s",
+        type=float,
+        metavar="S",
+        help="seconds between ground tiles, the cameras' view of the road the vehicle's refiner reads, "
+        "sent through the same link (default 1; 0: none)",
+    )
+    rsu.add_argument(
+        "--tile-m",
+        type=float,
+        metavar="M",
+        help="the tile's cells in metres (default: what the checkpoint's refiner reads; none if none)",
+    )
     rsu.set_defaults(func=cmd_rsu)
 
     veh = sub.add_parser(
@@ -240,6 +253,12 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     veh.add_argument("--sync", choices=["sync", "async"], default="sync")
     veh.add_argument("--deadline-ms", type=float, default=300.0)
     veh.add_argument("--staleness-ms", type=float, default=600.0)
+    veh.add_argument(
+        "--tile-max-age-s",
+        type=float,
+        metavar="S",
+        help="read RSU ground tiles up to this old, where the refiner reads them (default 10)",
+    )
     veh.add_argument("--no-rsu", action="store_true", help="vehicle-only")
     add_memory_options(veh)
     veh.add_argument(

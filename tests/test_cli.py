@@ -154,7 +154,7 @@ def test_precision_option_reaches_the_services_model(small_dataset: Path) -> Non
         RsuSpec(sequence="s", threads=2, precision="bf16"),
         VehicleSpec(sequence="s", precision="bf16"),
         RsuSpec(sequence="s"),
-        RsuSpec(sequence="s", average_frames=4, heartbeat_s=0.5),
+        RsuSpec(sequence="s", average_frames=4, heartbeat_s=0.5, tile_every_s=0),
     ],
 )
 def test_a_scenarios_threads_and_precision_reach_the_node_config(
@@ -171,6 +171,7 @@ def test_a_scenarios_threads_and_precision_reach_the_node_config(
     assert (cfg.threads, cfg.precision) == (spec.threads or 1, spec.precision or "fp32")
     if isinstance(spec, RsuSpec):
         assert (cfg.average_frames, cfg.heartbeat_s) == (spec.average_frames, spec.heartbeat_s)
+        assert cfg.tile_every_s == spec.tile_every_s
 
 
 def test_train_precision_flag_reaches_the_run_and_the_run_is_kept(

@@ -84,6 +84,12 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     said = f"{rsu['published']} of 12 frames published ({rsu['lost_on_link']} lost on the link"
     assert said in (tmp_path / "rsu0.log").read_text()  # the RSU's own last word
     assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0
+    # the shipped refiner reads the RSU's ground tile: one a second went through the same link,
+    # and every frame after the first tile's arrival read it; the vehicle-only run reads none
+    assert rsu["tiles_published"] >= 1 and rsu["tiles_scheduled"] == rsu["tiles_published"]
+    assert rsu["tile_bytes"]["p50"] > 5000 and rsu["tile_errors"] == 0
+    tiles = vi["tiles"]
+    assert tiles["rejected"] == {} and tiles["used"] >= 8 and tiles["bytes"] > 5000 and v["tiles"] is None
     assert frames(tmp_path / "vehicle0" / "frames.jsonl")[0]["rsu"] is not None, "the first frame fused"
     assert vi["bandwidth"]["bytes_per_message"] > 1000
     assert vi["accuracy"]["mAP"] > v["accuracy"]["mAP"], (vi["accuracy"]["mAP"], v["accuracy"]["mAP"])

@@ -19,7 +19,7 @@ import numpy as np
 from shared.transport.bridge import LatestSlot, Received
 from shared.transport.keys import rsu_of_key
 from shared.transport.link_arrival import LinkStamp
-from shared.wire import BevHeader, GridSpec, WireError, decode_message, decode_tensor
+from shared.wire import BevHeader, Decoded, GridSpec, WireError, decode_message, decode_tensor
 
 HISTORY = 8  # frames kept per RSU
 
@@ -94,13 +94,8 @@ class RsuFeed:
     def decode(self, item: Received) -> RsuFrame | None:
         start = time.perf_counter()
         try:
-            msg = decode_message(item.payload)
-            if msg.type != "bev":
-                raise WireError("bad_type", f"expected a bev message, got {msg.type}")
+            msg = decoded_from_rsu(item, "bev")
             header: BevHeader = msg.header  # type: ignore[assignment]
-            _, key_rsu, _ = rsu_of_key(item.key)
-            if key_rsu != header.rsu_id:
-                raise WireError("bad_header", f"rsu_id {header.rsu_id} published on {item.key}")
             if header.shape != self.expected_shape or header.grid != self.expected_grid:
                 raise WireError(
                     "bad_shape", f"tensor {header.shape} on {header.grid} is not what the model fuses"
@@ -181,6 +176,19 @@ class RsuFeed:
     def stale_count(self) -> int:
         """Accepted messages that were never fused (too old or superseded), plus overwritten ones."""
         return len(self.accepted - self.used) + self.slot.dropped_stale
+
+
+def decoded_from_rsu(item: Received, kind: str) -> Decoded:
+    """A received sample -> its message, which must be of ``kind`` and name the RSU whose key it
+    came on; raises WireError, or ValueError for a key that is not a V2I key."""
+    msg = decode_message(item.payload)
+    if msg.type != kind:
+        raise WireError("bad_type", f"expected a {kind} message, got {msg.type}")
+    _, key_rsu, _ = rsu_of_key(item.key)
+    rsu_id = msg.header.rsu_id  # type: ignore[union-attr]
+    if key_rsu != rsu_id:
+        raise WireError("bad_header", f"rsu_id {rsu_id} published on {item.key}")
+    return msg
 
 
 def in_range(header: BevHeader, ego_xy: np.ndarray) -> bool:

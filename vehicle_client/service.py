@@ -15,6 +15,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 import uvloop
+import zenoh
 
 from shared.data.format import DatasetError
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
@@ -23,6 +24,7 @@ from shared.io import write_json_atomic
 from shared.map_memory import MapMemory
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.report import build_report, format_report, rsu_warning
+from shared.model.ground_tile import TileView
 from shared.model.inputs import front_inputs
 from shared.node import load_node
 from shared.training.checkpoint import require_rsu_half
@@ -34,6 +36,7 @@ from shared.wire import GridSpec
 from vehicle_client.config import VehicleConfig
 from vehicle_client.outputs import MapWriter
 from vehicle_client.rsu_feed import RsuFeed, RsuFrame
+from vehicle_client.tile_feed import TileFeed
 
 
 def with_remembered(memory: MapMemory, sample: Sample, items: list) -> list:
@@ -58,6 +61,7 @@ class Vehicle:
         self.preds: list[FrameVectors] = []
         self.gts: list[FrameVectors] = []
         self.frame_errors = 0  # frames skipped: their camera image is missing or unreadable
+        self.tiles: TileFeed | None = None  # the RSU ground tiles, if the refiner reads them (run)
 
     def encode_front(self, sample: Sample) -> tuple[torch.Tensor, dict, float]:
         """Front camera -> ego BEV (1, C, He, We), the camera's inputs (``front_inputs``, which the
@@ -71,10 +75,11 @@ class Vehicle:
         return ego, x, (time.perf_counter() - start) * 1e3
 
     def decode(
-        self, sample: Sample, ego: torch.Tensor, front: dict, rsu: RsuFrame | None
+        self, sample: Sample, ego: torch.Tensor, front: dict, rsu: RsuFrame | None, tile: TileView | None
     ) -> tuple[list, float]:
         """Ego BEV (+ RSU message) -> fused BEV -> top-k map elements, placed by the network's
-        refiner if it has one, and the ms; worker thread."""
+        refiner if it has one (reading the RSU's ground tile too, if given), and the ms; worker
+        thread."""
         start = time.perf_counter()
         with torch.no_grad():
             if rsu is None:
@@ -88,7 +93,7 @@ class Vehicle:
                 outputs = self.model.decode_map(ego, message, grid_from_ego[None])
             items = self.model.vector_maps(outputs, torch.tensor([rsu is not None]))
             camera = (front[k][None] for k in ("front", "front_intrinsics", "cam_from_ego"))
-            items = self.model.refined(items, *camera)[0]
+            items = self.model.refined(items, *camera, tiles=[tile])[0]
         return items, (time.perf_counter() - start) * 1e3
 
     async def run(self) -> dict:
@@ -99,13 +104,16 @@ class Vehicle:
         mcfg = self.model.cfg
         rsu_grid = mcfg.rsu_bev.to_grid()
         feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
+        tile_slot: LatestSlot[Received] = LatestSlot(loop)
+        if cfg.use_rsu and self.model.reads_tiles:
+            self.tiles = TileFeed(tile_slot, GridSpec.of(self.model.tile_grid()), cfg.tile_max_age_s)
         # a vehicle-only run (the baseline) has nothing to receive: it needs no router
         session = (
             open_session(cfg.zenoh_config or deploy_config("vehicle"), connect=cfg.connect)
             if cfg.use_rsu
             else None
         )
-        subscriber, alive, writer = None, None, None
+        subscriber, tile_subscriber, alive, writer = None, None, None, None
         # the emulated radio link's receiving end; a vehicle-only run has no link to emulate
         hold = ArrivalHold() if cfg.link_stamps and cfg.use_rsu else None
         run_start = time.perf_counter()
@@ -113,14 +121,18 @@ class Vehicle:
             # opened once the session is: a vehicle that cannot connect leaves the last run's map
             writer = MapWriter(cfg.out, cfg.show_score)
             if cfg.use_rsu:
-                subscriber = subscribe_latest(
-                    session,
-                    region_wildcard(cfg.region, "bev"),
-                    loop,
-                    slot,
-                    key_fn=lambda item: rsu_of_key(item.key)[1],
-                    hold=hold,
-                )
+
+                def subscribe(what: str, into: LatestSlot[Received]) -> zenoh.Subscriber:
+                    """Every RSU's ``what`` of the region, one slot entry per RSU, through the one
+                    hold: the link delivers BEV messages and tiles in one order."""
+                    key = region_wildcard(cfg.region, what)
+                    return subscribe_latest(
+                        session, key, loop, into, key_fn=lambda item: rsu_of_key(item.key)[1], hold=hold
+                    )
+
+                subscriber = subscribe("bev", slot)
+                if self.tiles is not None:
+                    tile_subscriber = subscribe("tile", tile_slot)
                 alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
             if alive is not None:
                 # the tokens of RSUs already up arrive a few ms after the watcher is declared:
@@ -138,8 +150,9 @@ class Vehicle:
                     self.gts.append(FrameVectors(sample.token, sample.gt))  # scored as all missed
                     print(f"frame {sample.token} skipped: {str(exc).splitlines()[0]}", flush=True)
         finally:
-            if subscriber is not None:
-                subscriber.undeclare()
+            for sub in (subscriber, tile_subscriber):
+                if sub is not None:
+                    sub.undeclare()
             if alive is not None:
                 alive.close()
             if session is not None:
@@ -179,7 +192,11 @@ class Vehicle:
             rsu, stale = feed.best(ego_us, cfg.staleness_ms, window, ego_xy, live)
         waited_ms = (now_us() - start) / 1e3
         ego, front, encode_ms = await encoding
-        items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, front, rsu)
+        tile = None
+        if self.tiles is not None:
+            fused = rsu.header.rsu_id if rsu is not None else None
+            tile = self.tiles.view(ego_us, sample.ego_pose, fused)
+        items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, front, rsu, tile)
         if self.memory is not None:  # in the worker too: chamfer distances, not loop work
             begin = time.perf_counter()
             items = await loop.run_in_executor(worker, with_remembered, self.memory, sample, items)
@@ -219,6 +236,8 @@ class Vehicle:
         report["memory"] = self.cfg.memory.model_dump(mode="json") if self.cfg.memory is not None else None
         if hold is not None:
             report["link_emulation"].update(hold.counts())
+        # the RSU ground tiles the refiner read (None: it reads none, or a vehicle-only run)
+        report["tiles"] = self.tiles.counts() if self.tiles is not None else None
         write_json_atomic(self.cfg.report or self.cfg.out / "report.json", report, indent=2)
         return report
 

@@ -99,11 +99,23 @@ def format_report(report: dict) -> str:
         f"feature age ms  p50 {report['feature_age_ms']['p50']:.1f}   "
         f"p99 {report['feature_age_ms']['p99']:.1f}",
         *link_emulation_lines(report.get("link_emulation")),
+        *tile_lines(report.get("tiles")),
         format_table(report["accuracy"]),
     ]
     if report.get("warning"):
         lines.append(f"warning: {report['warning']}")
     return "\n".join(lines)
+
+
+def tile_lines(tiles: dict | None) -> list[str]:
+    """The RSU ground tiles, when the vehicle's refiner reads them."""
+    if tiles is None:
+        return []
+    rejected, kb = tiles["rejected"], tiles["bytes"] / 1e3
+    return [
+        f"ground tiles  received {tiles['received']} ({kb:.0f} KB)  read in {tiles['used']} frames  "
+        f"rejected {sum(rejected.values())} {rejected or ''}"
+    ]
 
 
 def link_emulation_lines(emulation: dict | None) -> list[str]:

@@ -95,6 +95,9 @@ class RefinerConfig(Strict):
     # and false positives, whose placement moved the mAP by 0.06 or less on three val sets, and the
     # refiner's cost grows with the elements it moves (docs/RESULTS.md, stage 18)
     top_k: int = Field(10, ge=0, description="refine a frame's best this many elements (0: all of them)")
+    rsu_tile_m: float = Field(
+        0.0, ge=0, description="cells of the RSU ground tile the refiner also reads (0: the front image only)"
+    )
 
 
 class OneToManyConfig(Strict):

@@ -8,8 +8,10 @@ placement finer than the BEV holds. This small CNN, fitted after training on the
 predictions for samples it was not trained on (``v2i refine``), looks at the front image along
 each element: at each of P points spread along it, T pixels sampled on the ground along the
 element's normal (``strip_points``), and predicts where on that strip the marking lies (a softmax
-over the T offsets, read out as its expectation). Points the camera does not see keep the
-network's placement. The scores are not changed.
+over the T offsets, read out as its expectation). A refiner fitted with ``rsu_tile`` also reads
+the same strips from the RSU's ground tile (shared/model/ground_tile.py), the pole's view of the
+road surface, where the link delivers one. Points no camera sees keep the network's placement.
+The scores are not changed.
 Shapes: elements E, points along an element P, offsets along the normal T.
 """
 
@@ -21,11 +23,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from shared.map_elements import CLASSES, MapElement, resample
+from shared.model.ground_tile import TileView
 from shared.model.projection import project_points, to_sample_grid
 
 # weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
 FITTED_PREFIX = "refiner."
 MIN_CONFIDENCE = 0.1  # peak probability over the strip under which a point keeps its placement
+FRONT_CHANNELS = 4  # RGB and seen, from the front camera
+TILE_CHANNELS = 2  # grey and seen, from the RSU's ground tile
 
 
 def offsets(reach_m: float, step_m: float) -> Tensor:
@@ -69,16 +74,21 @@ def sample_strips(image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor, strip
 
 
 class StripRefiner(nn.Module):
-    """(E, 4, P, T) strips, classes (E,) -> (E, P, T) logits over the offsets along the normal.
+    """(E, S, P, T) strips, classes (E,) -> (E, P, T) logits over the offsets along the normal;
+    S = 4 front channels, then 2 of the RSU tile's if ``rsu_tile``.
 
     Convolutions over the (P, T) strip image, dilated along the element so that each point also
     sees where its neighbours' marking lies (a line's offset changes smoothly along it)."""
 
-    def __init__(self, width: int, points: int, reach_m: float, step_m: float) -> None:
+    def __init__(
+        self, width: int, points: int, reach_m: float, step_m: float, rsu_tile: bool = False
+    ) -> None:
         super().__init__()
         self.points = points
+        self.rsu_tile = rsu_tile
         self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
-        layers, channels = [], 4 + len(CLASSES)
+        self.channels = FRONT_CHANNELS + (TILE_CHANNELS if rsu_tile else 0)
+        layers, channels = [], self.channels + len(CLASSES)
         for d in (1, 1, 2, 4, 8, 1):
             dt = min(d, 4)
             layers += [
@@ -113,24 +123,44 @@ class StripRefiner(nn.Module):
         return pts.view(len(elements), self.points, 2), closed, classes
 
     def strips_of(
-        self, elements: list[MapElement], image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor
+        self,
+        elements: list[MapElement],
+        image: Tensor,
+        intrinsics: Tensor,
+        cam_from_ego: Tensor,
+        tile: TileView | None = None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Elements and one camera -> points (E, P, 2), normals (E, P, 2), classes (E,) and the
-        strips (E, 4, P, T) the CNN reads."""
+        """Elements, one camera and the RSU tile if any -> points (E, P, 2), normals (E, P, 2),
+        classes (E,) and the strips (E, S, P, T) the CNN reads (the tile's channels zero, unseen,
+        without a tile)."""
         pts, closed, classes = (t.to(image.device) for t in self.resampled(elements))
         normals = element_normals(pts, closed)
-        strips = sample_strips(image, intrinsics, cam_from_ego, strip_points(pts, normals, self.along_normal))
+        ground = strip_points(pts, normals, self.along_normal)
+        strips = sample_strips(image, intrinsics, cam_from_ego, ground)
+        if self.rsu_tile:
+            e, _, p, t = strips.shape
+            rsu = strips.new_zeros(e, TILE_CHANNELS, p, t)
+            if tile is not None:
+                rsu = tile.strips(ground).to(strips)
+            strips = torch.cat([strips, rsu], dim=1)
         return pts, normals, classes, strips
 
     @torch.no_grad()
     def refine(
-        self, elements: list[MapElement], image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor
+        self,
+        elements: list[MapElement],
+        image: Tensor,
+        intrinsics: Tensor,
+        cam_from_ego: Tensor,
+        tile: TileView | None = None,
     ) -> list[MapElement]:
-        """One frame's elements (ego metres) and its front camera (``front_inputs``' tensors) ->
-        the same elements, each as P points moved along their normals where the image says."""
+        """One frame's elements (ego metres), its front camera (``front_inputs``' tensors) and the
+        RSU's ground tile if the link brought one -> the same elements, each as P points moved
+        along their normals where the images say."""
         if not elements:
             return []
-        pts, normals, classes, strips = self.strips_of(elements, image, intrinsics, cam_from_ego)
-        seen = strips[:, 3, :, strips.shape[-1] // 2] > 0.5  # (E, P): the point itself is in view
+        pts, normals, classes, strips = self.strips_of(elements, image, intrinsics, cam_from_ego, tile)
+        seen_flags = [FRONT_CHANNELS - 1] + ([self.channels - 1] if self.rsu_tile else [])
+        seen = strips[:, seen_flags, :, strips.shape[-1] // 2].amax(1) > 0.5  # (E, P): the point in view
         moved = pts + self.shifts(self.forward(strips, classes).float(), seen)[..., None] * normals
         return [MapElement(e.cls, m.double().cpu().numpy()) for e, m in zip(elements, moved, strict=True)]

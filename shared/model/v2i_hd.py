@@ -28,6 +28,7 @@ from shared.model.decoder import MapDecoder
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.gkt import GKTTransform
 from shared.model.ground_detail import GroundDetail
+from shared.model.ground_tile import TileView, batch_tiles, tile_grid
 from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
 from shared.model.predict import line_scores, top_elements
@@ -86,7 +87,9 @@ class V2IHD(nn.Module):
         self.rescorer = Rescorer(rescored.hidden, features) if rescored.hidden > 0 else None
         # element placement from the front image, fitted after training (v2i refine)
         r = cfg.refiner
-        self.refiner = StripRefiner(r.width, r.points, r.reach_m, r.step_m) if r.width > 0 else None
+        self.refiner = (
+            StripRefiner(r.width, r.points, r.reach_m, r.step_m, r.rsu_tile_m > 0) if r.width > 0 else None
+        )
         self.ego_grid = cfg.ego_bev.to_grid()  # where the vector maps are drawn
 
     def set_precision(self, precision: Precision) -> None:
@@ -266,21 +269,38 @@ class V2IHD(nn.Module):
         intrinsics: Tensor,
         cam_from_ego: Tensor,
         top_k: int | None = None,
+        tiles: list[TileView | None] | None = None,
     ) -> list[list[tuple[MapElement, float]]]:
         """``vector_maps``' output and the batch's front cameras (front (B, 3, H, W), intrinsics
         (B, 3, 3), cam_from_ego (B, 4, 4), as ``front_inputs`` makes them) -> the same maps with
         each frame's best ``top_k`` elements (None: ``refiner.top_k``; 0: all) moved where the
-        image places them (shared/model/refiner.py), the rest and all scores kept; unchanged for a
-        network without a fitted refiner."""
+        images place them (shared/model/refiner.py), the rest and all scores kept; unchanged for a
+        network without a fitted refiner. tiles: each frame's RSU ground tile, None where the
+        link brought none (read only by a refiner fitted with ``rsu_tile_m``)."""
         if self.refiner is None:
             return maps
         top_k = self.cfg.refiner.top_k if top_k is None else top_k
+        tiles = [None] * len(maps) if tiles is None else tiles
         out = []
-        for items, image, k, cam in zip(maps, front, intrinsics, cam_from_ego, strict=True):
+        for items, image, k, cam, tile in zip(maps, front, intrinsics, cam_from_ego, tiles, strict=True):
             best = items[:top_k] if top_k > 0 else items  # vector_maps ranks best first
-            moved = self.refiner.refine([e for e, _ in best], image, k, cam)
+            moved = self.refiner.refine([e for e, _ in best], image, k, cam, tile)
             out.append([(m, s) for m, (_, s) in zip(moved, best, strict=True)] + items[len(best) :])
         return out
+
+    @property
+    def reads_tiles(self) -> bool:
+        """Whether the fitted refiner also reads the RSU's ground tile."""
+        return self.refiner is not None and self.refiner.rsu_tile
+
+    def tile_grid(self) -> BevGrid:
+        """The cells of the ground tile this network's refiner reads (``refiner.rsu_tile_m``)."""
+        return tile_grid(self.cfg.rsu_bev.to_grid(), self.cfg.refiner.rsu_tile_m)
+
+    def ground_tiles(self, batch: dict) -> list[TileView | None] | None:
+        """A collated batch -> each item's RSU ground tile, rendered here from its RSU cameras as
+        the RSU renders it (shared/model/ground_tile.py); None if the refiner reads no tiles."""
+        return batch_tiles(batch, self.tile_grid()) if self.reads_tiles else None
 
 
 def build_model(cfg: ModelConfig) -> V2IHD:

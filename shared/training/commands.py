@@ -237,7 +237,12 @@ def cmd_refine(args: argparse.Namespace) -> int:
 
     try:
         settings = RefinerConfig(
-            width=args.width, points=args.points, reach_m=args.reach, step_m=args.step, top_k=args.top_k
+            width=args.width,
+            points=args.points,
+            reach_m=args.reach,
+            step_m=args.step,
+            top_k=args.top_k,
+            rsu_tile_m=args.rsu_tile,
         )
     except ValidationError as exc:
         return fail(validation_message(exc, "v2i refine", REFINER_OPTIONS))
@@ -259,6 +264,7 @@ REFINER_OPTIONS = {
     "reach_m": "--reach",
     "step_m": "--step",
     "top_k": "--top-k",
+    "rsu_tile_m": "--rsu-tile",
 }
 
 
@@ -290,6 +296,14 @@ def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=10,
         help="in service, refine each frame's best this many elements (0: all)",
+    )
+    rf.add_argument(
+        "--rsu-tile",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="also read the RSU's ground tile, of M-metre cells, where the link brings one (0: the front "
+        "image only)",
     )
     rf.set_defaults(func=cmd_refine)
 

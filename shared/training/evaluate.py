@@ -54,7 +54,7 @@ def frame_vectors(
     items = model.vector_maps(outputs, batch["rsu_present"], seg_power)
     if refine:
         camera = batch["front"], batch["front_intrinsics"], batch["cam_from_ego"]
-        items = model.refined(items, *camera, top_k=refine_top_k)
+        items = model.refined(items, *camera, top_k=refine_top_k, tiles=model.ground_tiles(batch))
     tokens = batch["tokens"]
     return [
         FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame]))

@@ -4,7 +4,8 @@ The network runs over the train split of datasets it was not trained on, as the 
 (a V&I network with the RSU and with the link down, ``modes_for``), and keeps its top-k elements
 as ``v2i evaluate`` does. Each element that lies within MATCH_M chamfer of a GT element of its
 class becomes a fitting example: its P points, the front image along their normals, and for each
-point the signed distance along its normal to that GT element. Only the refiner learns; the
+point the signed distance along its normal to that GT element (a refiner that reads the RSU's
+ground tile gets the tile each frame's RSU would have sent). Only the refiner learns; the
 network's weights, and its rescorer's, are copied unchanged.
 """
 
@@ -20,9 +21,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from shared.data.loader import V2IDataset
+from shared.geometry import BevGrid
 from shared.map_elements import MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, resample_elements
 from shared.model.config import Precision, RefinerConfig
+from shared.model.ground_tile import TileView, batch_tiles, tile_grid
 from shared.model.refiner import StripRefiner
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import save_with_fitted
@@ -36,7 +39,8 @@ MIN_POINTS = 3  # an element with fewer points that have a target is not an exam
 
 @dataclass
 class StripExamples:
-    """strips (E, 4, P, T) float16, classes (E,), offsets (E, P) metres, usable (E, P) bool."""
+    """strips (E, S, P, T) float16 (``StripRefiner``'s S channels), classes (E,), offsets (E, P)
+    metres, usable (E, P) bool."""
 
     strips: Tensor
     classes: Tensor
@@ -70,13 +74,14 @@ def examples_of(
     gt: list[MapElement],
     camera: tuple[Tensor, Tensor, Tensor],
     match_m: float = MATCH_M,
+    tile: TileView | None = None,
 ) -> StripExamples | None:
-    """One frame's predicted elements, its GT and its front camera (image, intrinsics,
-    cam_from_ego) -> the examples among them: the elements within ``match_m`` chamfer of a GT
-    element of their class (None if there is none)."""
+    """One frame's predicted elements, its GT, its front camera (image, intrinsics, cam_from_ego)
+    and its RSU ground tile if any -> the examples among them: the elements within ``match_m``
+    chamfer of a GT element of their class (None if there is none)."""
     picked, offsets, usable = [], [], []
     reach = float(refiner.along_normal[-1])
-    pts, normals, classes, strips = refiner.strips_of(elements, *camera)
+    pts, normals, classes, strips = refiner.strips_of(elements, *camera, tile=tile)
     pts_np, normals_np = pts.cpu().double().numpy(), normals.cpu().double().numpy()
     for i, e in enumerate(elements):
         same = [g for g in gt if g.cls == e.cls]
@@ -110,16 +115,18 @@ def collect(
     device: torch.device,
     match_m: float = MATCH_M,
     progress: bool = True,
+    tiles: BevGrid | None = None,
 ) -> StripExamples:
     """The examples (``examples_of``) of every ``stride``-th train sample of each dataset, in each
-    of ``modes_for(model)``."""
+    of ``modes_for(model)``; tiles: the ground tile's cells, for a refiner that reads it."""
     found: list[StripExamples] = []
     for batch, gts in service_batches(model, datasets, stride, device, "refine", progress):
         with torch.no_grad():
             maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
         cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
-        for token, items, camera in zip(batch["tokens"], maps, cameras, strict=True):
-            got = examples_of(refiner, [e for e, _ in items], gts[token], camera, match_m)
+        frame_tiles = batch_tiles(batch, tiles) if tiles is not None else [None] * len(maps)
+        for token, items, camera, tile in zip(batch["tokens"], maps, cameras, frame_tiles, strict=True):
+            got = examples_of(refiner, [e for e, _ in items], gts[token], camera, match_m, tile)
             if got is not None:
                 found.append(got)
     if not found:
@@ -215,8 +222,10 @@ def refine_checkpoint(
     model.set_precision(precision)
     on = next(model.parameters()).device
     model.refiner = None  # the examples are the network's own placements, not an earlier refiner's
-    refiner = StripRefiner(settings.width, settings.points, settings.reach_m, settings.step_m)
-    examples = collect(model, refiner, datasets, stride, on, match_m, progress)
+    reads_tile = settings.rsu_tile_m > 0
+    refiner = StripRefiner(settings.width, settings.points, settings.reach_m, settings.step_m, reads_tile)
+    tiles = tile_grid(model.cfg.rsu_bev.to_grid(), settings.rsu_tile_m) if reads_tile else None
+    examples = collect(model, refiner, datasets, stride, on, match_m, progress, tiles)
     before = float((examples.offsets.abs() * examples.usable).sum() / examples.usable.sum())
     after = fit(refiner, examples, steps)
     fitted = {

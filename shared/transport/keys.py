@@ -5,7 +5,8 @@
 * ``bev``: the RSU's BEV feature messages (publisher, newest frame wins on the vehicle);
 * ``meta``: the RSU's static meta data: pose, calibration, grid (queryable);
 * ``heartbeat``: small periodic status samples (publisher);
-* ``alive``: the RSU's liveliness token (present exactly while its session lives).
+* ``alive``: the RSU's liveliness token (present exactly while its session lives);
+* ``tile``: the RSU's ground tile, its cameras' view of the road surface (publisher, seldom).
 
 A vehicle subscribes to a whole region with :func:`region_wildcard` and tells RSUs apart
 with :func:`rsu_of_key`.
@@ -20,7 +21,7 @@ from pydantic import AfterValidator
 from shared.wire.messages import KEY_CHUNK
 
 ROOT = "v2i"
-KINDS = ("bev", "meta", "heartbeat", "alive")
+KINDS = ("bev", "meta", "heartbeat", "alive", "tile")
 _FORBIDDEN = frozenset("/*$#?")
 
 
@@ -73,6 +74,11 @@ def heartbeat_key(region: str, rsu_id: str) -> str:
 def alive_key(region: str, rsu_id: str) -> str:
     """Key of the liveliness token of one RSU: ``v2i/<region>/<rsu_id>/alive``."""
     return _key(region, rsu_id, "alive")
+
+
+def tile_key(region: str, rsu_id: str) -> str:
+    """Key of the ground tiles of one RSU: ``v2i/<region>/<rsu_id>/tile``."""
+    return _key(region, rsu_id, "tile")
 
 
 def region_wildcard(region: str, what: str) -> str:

@@ -29,7 +29,7 @@ import inspect
 import math
 import random
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Awaitable, Callable
 from typing import Annotated, Any
 
@@ -205,10 +205,12 @@ class LinkSender:
 
     def __init__(self, link: EmulatedLink) -> None:
         self.link = link
-        self._queue: asyncio.Queue[tuple[float, float, bytes, PublishFn]] = asyncio.Queue()
+        self._queue: asyncio.Queue[tuple[float, float, bytes, PublishFn, str]] = asyncio.Queue()
         self._task: asyncio.Task[None] | None = None
-        self.published = 0
-        self.publish_errors = 0
+        # per tag (what the payload is: "bev", "tile"), the payloads published and those whose
+        # publish_fn raised; the radio is one, whatever the payloads are
+        self.published_by: Counter[str] = Counter()
+        self.errors_by: Counter[str] = Counter()
         # the last publishes' lateness behind their departure times and publish_fn durations
         # (seconds), to locate overheads
         self.late_s: deque[float] = deque(maxlen=1024)
@@ -221,14 +223,23 @@ class LinkSender:
             profile = get_profile(profile)
         return cls(EmulatedLink(profile, seed))
 
-    async def send(self, payload: bytes, publish_fn: PublishFn) -> float | None:
-        """Schedule ``payload``; its delivery time on ``time.monotonic()``'s clock, or ``None`` if lost."""
+    @property
+    def published(self) -> int:
+        return sum(self.published_by.values())
+
+    @property
+    def publish_errors(self) -> int:
+        return sum(self.errors_by.values())
+
+    async def send(self, payload: bytes, publish_fn: PublishFn, tag: str = "bev") -> float | None:
+        """Schedule ``payload``; its delivery time on ``time.monotonic()``'s clock, or ``None`` if
+        lost. ``tag`` names what it is, for the counts (``published_by``, ``errors_by``)."""
         loop = asyncio.get_running_loop()
         deliver_at = self.link.schedule(len(payload), time.monotonic())
         if deliver_at is None:
             return None
         departs_at = self.link.link_free_at  # end of this payload's serialization
-        self._queue.put_nowait((departs_at, deliver_at, payload, publish_fn))
+        self._queue.put_nowait((departs_at, deliver_at, payload, publish_fn, tag))
         if self._task is None or self._task.done():
             self._task = loop.create_task(self._run(), name="link-sender")
         return deliver_at
@@ -242,7 +253,7 @@ class LinkSender:
 
     async def _run(self) -> None:
         while True:
-            departs_at, deliver_at, payload, publish_fn = await self._queue.get()
+            departs_at, deliver_at, payload, publish_fn, tag = await self._queue.get()
             try:
                 await sleep_until(departs_at)
                 start = time.monotonic()
@@ -253,11 +264,11 @@ class LinkSender:
                 if inspect.isawaitable(result):
                     await result
                 self.publish_s.append(time.monotonic() - start)
-                self.published += 1
+                self.published_by[tag] += 1
             except asyncio.CancelledError:
                 raise
             except Exception:
-                self.publish_errors += 1
+                self.errors_by[tag] += 1
             finally:
                 self._queue.task_done()
 

@@ -21,10 +21,12 @@ from shared.wire.messages import (
     HeartbeatHeader,
     MetaHeader,
     PoseSpec,
+    TileHeader,
     decode_message,
     encode_header,
     encode_message,
 )
+from shared.wire.tile import decode_tile, encode_tile
 
 __all__ = [
     "DROPPED_LOGIT",
@@ -40,10 +42,13 @@ __all__ = [
     "HeartbeatHeader",
     "MetaHeader",
     "PoseSpec",
+    "TileHeader",
     "WireError",
     "decode_message",
     "decode_tensor",
+    "decode_tile",
     "encode_header",
     "encode_message",
     "encode_tensor",
+    "encode_tile",
 ]

@@ -2,7 +2,7 @@
 
 Every message on the wire is one msgpack map:
 
-    {"v": 1, "type": "bev" | "meta" | "heartbeat",
+    {"v": 1, "type": "bev" | "meta" | "heartbeat" | "tile",
      "header": bin (the msgpack-encoded header map), "payload": bin,
      "auth": {"key_id": str | nil, "sig": bin | nil}}
 
@@ -26,8 +26,9 @@ from shared.wire.codec import CodecSpec, WireError
 
 VERSION = 1
 MAX_MESSAGE_SIZE = 8 * 1024 * 1024  # bytes, checked before any parsing
-Kind = Literal["bev", "meta", "heartbeat"]
-KINDS: tuple[str, ...] = ("bev", "meta", "heartbeat")
+Kind = Literal["bev", "meta", "heartbeat", "tile"]
+KINDS: tuple[str, ...] = ("bev", "meta", "heartbeat", "tile")
+WITH_PAYLOAD = ("bev", "tile")  # the other kinds carry an empty payload
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
@@ -127,8 +128,25 @@ class HeartbeatHeader(WireModel):
     stats: Annotated[dict[str, int | float], Field(max_length=256)] = Field(default_factory=dict)
 
 
-Header = BevHeader | MetaHeader | HeartbeatHeader
-HEADERS: dict[str, type[WireModel]] = {"bev": BevHeader, "meta": MetaHeader, "heartbeat": HeartbeatHeader}
+class TileHeader(WireModel):
+    """Header of a ``tile`` message, the RSU's ground tile (shared/model/ground_tile.py); the
+    payload is one 8-bit greyscale PNG of the grid's (H, W) cells (shared/wire/tile.py)."""
+
+    rsu_id: Chunk
+    seq: UInt64 = Field(description="the seq of the camera frame the tile was rendered from")
+    capture_ts_us: Int64 = Field(description="when those cameras captured it, µs since the Unix epoch")
+    grid: GridSpec = Field(description="the tile's cells: the RSU grid's extent at the tile's resolution")
+    world_from_grid: PoseSpec
+    encoding: Literal["png"] = "png"
+
+
+Header = BevHeader | MetaHeader | HeartbeatHeader | TileHeader
+HEADERS: dict[str, type[WireModel]] = {
+    "bev": BevHeader,
+    "meta": MetaHeader,
+    "heartbeat": HeartbeatHeader,
+    "tile": TileHeader,
+}
 
 
 class Auth(WireModel):
@@ -172,7 +190,7 @@ def encode_message(
         raise WireError("bad_type", f"kind '{kind}' does not take a {type(header_model).__name__}")
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise WireError("bad_payload", f"payload must be bytes, got {type(payload).__name__}")
-    if kind != "bev" and len(payload):
+    if kind not in WITH_PAYLOAD and len(payload):
         raise WireError("bad_payload", f"'{kind}' messages carry no payload, got {len(payload)} bytes")
     auth = auth or Auth()
     envelope = {
@@ -239,6 +257,6 @@ def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
     payload = env.get("payload")
     if not isinstance(payload, bytes):
         raise WireError("bad_payload", f"'payload' must be msgpack bin, got {type(payload).__name__}")
-    if kind != "bev" and payload:
+    if kind not in WITH_PAYLOAD and payload:
         raise WireError("bad_payload", f"'{kind}' messages carry no payload, got {len(payload)} bytes")
     return Decoded(kind, header, payload, auth, header_bytes)  # type: ignore[arg-type]
