@@ -55,6 +55,26 @@ def test_bad_messages_are_counted_by_reason_and_never_kept() -> None:
     assert feed.history == {} and feed.received == 4
 
 
+def test_a_message_of_absurd_finite_features_is_rejected_not_fused() -> None:
+    feed = RsuFeed(LatestSlot(), SHAPE, GRID)
+    for seq, value in enumerate((1e30, -7e4, 6e4)):
+        tensor = np.full(SHAPE, value, np.float32)
+        payload, spec = encode_tensor(tensor, CodecSpec(quant="fp32", compression="none"))
+        header = BevHeader(
+            rsu_id="rsu-a",
+            seq=seq,
+            capture_ts_us=1_000_000 + seq,
+            send_ts_us=1_000_000 + seq,
+            grid=GRID,
+            world_from_grid=PoseSpec.of(Pose.identity()),
+            codec=spec,
+            shape=list(SHAPE),
+        )
+        arrive(feed, encode_message("bev", header, payload))
+    # 1e30 would turn the vehicle's whole map into NaN; 6e4 is within the fp16 range: fused
+    assert feed.rejected == {"bad_values": 2} and [f.header.seq for f in feed.history["rsu-a"]] == [2]
+
+
 def test_sync_takes_the_closest_capture_async_the_newest_fresh_one() -> None:
     feed = RsuFeed(LatestSlot(), SHAPE, GRID)
     for seq, capture in enumerate((1_000_000, 1_100_000, 1_200_000)):

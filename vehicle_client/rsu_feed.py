@@ -22,6 +22,10 @@ from shared.transport.link_arrival import LinkStamp
 from shared.wire import BevHeader, Decoded, GridSpec, WireError, decode_message, decode_tensor
 
 HISTORY = 8  # frames kept per RSU
+# the largest feature a vehicle fuses: the fp16 range, which every trained RSU message keeps to
+# by far; a finite fp32 value past ~1e10 overflows the fusion's norms and turns the whole map
+# into NaN, so such a message is rejected, not fused (docs/PROTOCOL.md 7)
+MAX_FEATURE = 65504.0
 
 
 @dataclass(frozen=True)
@@ -101,6 +105,10 @@ class RsuFeed:
                     "bad_shape", f"tensor {header.shape} on {header.grid} is not what the model fuses"
                 )
             tensor = decode_tensor(msg.payload, header.codec, header.shape)
+            largest = float(np.abs(tensor).max())
+            if largest > MAX_FEATURE:
+                why = f"a feature of magnitude {largest:.3g} exceeds {MAX_FEATURE:g}, the most it fuses"
+                raise WireError("bad_values", why)
         except WireError as exc:
             self.rejected[exc.reason] += 1
             return None
