@@ -75,6 +75,8 @@ def row(profile: str, codec: str, report: dict) -> dict:
         "received": report["rsu_messages"]["received"],
         "used": report["rsu_messages"]["used"],
         "mAP": round(report["accuracy"]["mAP"], 2),
+        # the RSU ground tiles the refiner read (None: the checkpoint's refiner reads none)
+        "tiles": report.get("tiles"),
     }
 
 
@@ -90,6 +92,14 @@ def main() -> None:
         default=1,
         metavar="K",
         help="each RSU message the mean of its last K (v2i rsu --average-frames; default 1)",
+    )
+    parser.add_argument("--codecs", nargs="+", choices=list(CODECS), default=list(CODECS))
+    parser.add_argument(
+        "--tile-every-s",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="the RSU's ground tile every S seconds, where the checkpoint's refiner reads one (0: none)",
     )
     parser.add_argument(
         "--record", help="results/<name>.json (default system, or system-rsu-average with K > 1)"
@@ -110,7 +120,8 @@ def main() -> None:
         if "error" not in baseline:
             print(f"vehicle-only ({args.vehicle_checkpoint}): mAP {baseline['accuracy']['mAP']:.1f}")
         for profile in args.profiles:
-            for name, spec in CODECS.items():
+            for name in args.codecs:
+                spec = CODECS[name]
                 sc = Scenario(
                     name=f"{profile}-{name}",
                     data=data,
@@ -119,7 +130,11 @@ def main() -> None:
                     start_delay_s=10,
                     rsus=[
                         RsuSpec(
-                            sequence=SEQUENCE, link=profile, codec=spec, average_frames=args.average_frames
+                            sequence=SEQUENCE,
+                            link=profile,
+                            codec=spec,
+                            average_frames=args.average_frames,
+                            tile_every_s=args.tile_every_s,
                         )
                     ],
                     vehicles=[VehicleSpec(sequence=SEQUENCE, sync="sync", deadline_ms=400)],
@@ -146,6 +161,7 @@ def main() -> None:
             "checkpoint": str(args.checkpoint),
             "frames": args.frames,
             "average_frames": args.average_frames,
+            "tile_every_s": args.tile_every_s,
             "vehicle_only": {"checkpoint": str(args.vehicle_checkpoint), "mAP": vehicle_only},
             "rows": rows,
         },
