@@ -83,8 +83,9 @@ class Rsu:
         rsu_grid = self.model.cfg.rsu_bev.to_grid()
         self.tile_grid = tile_grid(rsu_grid, tile_m) if tile_m > 0 and cfg.tile_every_s > 0 else None
         self.renderer: TileRenderer | None = None
+        # camera time, not wall time: at --speed 0 no wall time passes between frames
         self.last_tile_us: int | None = None
-        self.tiles = {"tiles_scheduled": 0, "tiles_lost_on_link": 0, "tile_errors": 0}
+        self.tiles = {"tiles_scheduled": 0, "tiles_lost_on_link": 0, "tiles_unrendered": 0}
 
     def meta_bytes(self) -> bytes:
         cams = [
@@ -145,10 +146,11 @@ class Rsu:
         self.encoded_us = now_us()
         return header, payload, x
 
-    def tile_due(self, capture_wall_us: int) -> bool:
+    def tile_due(self, capture_us: int) -> bool:
+        """Whether the frame captured at ``capture_us`` (camera time) sends a tile."""
         every_us = self.cfg.tile_every_s * 1e6
         last = self.last_tile_us
-        return self.tile_grid is not None and (last is None or capture_wall_us - last >= every_us)
+        return self.tile_grid is not None and (last is None or capture_us - last >= every_us)
 
     def encode_tile(self, x: dict[str, torch.Tensor], seq: int, capture_wall_us: int) -> bytes:
         """The cameras' inputs (``rsu_inputs``) -> one ``tile`` message; worker thread. The
@@ -178,16 +180,17 @@ class Rsu:
         worker: ThreadPoolExecutor,
         x: dict[str, torch.Tensor],
         frame: BevHeader,
+        capture_us: int,
     ) -> None:
-        """The tile of the frame ``x`` and ``frame`` describe, through the same radio link as the
-        BEV messages: the tile takes its share of it."""
-        self.last_tile_us = frame.capture_ts_us
+        """The tile of the frame ``x`` and ``frame`` describe (captured at ``capture_us``, camera
+        time), through the same radio link as the BEV messages: the tile takes its share of it."""
+        self.last_tile_us = capture_us
         loop = asyncio.get_running_loop()
         try:
             data = await loop.run_in_executor(worker, self.encode_tile, x, frame.seq, frame.capture_ts_us)
-        except WireError as exc:
-            self.tiles["tile_errors"] += 1
-            print(f"tile of frame {frame.seq} not sent: {exc}", flush=True)
+        except Exception as exc:  # a tile is an extra: its failure must never stop the BEV stream
+            self.tiles["tiles_unrendered"] += 1
+            print(f"tile of frame {frame.seq} not sent: {str(exc).splitlines()[0]}", flush=True)
             return
         delivered = await sender.send(
             data, lambda payload, stamp: publisher.put(payload, attachment=stamp), tag="tile"
@@ -241,8 +244,8 @@ class Rsu:
                 delivered = await sender.send(data, lambda payload, stamp: pub.put(payload, attachment=stamp))
                 self.counts["scheduled" if delivered is not None else "lost_on_link"] += 1
                 self.state = "ok"
-                if self.tile_due(header.capture_ts_us):  # after the frame's BEV: it never waits for a tile
-                    await self.send_tile(sender, tiles, worker, x, header)
+                if self.tile_due(capture):  # after the frame's BEV: it never waits for a tile
+                    await self.send_tile(sender, tiles, worker, x, header, capture)
             await sender.drain()
         finally:
             if beating is not None:
@@ -295,7 +298,11 @@ class Rsu:
         """The frame counts, and what became of the scheduled ones: published (the Zenoh put
         returned), publish_errors (it raised), unsent (still queued, or discarded at a stop)."""
         done = {"published": sender.published_by["bev"], "publish_errors": sender.errors_by["bev"]}
-        tiles = {"tiles_published": sender.published_by["tile"], **self.tiles}
+        tiles = {
+            **self.tiles,
+            "tiles_published": sender.published_by["tile"],
+            "tiles_publish_errors": sender.errors_by["tile"],
+        }
         return {**self.counts, **done, "unsent": self.counts["scheduled"] - sum(done.values()), **tiles}
 
     def write_stats(self, counts: dict[str, int]) -> None:

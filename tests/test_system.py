@@ -87,7 +87,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     # the shipped refiner reads the RSU's ground tile: one a second went through the same link,
     # and every frame after the first tile's arrival read it; the vehicle-only run reads none
     assert rsu["tiles_published"] >= 1 and rsu["tiles_scheduled"] == rsu["tiles_published"]
-    assert rsu["tile_bytes"]["p50"] > 5000 and rsu["tile_errors"] == 0
+    assert rsu["tile_bytes"]["p50"] > 5000 and rsu["tiles_unrendered"] == rsu["tiles_publish_errors"] == 0
     tiles = vi["tiles"]
     assert tiles["rejected"] == {} and tiles["used"] >= 8 and tiles["bytes"] > 5000 and v["tiles"] is None
     assert frames(tmp_path / "vehicle0" / "frames.jsonl")[0]["rsu"] is not None, "the first frame fused"

@@ -107,15 +107,16 @@ def test_the_feed_keeps_the_newest_valid_tile_and_counts_the_rest() -> None:
     assert counts["received"] == 8 and counts["used"] == 0 and counts["bytes"] > 0
 
 
-def test_a_frame_reads_its_fused_rsus_tile_else_one_under_the_ego_never_an_old_one() -> None:
+def test_a_frame_reads_the_tile_of_the_rsu_it_fuses_never_an_old_one() -> None:
     feed = TileFeed(LatestSlot(), SPEC, max_age_s=10.0)
     arrive(feed, message(1, 2_000_000))
     arrive(feed, message(2, 2_500_000, rsu_id="rsu-b"), key="v2i/demo/rsu-b/tile")
-    here, away = Pose.identity(), Pose.from_xyz_ypr(50.0, 0.0, 0.0, 0.0)
+    here = Pose.identity()
     assert feed.view(3_000_000, here, "rsu-a").tile.equal(torch.from_numpy(tile(1)))
-    assert feed.view(3_000_000, here, None).tile.equal(torch.from_numpy(tile(2)))  # the newest there
-    assert feed.view(3_000_000, away, None) is None  # the ego is on neither tile
-    assert feed.view(13_000_000, here, "rsu-a") is None  # both are older than 10 s now
+    assert feed.view(3_000_000, here, "rsu-b").tile.equal(torch.from_numpy(tile(2)))
+    assert feed.view(3_000_000, here, None) is None  # fusing no RSU (link down): no tile, as fitted
+    assert feed.view(3_000_000, here, "rsu-c") is None  # an RSU that sent none
+    assert feed.view(13_000_000, here, "rsu-a") is None  # older than 10 s now
     view = feed.view(3_000_000, Pose.from_xyz_ypr(1.0, 2.0, 0.0, 0.0), "rsu-a")
     torch.testing.assert_close(view.grid_from_ego[:2, 3], torch.tensor([1.0, 2.0]))
     assert view.grid == TILE_GRID and feed.used == 3

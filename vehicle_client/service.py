@@ -114,25 +114,28 @@ class Vehicle:
             else None
         )
         subscriber, tile_subscriber, alive, writer = None, None, None, None
-        # the emulated radio link's receiving end; a vehicle-only run has no link to emulate
+        # the emulated radio link's receiving end; a vehicle-only run has no link to emulate (the
+        # tiles' own, so that the report's link counts stay the BEV messages')
         hold = ArrivalHold() if cfg.link_stamps and cfg.use_rsu else None
+        tile_hold = ArrivalHold() if cfg.link_stamps and self.tiles is not None else None
         run_start = time.perf_counter()
         try:
             # opened once the session is: a vehicle that cannot connect leaves the last run's map
             writer = MapWriter(cfg.out, cfg.show_score)
             if cfg.use_rsu:
 
-                def subscribe(what: str, into: LatestSlot[Received]) -> zenoh.Subscriber:
-                    """Every RSU's ``what`` of the region, one slot entry per RSU, through the one
-                    hold: the link delivers BEV messages and tiles in one order."""
+                def subscribe(
+                    what: str, into: LatestSlot[Received], held: ArrivalHold | None
+                ) -> zenoh.Subscriber:
+                    """Every RSU's ``what`` of the region, one slot entry per RSU."""
                     key = region_wildcard(cfg.region, what)
                     return subscribe_latest(
-                        session, key, loop, into, key_fn=lambda item: rsu_of_key(item.key)[1], hold=hold
+                        session, key, loop, into, key_fn=lambda item: rsu_of_key(item.key)[1], hold=held
                     )
 
-                subscriber = subscribe("bev", slot)
+                subscriber = subscribe("bev", slot, hold)
                 if self.tiles is not None:
-                    tile_subscriber = subscribe("tile", tile_slot)
+                    tile_subscriber = subscribe("tile", tile_slot, tile_hold)
                 alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
             if alive is not None:
                 # the tokens of RSUs already up arrive a few ms after the watcher is declared:
@@ -157,8 +160,9 @@ class Vehicle:
                 alive.close()
             if session is not None:
                 session.close()
-            if hold is not None:
-                hold.close()
+            for arrivals in (hold, tile_hold):
+                if arrivals is not None:
+                    arrivals.close()
             worker.shutdown(wait=False)
             if writer is not None:
                 writer.close()

@@ -11,7 +11,6 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from shared.geometry import Pose
@@ -70,18 +69,14 @@ class TileFeed:
         return HeldTile(header, torch.from_numpy(tile), header.world_from_grid.to_pose())
 
     def view(self, ego_us: int, world_from_ego: Pose, rsu_id: str | None) -> TileView | None:
-        """The tile the refiner reads in a frame captured at ``ego_us``: the one of ``rsu_id`` (the
-        RSU whose features the frame fuses), else the newest of any RSU whose tile holds the ego;
-        never one older than max_age_s. None if there is none."""
+        """The tile the refiner reads in a frame captured at ``ego_us`` that fuses ``rsu_id``'s
+        features: that RSU's newest, if it is not older than max_age_s. None without one, and in
+        a frame that fuses no RSU, as the refiner was fitted and is evaluated (link down: no tile)."""
         self.drain()
+        held = self.held.get(rsu_id) if rsu_id is not None else None
         # a tile up to a second "ahead" comes from an RSU whose clock runs a little ahead
-        fresh = [h for h in self.held.values() if -1e6 <= ego_us - h.header.capture_ts_us <= self.max_age_us]
-        chosen = [h for h in fresh if h.header.rsu_id == rsu_id] or sorted(
-            (h for h in fresh if holds(h, world_from_ego)), key=lambda h: -h.header.capture_ts_us
-        )
-        if not chosen:
+        if held is None or not -1e6 <= ego_us - held.header.capture_ts_us <= self.max_age_us:
             return None
-        held = chosen[0]
         self.used += 1
         grid_from_ego = (held.world_from_grid.inverse() @ world_from_ego).as_matrix()
         return TileView(held.tile, held.header.grid.to_grid(), torch.from_numpy(grid_from_ego).float())
@@ -93,9 +88,3 @@ class TileFeed:
             "rejected": dict(self.rejected + Counter({"bad_key": self.slot.rejected})),
             "bytes": self.bytes,
         }
-
-
-def holds(held: HeldTile, world_from_ego: Pose) -> bool:
-    """Whether the ego position lies on the tile."""
-    local = held.world_from_grid.inverse().transform_points(np.asarray(world_from_ego.translation[:2], float))
-    return bool(held.header.grid.to_grid().contains(local))
