@@ -50,11 +50,17 @@ def draw_bev(
     px_per_m: float = 8.0,
     predictions: list[MapElement] | None = None,
     title: str = "",
+    background: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Ego-frame elements on a top-down canvas (forward up, left left); predictions dashed-thin."""
+    """Elements in ``bev``'s frame on a top-down canvas (forward up, left left), predictions thin
+    and white; the ego's box at the frame's origin unless a ``background`` (an (H, W) grey image
+    over ``bev``'s cells, e.g. an RSU ground tile) is drawn instead."""
     h = int(round((bev.front + bev.rear) * px_per_m))
     w = int(round((bev.left + bev.right) * px_per_m))
     canvas = np.full((h, w, 3), 30, np.uint8)
+    if background is not None:
+        grey = cv2.resize(background, (w, h), interpolation=cv2.INTER_NEAREST)
+        canvas = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
 
     def to_px(xy: np.ndarray) -> np.ndarray:
         col = (bev.left - xy[:, 1]) * px_per_m
@@ -64,8 +70,9 @@ def draw_bev(
     for x in np.arange(np.ceil(-bev.rear / 10) * 10, bev.front + 1e-6, 10.0):
         r = int((bev.front - x) * px_per_m)
         cv2.line(canvas, (0, r), (w, r), (55, 55, 55), 1)
-    ego = np.array([[3.7, 0.93], [-1.0, 0.93], [-1.0, -0.93], [3.7, -0.93]])
-    cv2.fillPoly(canvas, [to_px(ego)], (220, 220, 220), cv2.LINE_AA, shift=2)
+    if background is None:
+        ego = np.array([[3.7, 0.93], [-1.0, 0.93], [-1.0, -0.93], [3.7, -0.93]])
+        cv2.fillPoly(canvas, [to_px(ego)], (220, 220, 220), cv2.LINE_AA, shift=2)
     for e in elements:
         cv2.polylines(canvas, [to_px(e.points[:, :2])], e.closed, COLORS[e.cls], 2, cv2.LINE_AA, shift=2)
     for e in predictions or []:
@@ -119,3 +126,12 @@ def sample_figure(
     bev = draw_bev(sample.gt, sample.bev, predictions=predictions, title=title)
     bev = cv2.resize(bev, (int(round(bev.shape[1] * left.shape[0] / bev.shape[0])), left.shape[0]))
     return np.hstack([left, bev])
+
+
+def tile_figure(
+    tile: np.ndarray, grid: BevGrid, gt: list[MapElement], predictions: list[MapElement]
+) -> np.ndarray:
+    """An RSU ground tile (H, W) uint8 over ``grid`` with the GT (class colours) and the
+    predictions (white) drawn on it, both in the grid's frame: what the refiner read."""
+    px_per_m = min(2.0 / grid.resolution, 900 / (grid.front + grid.rear))
+    return draw_bev(gt, grid, px_per_m, predictions, "RSU ground tile: GT colour, pred. white", tile)

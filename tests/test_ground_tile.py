@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -117,8 +118,11 @@ def test_refine_with_the_tile_fits_and_serves_with_the_rsu_and_with_the_link_dow
     assert model.reads_tiles and model.tile_grid() == tile_grid(model.cfg.rsu_bev.to_grid(), 0.5)
     assert model.refiner.body[0].in_channels == 6 + 3  # front 4, tile 2, the class one-hot
     for mode in ("vi", "v"):
-        metrics = run_evaluation(out, small_dataset, mode, tmp_path / mode, pictures=0, progress=False)
+        metrics = run_evaluation(out, small_dataset, mode, tmp_path / mode, pictures=1, progress=False)
         assert metrics["refined"]
+    # a V&I picture comes with the tile the refiner read; with the link down there is none
+    (tile_png,) = (tmp_path / "vi").glob("*_vi_tile.png")
+    assert cv2.imread(str(tile_png)).shape[2] == 3 and not list((tmp_path / "v").glob("*_tile.png"))
     frames = json.loads((tmp_path / "vi" / "predictions.json").read_text())["frames"]
     assert all(len(v["pts"]) == 8 for v in frames[0]["vectors"][: settings.top_k])
     # bench_tile measures what the tile of this file costs on the link and at both ends

@@ -14,19 +14,22 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
+from shared.data.sample import Sample
 from shared.io import write_json_atomic
+from shared.map_elements import MapElement, transform_elements
 from shared.map_memory import MapMemoryConfig, with_memory
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
 from shared.metrics.score import vector_json
 from shared.model.config import Precision
-from shared.model.inputs import collate, upsampling_note
+from shared.model.ground_tile import render_tile
+from shared.model.inputs import collate, rsu_inputs, upsampling_note
 from shared.model.v2i_hd import V2IHD
 from shared.rsu_average import RsuAverage
 from shared.training.checkpoint import load_model, require_rsu_half
 from shared.training.data import MapDataset
 from shared.training.device import pick_device
 from shared.training.train import forward_batch, to_device
-from shared.viz import SHOW_SCORE, sample_figure
+from shared.viz import SHOW_SCORE, sample_figure, tile_figure
 from shared.wire import CodecSpec, decode_tensor, encode_tensor
 
 
@@ -214,4 +217,20 @@ def run_evaluation(
         images = [ds.load_image(r.view) for r in sample.roadside]
         figure = sample_figure(sample, ds.load_image(sample.front), images, predictions=shown)
         cv2.imwrite(str(out_dir / f"{sample.token}_{mode}.png"), figure)
+        if mode == "vi" and model.reads_tiles and sample.rsu_grids:
+            picture = tile_picture(model, sample, images, shown)
+            cv2.imwrite(str(out_dir / f"{sample.token}_{mode}_tile.png"), picture)
     return metrics
+
+
+def tile_picture(
+    model: V2IHD, sample: Sample, images: list[np.ndarray], shown: list[MapElement]
+) -> np.ndarray:
+    """The ground tile the sample's RSU sends, with its GT and the shown predictions over it."""
+    world_from_grid = sample.rsu_grids[0].world_from_grid
+    x = rsu_inputs([r.view for r in sample.roadside], images, world_from_grid, model.cfg)
+    grid = model.tile_grid()
+    tile = render_tile(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"], grid)
+    grid_from_ego = world_from_grid.inverse() @ sample.ego_pose
+    in_grid = [transform_elements(e, grid_from_ego) for e in (sample.gt, shown)]
+    return tile_figure(tile.numpy(), grid, *in_grid)
