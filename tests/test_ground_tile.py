@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from benchmarks.bench_tile import measure
@@ -129,3 +130,13 @@ def test_refine_with_the_tile_fits_and_serves_with_the_rsu_and_with_the_link_dow
     cost = measure(out, small_dataset, every=1)
     assert cost["tiles"] == 3 and cost["tile_cells"] == [160, 160] and cost["bytes"]["p50"] > 1000
     assert 0 < cost["seen"]["p50"] < 1 and cost["mbps_at_1hz"] > 0
+
+
+def test_a_vehicle_only_network_gets_no_tile_refiner(small_dataset: Path, tmp_path: Path) -> None:
+    cfg = tiny_cfg()
+    cfg = cfg.model_copy(update={"train": cfg.train.model_copy(update={"mode": "v"})})
+    ckpt = train(cfg, small_dataset, tmp_path / "run", max_steps=1, progress=False)
+    settings = RefinerConfig(width=4, points=8, rsu_tile_m=0.5)
+    with pytest.raises(ValueError, match="--rsu-tile: .*vehicle-only"):
+        refine_checkpoint(ckpt, [small_dataset], tmp_path / "x.pt", "t", settings, 1, 1, progress=False)
+    assert not (tmp_path / "x.pt").exists()

@@ -219,6 +219,11 @@ def refine_checkpoint(
             f"--width, --steps and --every must be >= 1, got {settings.width}, {steps}, {stride}"
         )
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "refined", device)
+    if settings.rsu_tile_m > 0 and modes_for(model) == ["v"]:
+        raise ValueError(
+            f"--rsu-tile: {checkpoint} was trained vehicle-only (train.mode v): it never fuses an RSU, "
+            "so its refiner would never see a tile"
+        )
     model.set_precision(precision)
     on = next(model.parameters()).device
     model.refiner = None  # the examples are the network's own placements, not an earlier refiner's
