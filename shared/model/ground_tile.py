@@ -34,13 +34,8 @@ def tile_grid(rsu_grid: BevGrid, tile_m: float) -> BevGrid:
 
 def cell_centres(grid: BevGrid) -> Tensor:
     """(Ht * Wt, 3) grid-frame ground points (z = 0), row-major: the centre of every cell."""
-    h, w = grid.shape
-    rows = torch.arange(h, dtype=torch.float32)
-    cols = torch.arange(w, dtype=torch.float32)
-    x = grid.front - (rows + 0.5) * grid.resolution
-    y = grid.left - (cols + 0.5) * grid.resolution
-    xx, yy = torch.meshgrid(x, y, indexing="ij")
-    return torch.stack([xx.flatten(), yy.flatten(), torch.zeros(h * w)], dim=1)
+    xy = torch.from_numpy(grid.cell_centers().reshape(-1, 2)).float()
+    return torch.cat([xy, xy.new_zeros(len(xy), 1)], dim=1)
 
 
 class TileRenderer:
@@ -134,11 +129,7 @@ def sample_tile(tile: Tensor, grid: BevGrid, grid_from_ego: Tensor, strips: Tens
     flat = strips.reshape(-1, 2).float()
     rot, trans = grid_from_ego[:2, :2].float(), grid_from_ego[:2, 3].float()
     xy = flat @ rot.T + trans  # (E P T, 2) grid frame
-    h, w = grid.shape
-    # grid_sample's (x, y) run along the tile's columns (y falling) and rows (x falling)
-    gx = ((grid.left - xy[:, 1]) / grid.resolution) / w * 2.0 - 1.0
-    gy = ((grid.front - xy[:, 0]) / grid.resolution) / h * 2.0 - 1.0
-    coords = torch.stack([gx, gy], dim=1)[None, None]  # (1, 1, E P T, 2)
+    coords = torch.from_numpy(grid.to_grid_sample(xy.detach().cpu().numpy())).to(xy)[None, None]
     image = tile.to(strips.device).float()[None, None]
     seen = F.grid_sample((image > 0).float(), coords, mode="nearest", align_corners=False)[0, 0, 0]
     grey = F.grid_sample(image / 255.0, coords, mode="bilinear", align_corners=False)[0, 0, 0]

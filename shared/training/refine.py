@@ -115,16 +115,16 @@ def collect(
     device: torch.device,
     match_m: float = MATCH_M,
     progress: bool = True,
-    tiles: BevGrid | None = None,
+    tile_cells: BevGrid | None = None,
 ) -> StripExamples:
     """The examples (``examples_of``) of every ``stride``-th train sample of each dataset, in each
-    of ``modes_for(model)``; tiles: the ground tile's cells, for a refiner that reads it."""
+    of ``modes_for(model)``; tile_cells: the ground tile's grid, for a refiner that reads it."""
     found: list[StripExamples] = []
     for batch, gts in service_batches(model, datasets, stride, device, "refine", progress):
         with torch.no_grad():
             maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
         cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
-        frame_tiles = batch_tiles(batch, tiles) if tiles is not None else [None] * len(maps)
+        frame_tiles = batch_tiles(batch, tile_cells) if tile_cells is not None else [None] * len(maps)
         for token, items, camera, tile in zip(batch["tokens"], maps, cameras, frame_tiles, strict=True):
             got = examples_of(refiner, [e for e, _ in items], gts[token], camera, match_m, tile)
             if got is not None:
@@ -229,8 +229,8 @@ def refine_checkpoint(
     model.refiner = None  # the examples are the network's own placements, not an earlier refiner's
     reads_tile = settings.rsu_tile_m > 0
     refiner = StripRefiner(settings.width, settings.points, settings.reach_m, settings.step_m, reads_tile)
-    tiles = tile_grid(model.cfg.rsu_bev.to_grid(), settings.rsu_tile_m) if reads_tile else None
-    examples = collect(model, refiner, datasets, stride, on, match_m, progress, tiles)
+    cells = tile_grid(model.cfg.rsu_bev.to_grid(), settings.rsu_tile_m) if reads_tile else None
+    examples = collect(model, refiner, datasets, stride, on, match_m, progress, cells)
     before = float((examples.offsets.abs() * examples.usable).sum() / examples.usable.sum())
     after = fit(refiner, examples, steps)
     fitted = {
