@@ -100,6 +100,17 @@ class RefinerConfig(Strict):
     )
 
 
+class CrossingsConfig(Strict):
+    """Rectangle refinement of the decoded pedestrian crossings from the front image and the RSU's
+    ground tile (shared/model/crossing_refiner.py), fitted after training by ``v2i refine-crossings``;
+    off in every preset. It reads the tile the strip refiner reads (``refiner.rsu_tile_m``)."""
+
+    width: int = Field(0, ge=0, description="channels of the crossing refiner's CNN (0: none)")
+    points: int = Field(16, ge=2, description="points along each edge where the images are read")
+    reach_m: float = Field(3.0, gt=0, description="how far each edge may move, each way")
+    step_m: float = Field(0.1, gt=0, description="ground spacing of the strip's samples")
+
+
 class OneToManyConfig(Strict):
     """Hybrid matching (H-DETR; MapTRv2's one-to-many): a training-only group of ``instances``
     extra queries, matched one-to-one against every GT repeated ``repeats`` times, its losses
@@ -183,6 +194,7 @@ class ModelConfig(Strict):
     decoder: DecoderConfig = DecoderConfig()
     rescorer: RescorerConfig = RescorerConfig()
     refiner: RefinerConfig = RefinerConfig()
+    crossings: CrossingsConfig = CrossingsConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
 

@@ -19,11 +19,12 @@ import torch
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
-from shared.map_elements import MapElement
+from shared.map_elements import MapClass, MapElement
 from shared.model.backbone import Backbone, feature_stride
 from shared.model.bev_encoder import BevEncoder
 from shared.model.bottleneck import Compressor, Decompressor
 from shared.model.config import ModelConfig, Precision
+from shared.model.crossing_refiner import CrossingRefiner
 from shared.model.decoder import MapDecoder
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.gkt import GKTTransform
@@ -89,6 +90,11 @@ class V2IHD(nn.Module):
         r = cfg.refiner
         self.refiner = (
             StripRefiner(r.width, r.points, r.reach_m, r.step_m, r.rsu_tile_m > 0) if r.width > 0 else None
+        )
+        # crossings placed as rectangles from the same images, fitted after training (v2i refine-crossings)
+        x = cfg.crossings
+        self.crossings = (
+            CrossingRefiner(x.width, x.points, x.reach_m, x.step_m, r.points) if x.width > 0 else None
         )
         self.ego_grid = cfg.ego_bev.to_grid()  # where the vector maps are drawn
 
@@ -277,15 +283,33 @@ class V2IHD(nn.Module):
         images place them (shared/model/refiner.py), the rest and all scores kept; unchanged for a
         network without a fitted refiner. tiles: each frame's RSU ground tile, None where the
         link brought none (read only by a refiner fitted with ``rsu_tile_m``)."""
-        if self.refiner is None:
+        if self.refiner is None and self.crossings is None:
             return maps
         top_k = self.cfg.refiner.top_k if top_k is None else top_k
         tiles = [None] * len(maps) if tiles is None else tiles
         out = []
         for items, image, k, cam, tile in zip(maps, front, intrinsics, cam_from_ego, tiles, strict=True):
             best = items[:top_k] if top_k > 0 else items  # vector_maps ranks best first
-            moved = self.refiner.refine([e for e, _ in best], image, k, cam, tile)
+            moved = self.placed([e for e, _ in best], (image, k, cam), tile)
             out.append([(m, s) for m, (_, s) in zip(moved, best, strict=True)] + items[len(best) :])
+        return out
+
+    def placed(
+        self, elements: list[MapElement], camera: tuple[Tensor, Tensor, Tensor], tile: TileView | None
+    ) -> list[MapElement]:
+        """One frame's elements -> the same, each placed by the fitted part for it: crossings by the
+        crossing refiner where there is one (it was fitted on the decoder's own rings), the rest by
+        the strip refiner."""
+
+        def strips(some: list[MapElement]) -> list[MapElement]:
+            return self.refiner.refine(some, *camera, tile) if self.refiner is not None else some
+
+        if self.crossings is None:
+            return strips(elements)
+        out = self.crossings.refine(elements, *camera, tile)
+        others = [i for i, e in enumerate(elements) if e.cls is not MapClass.PED_CROSSING]
+        for i, moved in zip(others, strips([elements[i] for i in others]), strict=True):
+            out[i] = moved
         return out
 
     @property

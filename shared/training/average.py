@@ -17,8 +17,8 @@ from pathlib import Path
 
 import torch
 
-from shared.model import refiner, rescorer
-from shared.model.config import OneToManyConfig, RefinerConfig, RescorerConfig
+from shared.model import crossing_refiner, refiner, rescorer
+from shared.model.config import CrossingsConfig, OneToManyConfig, RefinerConfig, RescorerConfig
 from shared.model.decoder import TRAINING_ONLY
 from shared.training.checkpoint import FORMAT, CheckpointError, config_of, read, save_atomic
 
@@ -26,7 +26,9 @@ from shared.training.checkpoint import FORMAT, CheckpointError, config_of, read,
 def architecture(path: Path, payload: dict) -> dict:
     """The parts of a checkpoint's config that shape its weights (everything but training and
     loss settings, which an average may mix)."""
-    return config_of(path, payload).model_dump(mode="json", exclude={"train", "loss", "rescorer", "refiner"})
+    return config_of(path, payload).model_dump(
+        mode="json", exclude={"train", "loss", "rescorer", "refiner", "crossings"}
+    )
 
 
 def source(path: Path, payload: dict) -> dict:
@@ -36,9 +38,9 @@ def source(path: Path, payload: dict) -> dict:
 
 
 def inference_weights(payload: dict) -> dict[str, torch.Tensor]:
-    """A checkpoint's weights without those only training uses and without a fitted rescorer or
-    refiner (each was fitted to one network's outputs)."""
-    fitted = (rescorer.FITTED_PREFIX, refiner.FITTED_PREFIX)
+    """A checkpoint's weights without those only training uses and without the parts fitted
+    after training: rescorer, refiner, crossing refiner (each was fitted to one network's outputs)."""
+    fitted = (rescorer.FITTED_PREFIX, refiner.FITTED_PREFIX, crossing_refiner.FITTED_PREFIX)
     return {k: v for k, v in payload["model"].items() if not k.startswith((*TRAINING_ONLY, *fitted))}
 
 
@@ -84,6 +86,7 @@ def average_checkpoints(paths: list[Path], out: Path, command: str) -> Path:
         config["loss"] = {**config["loss"], "one_to_many": OneToManyConfig().model_dump(mode="json")}
     config["rescorer"] = RescorerConfig().model_dump(mode="json")
     config["refiner"] = RefinerConfig().model_dump(mode="json")
+    config["crossings"] = CrossingsConfig().model_dump(mode="json")
     payload = {"format": FORMAT, "version": first.get("version", 1), "config": config}
     save_atomic({**payload, "model": averaged, "meta": meta}, out)
     return out

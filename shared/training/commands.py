@@ -257,6 +257,25 @@ def cmd_refine(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_refine_crossings(args: argparse.Namespace) -> int:
+    from shared.model.config import CrossingsConfig
+    from shared.training.refine_crossings import refine_crossings_checkpoint
+
+    try:
+        settings = CrossingsConfig(width=args.width, points=args.points, reach_m=args.reach, step_m=args.step)
+    except ValidationError as exc:
+        return fail(validation_message(exc, "v2i refine-crossings", REFINER_OPTIONS))
+    fitted = fit_part(refine_crossings_checkpoint, args, settings=settings)
+    if isinstance(fitted, int):
+        return fitted
+    error = fitted["offset_error_m"]
+    print(
+        f"wrote {args.out}: crossing refiner fitted on {fitted['edges']} edges ({fitted['points']} points; "
+        f"{', '.join(fitted['modes'])}), mean offset to the GT edge {error['before']} m -> {error['after']} m"
+    )
+    return 0
+
+
 # the refiner settings' fields as v2i refine names them on the command line
 REFINER_OPTIONS = {
     "width": "--width",
@@ -306,6 +325,18 @@ def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
         "image only)",
     )
     rf.set_defaults(func=cmd_refine)
+
+    rc = subparsers.add_parser(
+        "refine-crossings",
+        help="fit a trained network's crossing refiner (rectangles from the images) on datasets it was "
+        "not trained on",
+    )
+    add_fitting_arguments(rc, "crossing refiner", steps=2000, unit="128 edges")
+    rc.add_argument("--width", type=int, default=24, help="channels of the crossing refiner's CNN")
+    rc.add_argument("--points", type=int, default=16, help="points along each edge where the images are read")
+    rc.add_argument("--reach", type=float, default=3.0, help="metres each edge may move, each way")
+    rc.add_argument("--step", type=float, default=0.1, help="metres between the strip's samples")
+    rc.set_defaults(func=cmd_refine_crossings)
 
 
 def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:

@@ -131,8 +131,8 @@ def run_evaluation(
     memory: carry each drive's earlier predictions forward (shared.map_memory); None: single frames.
     rsu_average: the RSU sends the mean of its last this many messages of the drive
     (shared.rsu_average), before the codec, as ``v2i rsu --average-frames`` does; 1: each frame's own.
-    refine: place the elements with the checkpoint's fitted refiner if it has one
-    (shared.model.refiner); False: as the decoder placed them.
+    refine: place the elements with the checkpoint's fitted refiners if it has them
+    (shared.model.refiner, shared.model.crossing_refiner); False: as the decoder placed them.
     refine_top_k: refine each frame's best this many elements (0: all); None: the checkpoint's
     ``refiner.top_k``.
     """
@@ -197,7 +197,8 @@ def run_evaluation(
     metrics["precision"] = precision
     metrics["scores"] = model.scoring(seg_rescore)
     metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
-    metrics["refined"] = refine and model.refiner is not None
+    metrics["refined"] = refine and (model.refiner is not None or model.crossings is not None)
+    metrics["crossings_refined"] = refine and model.crossings is not None
     if metrics["refined"]:
         metrics["refine_top_k"] = cfg.refiner.top_k if refine_top_k is None else refine_top_k
     if memory is not None:

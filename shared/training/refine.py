@@ -11,6 +11,7 @@ network's weights, and its rescorer's, are copied unchanged.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import numpy as np
 import shapely
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from shared.data.loader import V2IDataset
 from shared.geometry import BevGrid
@@ -107,6 +108,30 @@ def examples_of(
     )
 
 
+Camera = tuple[Tensor, Tensor, Tensor]  # one frame's front image, intrinsics, cam_from_ego
+
+
+def service_frames(
+    model: V2IHD,
+    datasets: list[V2IDataset],
+    stride: int,
+    device: torch.device,
+    task: str,
+    progress: bool = True,
+    tile_cells: BevGrid | None = None,
+) -> Iterator[tuple[list[MapElement], list[MapElement], Camera, TileView | None]]:
+    """Every ``stride``-th train sample of each dataset, in each of ``modes_for(model)``, as the
+    vehicle decodes it -> (its top-k elements, its GT, its front camera, the RSU ground tile of
+    ``tile_cells`` where the frame has an RSU and a tile is asked for)."""
+    for batch, gts in service_batches(model, datasets, stride, device, task, progress):
+        with torch.no_grad():
+            maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
+        cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
+        frame_tiles = batch_tiles(batch, tile_cells) if tile_cells is not None else [None] * len(maps)
+        for token, items, camera, tile in zip(batch["tokens"], maps, cameras, frame_tiles, strict=True):
+            yield [e for e, _ in items], gts[token], camera, tile
+
+
 def collect(
     model: V2IHD,
     refiner: StripRefiner,
@@ -119,16 +144,13 @@ def collect(
 ) -> StripExamples:
     """The examples (``examples_of``) of every ``stride``-th train sample of each dataset, in each
     of ``modes_for(model)``; tile_cells: the ground tile's grid, for a refiner that reads it."""
-    found: list[StripExamples] = []
-    for batch, gts in service_batches(model, datasets, stride, device, "refine", progress):
-        with torch.no_grad():
-            maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
-        cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
-        frame_tiles = batch_tiles(batch, tile_cells) if tile_cells is not None else [None] * len(maps)
-        for token, items, camera, tile in zip(batch["tokens"], maps, cameras, frame_tiles, strict=True):
-            got = examples_of(refiner, [e for e, _ in items], gts[token], camera, match_m, tile)
-            if got is not None:
-                found.append(got)
+    found = [
+        got
+        for elements, gt, camera, tile in service_frames(
+            model, datasets, stride, device, "refine", progress, tile_cells
+        )
+        if (got := examples_of(refiner, elements, gt, camera, match_m, tile)) is not None
+    ]
     if not found:
         raise ValueError("no prediction lies near a GT element in these datasets: nothing to fit")
     return StripExamples(
@@ -136,7 +158,7 @@ def collect(
     )
 
 
-def strip_loss(refiner: StripRefiner, logits: Tensor, offsets: Tensor, usable: Tensor) -> Tensor:
+def strip_loss(refiner: nn.Module, logits: Tensor, offsets: Tensor, usable: Tensor) -> Tensor:
     """(E, P, T) logits, (E, P) target offsets, (E, P) usable -> the mean over usable points of the
     cross-entropy of the nearest offset bin plus twice the L1 error of the expected offset (m)."""
     grid = refiner.along_normal
@@ -153,30 +175,41 @@ def normalized(strips: Tensor) -> Tensor:
     return strips.float()
 
 
+Mirror = Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
+
+
+def mirror_across(strips: Tensor, offsets: Tensor, usable: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(B, S, P, T) strips, (B, P) offsets and usable -> the same mirrored across the element: the
+    strips flipped along the normal, the offsets' signs with them."""
+    return strips.flip(3), -offsets, usable
+
+
 def fit(
-    refiner: StripRefiner,
+    refiner: nn.Module,
     examples: StripExamples,
     steps: int,
     batch: int = 128,
     lr: float = 2e-3,
     seed: int = 0,
+    mirror: Mirror = mirror_across,
 ) -> float:
-    """Fit the refiner to the examples (AdamW, one-cycle schedule; each batch mirrored across the
-    element half the time, which flips the offsets' signs) -> the mean L1 error (m) of the
-    expected offset over all usable points after the fit."""
+    """Fit the refiner (``StripRefiner`` or ``CrossingRefiner``) to the examples (AdamW, one-cycle
+    schedule; each batch ``mirror``-ed half the time) -> the mean L1 error (m) of the expected
+    offset over all usable points after the fit."""
     torch.manual_seed(seed)
     opt = torch.optim.AdamW(refiner.parameters(), lr / 2, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
     refiner.train()
     for _ in range(steps):
         picked = torch.randint(0, len(examples), (min(batch, len(examples)),))
-        strips, offsets = normalized(examples.strips[picked]), examples.offsets[picked]
+        given = (normalized(examples.strips[picked]), examples.offsets[picked], examples.usable[picked])
+        flipped = mirror(*given)
         flip = torch.rand(len(picked)) < 0.5
-        strips = torch.where(flip[:, None, None, None], strips.flip(3), strips)
-        offsets = torch.where(flip[:, None], -offsets, offsets)
-        loss = strip_loss(
-            refiner, refiner(strips, examples.classes[picked]), offsets, examples.usable[picked]
+        strips, offsets, usable = (
+            torch.where(flip.view(-1, *[1] * (a.dim() - 1)), b, a)
+            for a, b in zip(given, flipped, strict=True)
         )
+        loss = strip_loss(refiner, refiner(strips, examples.classes[picked]), offsets, usable)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -186,7 +219,7 @@ def fit(
 
 
 @torch.no_grad()
-def mean_error(refiner: StripRefiner, examples: StripExamples, chunk: int = 1024) -> float:
+def mean_error(refiner: nn.Module, examples: StripExamples, chunk: int = 1024) -> float:
     """Mean |expected offset - target| (m) over the usable points."""
     total, count = 0.0, 0
     for start in range(0, len(examples), chunk):

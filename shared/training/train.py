@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
-from shared.model import refiner, rescorer
+from shared.model import crossing_refiner, refiner, rescorer
 from shared.model.config import ModelConfig
 from shared.model.decoder import TRAINING_ONLY
 from shared.model.inputs import BATCH_TENSORS, collate
@@ -210,7 +210,14 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
     """Load another run's weights; returns the lineage to record (that run's metadata first)."""
     payload = read(path)
     # how it learns, not what it is; a rescorer or refiner fits one network's outputs, so a new run drops it
-    skip = {"train": True, "loss": True, "rescorer": True, "refiner": True, "backbone": {"pretrained"}}
+    skip = {
+        "train": True,
+        "loss": True,
+        "rescorer": True,
+        "refiner": True,
+        "crossings": True,
+        "backbone": {"pretrained"},
+    }
     their_cfg = config_of(path, payload)
     theirs, ours = their_cfg.model_dump(exclude=skip), cfg.model_dump(exclude=skip)
     differ = sorted(k for k in ours if ours[k] != theirs.get(k))
@@ -224,7 +231,7 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
         k: v
         for k, v in payload["model"].items()
         if not (k.startswith(TRAINING_ONLY) and k in ours_state and ours_state[k].shape != v.shape)
-        and not k.startswith((rescorer.FITTED_PREFIX, refiner.FITTED_PREFIX))
+        and not k.startswith((rescorer.FITTED_PREFIX, refiner.FITTED_PREFIX, crossing_refiner.FITTED_PREFIX))
     }
     misfit = [k for k, v in state.items() if k in ours_state and ours_state[k].shape != v.shape]
     if misfit:
@@ -279,6 +286,10 @@ def train(
         raise ValueError("rescorer.hidden > 0: a rescorer is fitted after training (v2i rescore)")
     if cfg.refiner.width > 0:
         raise ValueError("refiner.width > 0: a refiner is fitted after training (v2i refine)")
+    if cfg.crossings.width > 0:
+        raise ValueError(
+            "crossings.width > 0: a crossing refiner is fitted after training (v2i refine-crossings)"
+        )
     torch.manual_seed(t.seed)
     dev = pick_device(device)
     dataset = MapDataset(V2IDataset(data_dir, split="train"), cfg, t.mode, augment=True, seed=t.seed)
