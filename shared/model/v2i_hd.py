@@ -280,9 +280,11 @@ class V2IHD(nn.Module):
         """``vector_maps``' output and the batch's front cameras (front (B, 3, H, W), intrinsics
         (B, 3, 3), cam_from_ego (B, 4, 4), as ``front_inputs`` makes them) -> the same maps with
         each frame's best ``top_k`` elements (None: ``refiner.top_k``; 0: all) moved where the
-        images place them (shared/model/refiner.py), the rest and all scores kept; unchanged for a
-        network without a fitted refiner. tiles: each frame's RSU ground tile, None where the
-        link brought none (read only by a refiner fitted with ``rsu_tile_m``)."""
+        images place them (shared/model/refiner.py; the crossings as rectangles where a crossing
+        refiner is fitted, shared/model/crossing_refiner.py), the rest and all scores kept;
+        unchanged for a network with neither refiner fitted. tiles: each frame's RSU ground tile,
+        None where the link brought none (read by a strip refiner fitted with ``rsu_tile_m`` and
+        by the crossing refiner fitted with it)."""
         if self.refiner is None and self.crossings is None:
             return maps
         top_k = self.cfg.refiner.top_k if top_k is None else top_k
