@@ -6,7 +6,7 @@ of 20 points, and the strip refiner (shared/model/refiner.py) moves each point o
 a normal that turns at the corners; on the val set the predicted crossings came out 1.38 times
 as deep as their GT and about 1 m off-centre (docs/RESULTS.md, stage 19). With the two edges
 across the road where their GT lies, and nothing else changed, the crossings' AP goes from 8.7
-to 20.1. This refiner fits a rectangle to each predicted ring (``fit_rectangles``), then for each
+to 20.1. This refiner fits a rectangle to each predicted ring (``fit_rectangle``), then for each
 edge reads the front image, and the RSU's ground tile where the link brought one, on K points
 along the edge and T offsets along its outward normal, and predicts where on each strip the edge
 lies; a line fitted through those (weighted by how sure each is) moves and turns the edge as one,
