@@ -28,7 +28,14 @@ from torch import Tensor, nn
 
 from shared.map_elements import MapClass, MapElement, resample
 from shared.model.ground_tile import TileView
-from shared.model.refiner import FRONT_CHANNELS, MIN_CONFIDENCE, TILE_CHANNELS, offsets, sample_strips
+from shared.model.refiner import (
+    FRONT_CHANNELS,
+    MIN_CONFIDENCE,
+    TILE_CHANNELS,
+    dilated_body,
+    offsets,
+    sample_strips,
+)
 
 # weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
 FITTED_PREFIX = "crossings."
@@ -131,15 +138,7 @@ class CrossingRefiner(nn.Module):
         self.points, self.ring_points = points, ring_points
         self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
         self.channels = FRONT_CHANNELS + TILE_CHANNELS
-        layers, channels = [], self.channels + 2
-        for d in (1, 1, 2, 4, 1):
-            layers += [
-                nn.Conv2d(channels, width, 3, padding=(d, min(d, 2)), dilation=(d, min(d, 2))),
-                nn.BatchNorm2d(width),
-                nn.ReLU(),
-            ]
-            channels = width
-        self.body = nn.Sequential(*layers)
+        self.body = dilated_body(self.channels + 2, width, (1, 1, 2, 4, 1), max_across=2)
         self.head = nn.Conv2d(width, 1, 1)
 
     def forward(self, strips: Tensor, kinds: Tensor) -> Tensor:

@@ -73,6 +73,22 @@ def sample_strips(image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor, strip
     return out.permute(1, 0, 2, 3).contiguous()
 
 
+def dilated_body(channels: int, width: int, dilations: tuple[int, ...], max_across: int) -> nn.Sequential:
+    """(N, channels, P, T) -> (N, width, P, T): 3x3 convolution, batch norm and ReLU per entry of
+    ``dilations``, dilated that much along the element (P) and at most ``max_across`` across it
+    (T), so that each point also sees where its neighbours' marking lies."""
+    layers: list[nn.Module] = []
+    for d in dilations:
+        dt = min(d, max_across)
+        layers += [
+            nn.Conv2d(channels, width, 3, padding=(d, dt), dilation=(d, dt)),
+            nn.BatchNorm2d(width),
+            nn.ReLU(),
+        ]
+        channels = width
+    return nn.Sequential(*layers)
+
+
 class StripRefiner(nn.Module):
     """(E, S, P, T) strips, classes (E,) -> (E, P, T) logits over the offsets along the normal;
     S = 4 front channels, then 2 of the RSU tile's if ``rsu_tile``.
@@ -88,16 +104,7 @@ class StripRefiner(nn.Module):
         self.rsu_tile = rsu_tile
         self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
         self.channels = FRONT_CHANNELS + (TILE_CHANNELS if rsu_tile else 0)
-        layers, channels = [], self.channels + len(CLASSES)
-        for d in (1, 1, 2, 4, 8, 1):
-            dt = min(d, 4)
-            layers += [
-                nn.Conv2d(channels, width, 3, padding=(d, dt), dilation=(d, dt)),
-                nn.BatchNorm2d(width),
-            ]
-            layers.append(nn.ReLU())
-            channels = width
-        self.body = nn.Sequential(*layers)
+        self.body = dilated_body(self.channels + len(CLASSES), width, (1, 1, 2, 4, 8, 1), max_across=4)
         self.head = nn.Conv2d(width, 1, 1)
 
     def forward(self, strips: Tensor, classes: Tensor) -> Tensor:

@@ -51,6 +51,13 @@ class StripExamples:
     def __len__(self) -> int:
         return len(self.classes)
 
+    @classmethod
+    def cat(cls, parts: list[StripExamples]) -> StripExamples:
+        """Examples gathered frame by frame -> one set."""
+        return cls(
+            *(torch.cat([getattr(p, k) for p in parts]) for k in ("strips", "classes", "offsets", "usable"))
+        )
+
 
 def normal_offsets(
     points: np.ndarray, normals: np.ndarray, truth: MapElement, reach_m: float
@@ -153,9 +160,7 @@ def collect(
     ]
     if not found:
         raise ValueError("no prediction lies near a GT element in these datasets: nothing to fit")
-    return StripExamples(
-        *(torch.cat([getattr(f, k) for f in found]) for k in ("strips", "classes", "offsets", "usable"))
-    )
+    return StripExamples.cat(found)
 
 
 def strip_loss(refiner: nn.Module, logits: Tensor, offsets: Tensor, usable: Tensor) -> Tensor:
@@ -231,6 +236,12 @@ def mean_error(refiner: nn.Module, examples: StripExamples, chunk: int = 1024) -
     return total / max(count, 1)
 
 
+def require_fit_sizes(width: int, steps: int, stride: int) -> None:
+    """ValueError naming the options unless the CNN's width, the steps and the sample stride are >= 1."""
+    if width < 1 or steps < 1 or stride < 1:
+        raise ValueError(f"--width, --steps and --every must be >= 1, got {width}, {steps}, {stride}")
+
+
 def refine_checkpoint(
     checkpoint: Path,
     data_dirs: list[Path],
@@ -247,10 +258,7 @@ def refine_checkpoint(
     """Fit ``checkpoint``'s refiner on ``data_dirs`` and write checkpoint + refiner to ``out`` in
     the shipped form (atomically; as ``v2i rescore`` writes it). match_m: how near (chamfer) a
     prediction must lie to a GT element to become an example. Returns what the metadata records."""
-    if settings.width < 1 or steps < 1 or stride < 1:
-        raise ValueError(
-            f"--width, --steps and --every must be >= 1, got {settings.width}, {steps}, {stride}"
-        )
+    require_fit_sizes(settings.width, steps, stride)
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "refined", device)
     if settings.rsu_tile_m > 0 and modes_for(model) == ["v"]:
         raise ValueError(

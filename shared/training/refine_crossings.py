@@ -34,7 +34,7 @@ from shared.model.crossing_refiner import (
 from shared.model.ground_tile import TileView
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import save_with_fitted
-from shared.training.refine import Camera, StripExamples, fit, service_frames
+from shared.training.refine import Camera, StripExamples, fit, require_fit_sizes, service_frames
 from shared.training.rescore import fitting_inputs, modes_for
 
 # the decoder's crossings lie further from their GT than its lines (stage 19: about 1 m off-centre
@@ -123,9 +123,7 @@ def collect(
     ]
     if not found:
         raise ValueError("no predicted crossing lies near a GT crossing in these datasets: nothing to fit")
-    return StripExamples(
-        *(torch.cat([getattr(f, k) for f in found]) for k in ("strips", "classes", "offsets", "usable"))
-    )
+    return StripExamples.cat(found)
 
 
 def refine_crossings_checkpoint(
@@ -143,10 +141,7 @@ def refine_crossings_checkpoint(
 ) -> dict:
     """Fit ``checkpoint``'s crossing refiner on ``data_dirs`` and write checkpoint + crossing
     refiner to ``out`` in the shipped form (atomically). Returns what the metadata records."""
-    if settings.width < 1 or steps < 1 or stride < 1:
-        raise ValueError(
-            f"--width, --steps and --every must be >= 1, got {settings.width}, {steps}, {stride}"
-        )
+    require_fit_sizes(settings.width, steps, stride)
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "refined", device)
     model.set_precision(precision)
     on = next(model.parameters()).device
