@@ -135,10 +135,11 @@ def test_refine_replaces_crossings_by_rectangles_and_leaves_the_rest() -> None:
     ring = resample(rectangle((10.0, 0.0), 90.0, 8.0, 3.0), 20, closed=True)
     crossing = MapElement(MapClass.PED_CROSSING, ring + np.random.default_rng(0).normal(0, 0.05, ring.shape))
     image = torch.rand(3, 64, 128)
-    out = refiner.refine([line, crossing], image, INTRINSICS, CAM_FROM_EGO)
+    out, cues = refiner.place([line, crossing], image, INTRINSICS, CAM_FROM_EGO)
     assert out[0] is line and out[1].cls is MapClass.PED_CROSSING and len(out[1].points) == 20
+    assert cues[0].tolist() == [0.0, 0.0] and cues[1, 1] > 0.5  # flat strips: spread, not pinned
     assert same_ring(corners(fit_rectangle(out[1].points)), rectangle((10.0, 0.0), 90.0, 8.0, 3.0)) < 0.2
-    assert refiner.refine([line], image, INTRINSICS, CAM_FROM_EGO) == [line]
+    assert refiner.place([line], image, INTRINSICS, CAM_FROM_EGO)[0] == [line]
 
 
 def synthetic_edges(count: int, refiner: CrossingRefiner, seed: int = 0) -> StripExamples:

@@ -95,9 +95,9 @@ def test_a_point_only_the_tile_sees_is_moved_and_without_a_tile_it_stays() -> No
     tile = TileView(torch.full((40, 40), 90, dtype=torch.uint8), GRID, grid_from_ego)
     _, _, _, strips = refiner.strips_of([behind], image, INTRINSICS, CAM_FROM_EGO, tile)
     assert strips.shape == (1, 6, 3, 5) and (strips[:, 3] == 0).all() and (strips[:, 5] == 1).all()
-    (moved,) = refiner.refine([behind], image, INTRINSICS, CAM_FROM_EGO, tile)
+    (moved,), _ = refiner.place([behind], image, INTRINSICS, CAM_FROM_EGO, tile)
     np.testing.assert_allclose(moved.points[:, 1], 0.2, atol=1e-6)  # 0.2 m to the left
-    (kept,) = refiner.refine([behind], image, INTRINSICS, CAM_FROM_EGO, None)
+    (kept,), _ = refiner.place([behind], image, INTRINSICS, CAM_FROM_EGO, None)
     np.testing.assert_allclose(kept.points[:, 1], 0.0, atol=1e-6)
     assert (
         StripRefiner(4, 3, 0.2, 0.1).strips_of([behind], image, INTRINSICS, CAM_FROM_EGO, tile)[3].shape[1]

@@ -111,6 +111,14 @@ class CrossingsConfig(Strict):
     step_m: float = Field(0.1, gt=0, description="ground spacing of the strip's samples")
 
 
+class PlacementScorerConfig(Strict):
+    """Scores after placement (shared/model/placement_scorer.py): a per-class logistic model over
+    each element's score and how sure its refiners were, fitted after them by ``v2i
+    rescore-placed``; off in every preset."""
+
+    fitted: bool = Field(False, description="the network has a fitted placement scorer")
+
+
 class OneToManyConfig(Strict):
     """Hybrid matching (H-DETR; MapTRv2's one-to-many): a training-only group of ``instances``
     extra queries, matched one-to-one against every GT repeated ``repeats`` times, its losses
@@ -195,6 +203,7 @@ class ModelConfig(Strict):
     rescorer: RescorerConfig = RescorerConfig()
     refiner: RefinerConfig = RefinerConfig()
     crossings: CrossingsConfig = CrossingsConfig()
+    placement_scorer: PlacementScorerConfig = PlacementScorerConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
 

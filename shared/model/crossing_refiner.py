@@ -34,6 +34,7 @@ from shared.model.refiner import (
     TILE_CHANNELS,
     dilated_body,
     offsets,
+    placement_cues,
     sample_strips,
 )
 
@@ -192,24 +193,32 @@ class CrossingRefiner(nn.Module):
         return shift, turn.clamp(-limit, limit)
 
     @torch.no_grad()
-    def refine(
+    def place(
         self,
         elements: list[MapElement],
         image: Tensor,
         intrinsics: Tensor,
         cam_from_ego: Tensor,
         tile: TileView | None = None,
-    ) -> list[MapElement]:
+    ) -> tuple[list[MapElement], Tensor]:
         """One frame's elements (ego metres), its front camera (``front_inputs``' tensors) and the
         RSU's ground tile if the link brought one -> the same elements, each crossing replaced by
-        its refined rectangle as ``ring_points`` points, the others unchanged."""
+        its refined rectangle as ``ring_points`` points, the others unchanged; and how sure each
+        crossing's placement is: (E, 2) ``placement_cues`` over the points of its four edges
+        (zero for the other elements)."""
+        cues = torch.zeros(len(elements), 2)
         picked = [i for i, e in enumerate(elements) if e.cls is MapClass.PED_CROSSING]
         if not picked:
-            return list(elements)
+            return list(elements), cues
         crossings = [elements[i] for i in picked]
         rects, kinds, strips, along = self.strips_of(crossings, image, intrinsics, cam_from_ego, tile)
-        shift, turn = self.moves(self.forward(strips, kinds).float(), strips, along)
+        logits = self.forward(strips, kinds).float()
+        shift, turn = self.moves(logits, strips, along)
         out = list(elements)
         for i, rect in zip(picked, moved_rectangles(rects, shift, turn).double().cpu().numpy(), strict=True):
             out[i] = MapElement(MapClass.PED_CROSSING, resample(corners(rect), self.ring_points, closed=True))
-        return out
+        n, k, t = len(picked), self.points, logits.shape[-1]
+        seen = strips[:, [FRONT_CHANNELS - 1, self.channels - 1], :, strips.shape[-1] // 2].amax(1) > 0.5
+        prob = logits.softmax(-1).view(n, 4 * k, t)
+        cues[picked] = placement_cues(prob, self.along_normal, seen.view(n, 4 * k)).cpu()
+        return out, cues

@@ -73,6 +73,18 @@ def sample_strips(image: Tensor, intrinsics: Tensor, cam_from_ego: Tensor, strip
     return out.permute(1, 0, 2, 3).contiguous()
 
 
+def placement_cues(prob: Tensor, along_normal: Tensor, seen: Tensor) -> Tensor:
+    """(E, P, T) probabilities over the offsets (T,) metres, seen (E, P) bool -> (E, 2) how sure
+    each element's placement is: the share of its points a camera sees, and the mean spread (m,
+    the standard deviation) of where the strips put the marking at those points (0 if none is
+    seen). A fitted placement scorer reads them (shared/model/placement_scorer.py)."""
+    expected = (prob * along_normal).sum(-1, keepdim=True)
+    spread = (prob * (along_normal - expected) ** 2).sum(-1).sqrt()  # (E, P)
+    seen_f = seen.float()
+    mean_spread = (spread * seen_f).sum(1) / seen_f.sum(1).clamp(min=1)
+    return torch.stack([seen_f.mean(1), mean_spread], dim=1)
+
+
 def dilated_body(channels: int, width: int, dilations: tuple[int, ...], max_across: int) -> nn.Sequential:
     """(N, channels, P, T) -> (N, width, P, T): 3x3 convolution, batch norm and ReLU per entry of
     ``dilations``, dilated that much along the element (P) and at most ``max_across`` across it
@@ -153,21 +165,25 @@ class StripRefiner(nn.Module):
         return pts, normals, classes, strips
 
     @torch.no_grad()
-    def refine(
+    def place(
         self,
         elements: list[MapElement],
         image: Tensor,
         intrinsics: Tensor,
         cam_from_ego: Tensor,
         tile: TileView | None = None,
-    ) -> list[MapElement]:
+    ) -> tuple[list[MapElement], Tensor]:
         """One frame's elements (ego metres), its front camera (``front_inputs``' tensors) and the
         RSU's ground tile if the link brought one -> the same elements, each as P points moved
-        along their normals where the images say."""
+        along their normals where the images say, and how sure each placement is: (E, 2)
+        ``placement_cues``."""
         if not elements:
-            return []
+            return [], torch.zeros(0, 2)
         pts, normals, classes, strips = self.strips_of(elements, image, intrinsics, cam_from_ego, tile)
         seen_flags = [FRONT_CHANNELS - 1] + ([self.channels - 1] if self.rsu_tile else [])
         seen = strips[:, seen_flags, :, strips.shape[-1] // 2].amax(1) > 0.5  # (E, P): the point in view
-        moved = pts + self.shifts(self.forward(strips, classes).float(), seen)[..., None] * normals
-        return [MapElement(e.cls, m.double().cpu().numpy()) for e, m in zip(elements, moved, strict=True)]
+        logits = self.forward(strips, classes).float()
+        moved = pts + self.shifts(logits, seen)[..., None] * normals
+        cues = placement_cues(logits.softmax(-1), self.along_normal, seen).cpu()
+        placed = [MapElement(e.cls, m.double().cpu().numpy()) for e, m in zip(elements, moved, strict=True)]
+        return placed, cues

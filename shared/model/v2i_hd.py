@@ -24,6 +24,7 @@ from shared.model.backbone import Backbone, feature_stride
 from shared.model.bev_encoder import BevEncoder
 from shared.model.bottleneck import Compressor, Decompressor
 from shared.model.config import ModelConfig, Precision
+from shared.model.crossing_refiner import FITTED_PREFIX as CROSSINGS_PREFIX
 from shared.model.crossing_refiner import CrossingRefiner
 from shared.model.decoder import MapDecoder
 from shared.model.fusion import RsuWarp, UncertaintyFusion
@@ -32,9 +33,17 @@ from shared.model.ground_detail import GroundDetail
 from shared.model.ground_tile import TileView, batch_tiles, tile_grid
 from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
+from shared.model.placement_scorer import FITTED_PREFIX as PLACEMENT_PREFIX
+from shared.model.placement_scorer import PlacementScorer
 from shared.model.predict import line_scores, top_elements
+from shared.model.refiner import FITTED_PREFIX as REFINER_PREFIX
 from shared.model.refiner import StripRefiner
+from shared.model.rescorer import FITTED_PREFIX as RESCORER_PREFIX
 from shared.model.rescorer import Rescorer, num_features, pair_features
+
+# the parts fitted after training, each to one trained network's outputs: a fine-tune or an
+# average of the network drops them
+FITTED_PREFIXES = (RESCORER_PREFIX, REFINER_PREFIX, CROSSINGS_PREFIX, PLACEMENT_PREFIX)
 
 
 def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int, int]) -> nn.Module:
@@ -96,6 +105,8 @@ class V2IHD(nn.Module):
         self.crossings = (
             CrossingRefiner(x.width, x.points, x.reach_m, x.step_m, r.points) if x.width > 0 else None
         )
+        # scores after placement, from how sure the refiners were, fitted after them (v2i rescore-placed)
+        self.placement_scorer = PlacementScorer() if cfg.placement_scorer.fitted else None
         self.ego_grid = cfg.ego_bev.to_grid()  # where the vector maps are drawn
 
     def set_precision(self, precision: Precision) -> None:
@@ -281,38 +292,54 @@ class V2IHD(nn.Module):
         (B, 3, 3), cam_from_ego (B, 4, 4), as ``front_inputs`` makes them) -> the same maps with
         each frame's best ``top_k`` elements (None: ``refiner.top_k``; 0: all) moved where the
         images place them (shared/model/refiner.py; the crossings as rectangles where a crossing
-        refiner is fitted, shared/model/crossing_refiner.py), the rest and all scores kept;
+        refiner is fitted, shared/model/crossing_refiner.py), the rest kept; every element scored
+        again from how sure its placement is where a placement scorer is fitted
+        (shared/model/placement_scorer.py; ranked best first again), else the scores kept;
         unchanged for a network with neither refiner fitted. tiles: each frame's RSU ground tile,
         None where the link brought none (read by a strip refiner fitted with ``rsu_tile_m`` and
         by the crossing refiner fitted with it)."""
         if self.refiner is None and self.crossings is None:
             return maps
-        top_k = self.cfg.refiner.top_k if top_k is None else top_k
         tiles = [None] * len(maps) if tiles is None else tiles
         out = []
         for items, image, k, cam, tile in zip(maps, front, intrinsics, cam_from_ego, tiles, strict=True):
-            best = items[:top_k] if top_k > 0 else items  # vector_maps ranks best first
-            moved = self.placed([e for e, _ in best], (image, k, cam), tile)
-            out.append([(m, s) for m, (_, s) in zip(moved, best, strict=True)] + items[len(best) :])
+            frame, cues = self.placed_frame(items, (image, k, cam), tile, top_k)
+            out.append(self.placement_scorer.rescored(frame, cues) if self.placement_scorer else frame)
         return out
+
+    def placed_frame(
+        self,
+        items: list[tuple[MapElement, float]],
+        camera: tuple[Tensor, Tensor, Tensor],
+        tile: TileView | None,
+        top_k: int | None = None,
+    ) -> tuple[list[tuple[MapElement, float]], Tensor]:
+        """One frame of ``refined``, before any placement scorer: its (element, score) pairs with the
+        best ``top_k`` placed, and (placed, 2) how sure each placement is (``placement_cues``)."""
+        top_k = self.cfg.refiner.top_k if top_k is None else top_k
+        best = items[:top_k] if top_k > 0 else items  # vector_maps ranks best first
+        moved, cues = self.placed([e for e, _ in best], camera, tile)
+        return [(m, s) for m, (_, s) in zip(moved, best, strict=True)] + items[len(best) :], cues
 
     def placed(
         self, elements: list[MapElement], camera: tuple[Tensor, Tensor, Tensor], tile: TileView | None
-    ) -> list[MapElement]:
+    ) -> tuple[list[MapElement], Tensor]:
         """One frame's elements -> the same, each placed by the fitted part for it: crossings by the
         crossing refiner where there is one (it was fitted on the decoder's own rings), the rest by
-        the strip refiner."""
-
-        def strips(some: list[MapElement]) -> list[MapElement]:
-            return self.refiner.refine(some, *camera, tile) if self.refiner is not None else some
-
+        the strip refiner; and (E, 2) how sure each placement is (``placement_cues``; zero for an
+        element no fitted part placed)."""
+        cues = torch.zeros(len(elements), 2)
         if self.crossings is None:
-            return strips(elements)
-        out = self.crossings.refine(elements, *camera, tile)
+            if self.refiner is None:
+                return list(elements), cues
+            return self.refiner.place(elements, *camera, tile)
+        out, cues = self.crossings.place(elements, *camera, tile)
         others = [i for i, e in enumerate(elements) if e.cls is not MapClass.PED_CROSSING]
-        for i, moved in zip(others, strips([elements[i] for i in others]), strict=True):
-            out[i] = moved
-        return out
+        if self.refiner is not None and others:
+            moved, their_cues = self.refiner.place([elements[i] for i in others], *camera, tile)
+            for i, m, c in zip(others, moved, their_cues, strict=True):
+                out[i], cues[i] = m, c
+        return out, cues
 
     @property
     def reads_tiles(self) -> bool:

@@ -17,9 +17,15 @@ from pathlib import Path
 
 import torch
 
-from shared.model import crossing_refiner, refiner, rescorer
-from shared.model.config import CrossingsConfig, OneToManyConfig, RefinerConfig, RescorerConfig
+from shared.model.config import (
+    CrossingsConfig,
+    OneToManyConfig,
+    PlacementScorerConfig,
+    RefinerConfig,
+    RescorerConfig,
+)
 from shared.model.decoder import TRAINING_ONLY
+from shared.model.v2i_hd import FITTED_PREFIXES
 from shared.training.checkpoint import FORMAT, CheckpointError, config_of, read, save_atomic
 
 
@@ -27,7 +33,7 @@ def architecture(path: Path, payload: dict) -> dict:
     """The parts of a checkpoint's config that shape its weights (everything but training and
     loss settings, which an average may mix)."""
     return config_of(path, payload).model_dump(
-        mode="json", exclude={"train", "loss", "rescorer", "refiner", "crossings"}
+        mode="json", exclude={"train", "loss", "rescorer", "refiner", "crossings", "placement_scorer"}
     )
 
 
@@ -40,8 +46,7 @@ def source(path: Path, payload: dict) -> dict:
 def inference_weights(payload: dict) -> dict[str, torch.Tensor]:
     """A checkpoint's weights without those only training uses and without the parts fitted
     after training: rescorer, refiner, crossing refiner (each was fitted to one network's outputs)."""
-    fitted = (rescorer.FITTED_PREFIX, refiner.FITTED_PREFIX, crossing_refiner.FITTED_PREFIX)
-    return {k: v for k, v in payload["model"].items() if not k.startswith((*TRAINING_ONLY, *fitted))}
+    return {k: v for k, v in payload["model"].items() if not k.startswith((*TRAINING_ONLY, *FITTED_PREFIXES))}
 
 
 def average_state(paths: list[Path]) -> tuple[dict, dict[str, torch.Tensor], list[dict]]:
@@ -87,6 +92,7 @@ def average_checkpoints(paths: list[Path], out: Path, command: str) -> Path:
     config["rescorer"] = RescorerConfig().model_dump(mode="json")
     config["refiner"] = RefinerConfig().model_dump(mode="json")
     config["crossings"] = CrossingsConfig().model_dump(mode="json")
+    config["placement_scorer"] = PlacementScorerConfig().model_dump(mode="json")
     payload = {"format": FORMAT, "version": first.get("version", 1), "config": config}
     save_atomic({**payload, "model": averaged, "meta": meta}, out)
     return out

@@ -1,4 +1,4 @@
-"""`v2i train`, `v2i evaluate`, `v2i average`, `v2i rescore` and `v2i refine`."""
+"""`v2i train`, `v2i evaluate`, `v2i average`, `v2i rescore`, `v2i refine` and the fits after it."""
 
 from __future__ import annotations
 
@@ -276,6 +276,20 @@ def cmd_refine_crossings(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_rescore_placed(args: argparse.Namespace) -> int:
+    from shared.training.placement_scores import rescore_placed_checkpoint
+
+    fitted = fit_part(rescore_placed_checkpoint, args, top_k=args.top_k)
+    if isinstance(fitted, int):
+        return fitted
+    print(
+        f"wrote {args.out}: placement scorer fitted on {fitted['elements']} elements "
+        f"({', '.join(fitted['modes'])}; refiners place each frame's best {fitted['top_k'] or 'all'}), "
+        f"BCE {fitted['bce']}, mean grade {fitted['mean_grade']}"
+    )
+    return 0
+
+
 # the refiner settings' fields as v2i refine names them on the command line
 REFINER_OPTIONS = {
     "width": "--width",
@@ -337,6 +351,20 @@ def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
     rc.add_argument("--reach", type=float, default=3.0, help="metres each edge may move, each way")
     rc.add_argument("--step", type=float, default=0.1, help="metres between the strip's samples")
     rc.set_defaults(func=cmd_refine_crossings)
+
+    rp = subparsers.add_parser(
+        "rescore-placed",
+        help="fit a refined network's scores after placement (from how sure its refiners were) on "
+        "datasets it was not trained on",
+    )
+    add_fitting_arguments(rp, "placement scorer", steps=200, unit="L-BFGS per class")
+    rp.add_argument(
+        "--top-k",
+        type=int,
+        help="the refiners place each frame's best this many elements, in the fit and in service "
+        "(0: all; default: the checkpoint's refiner.top_k)",
+    )
+    rp.set_defaults(func=cmd_rescore_placed)
 
 
 def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:

@@ -199,6 +199,7 @@ def run_evaluation(
     metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
     metrics["refined"] = refine and (model.refiner is not None or model.crossings is not None)
     metrics["crossings_refined"] = refine and model.crossings is not None
+    metrics["placement_rescored"] = refine and model.placement_scorer is not None
     if metrics["refined"]:
         metrics["refine_top_k"] = cfg.refiner.top_k if refine_top_k is None else refine_top_k
     if memory is not None:

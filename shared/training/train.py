@@ -23,13 +23,12 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from shared.data.loader import V2IDataset
-from shared.model import crossing_refiner, refiner, rescorer
 from shared.model.config import ModelConfig
 from shared.model.decoder import TRAINING_ONLY
 from shared.model.inputs import BATCH_TENSORS, collate
 from shared.model.losses import SetCriterion
 from shared.model.matcher import HungarianMatcher
-from shared.model.v2i_hd import V2IHD, build_model
+from shared.model.v2i_hd import FITTED_PREFIXES, V2IHD, build_model
 from shared.training.checkpoint import FORMAT, CheckpointError, config_of, export, read, save_atomic
 from shared.training.data import MapDataset
 from shared.training.device import pick_device
@@ -216,6 +215,7 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
         "rescorer": True,
         "refiner": True,
         "crossings": True,
+        "placement_scorer": True,
         "backbone": {"pretrained"},
     }
     their_cfg = config_of(path, payload)
@@ -231,7 +231,7 @@ def warm_start(model: V2IHD, cfg: ModelConfig, path: Path) -> list[dict]:
         k: v
         for k, v in payload["model"].items()
         if not (k.startswith(TRAINING_ONLY) and k in ours_state and ours_state[k].shape != v.shape)
-        and not k.startswith((rescorer.FITTED_PREFIX, refiner.FITTED_PREFIX, crossing_refiner.FITTED_PREFIX))
+        and not k.startswith(FITTED_PREFIXES)
     }
     misfit = [k for k, v in state.items() if k in ours_state and ours_state[k].shape != v.shape]
     if misfit:
@@ -289,6 +289,11 @@ def train(
     if cfg.crossings.width > 0:
         raise ValueError(
             "crossings.width > 0: a crossing refiner is fitted after training (v2i refine-crossings)"
+        )
+    if cfg.placement_scorer.fitted:
+        raise ValueError(
+            "placement_scorer.fitted: scores after placement are fitted after the refiners "
+            "(v2i rescore-placed)"
         )
     torch.manual_seed(t.seed)
     dev = pick_device(device)
