@@ -282,9 +282,10 @@ def cmd_rescore_placed(args: argparse.Namespace) -> int:
     fitted = fit_part(rescore_placed_checkpoint, args, top_k=args.top_k)
     if isinstance(fitted, int):
         return fitted
+    placed = f"the best {fitted['top_k']}" if fitted["top_k"] else "all"
     print(
         f"wrote {args.out}: placement scorer fitted on {fitted['elements']} elements "
-        f"({', '.join(fitted['modes'])}; refiners place each frame's best {fitted['top_k'] or 'all'}), "
+        f"({', '.join(fitted['modes'])}; the refiners place {placed} of each frame's), "
         f"BCE {fitted['bce']}, mean grade {fitted['mean_grade']}"
     )
     return 0
