@@ -358,7 +358,7 @@ def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
         help="fit a refined network's scores after placement (from how sure its refiners were) on "
         "datasets it was not trained on",
     )
-    add_fitting_arguments(rp, "placement scorer", steps=200, unit="L-BFGS per class")
+    add_fitting_arguments(rp, "placement scorer", steps=200, unit="L-BFGS (at most, per class)")
     rp.add_argument(
         "--top-k",
         type=int,
