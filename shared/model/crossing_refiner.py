@@ -168,6 +168,11 @@ class CrossingRefiner(nn.Module):
         kinds = torch.tensor([0, 0, 1, 1], device=image.device).repeat(len(crossings))
         return rects, kinds, torch.cat([strips, rsu], dim=1), along
 
+    def seen(self, strips: Tensor) -> Tensor:
+        """(4 E, S, K, T) edge strips -> (4 E, K) bool: whether a camera (the front one or the
+        RSU's tile) sees each point of each edge."""
+        return strips[:, [FRONT_CHANNELS - 1, self.channels - 1], :, strips.shape[-1] // 2].amax(1) > 0.5
+
     def moves(self, logits: Tensor, strips: Tensor, along: Tensor) -> tuple[Tensor, Tensor]:
         """(4 E, K, T) logits, their strips and the points' places along their edges -> (E, 4)
         outward moves of the edges' midpoints (m) and (E,) turns of the rectangles (radians).
@@ -179,8 +184,7 @@ class CrossingRefiner(nn.Module):
         prob = logits.softmax(-1)
         expected = (prob * self.along_normal).sum(-1)  # (4 E, K)
         peak = prob.max(-1).values
-        middle = strips[:, [FRONT_CHANNELS - 1, self.channels - 1], :, strips.shape[-1] // 2]
-        counted = (middle.amax(1) > 0.5) & (peak > MIN_CONFIDENCE)
+        counted = self.seen(strips) & (peak > MIN_CONFIDENCE)
         weights = peak * counted
         shift, slope, spread = edge_lines(expected, weights, along)
         sure = counted.sum(1) >= MIN_POINTS
@@ -218,7 +222,6 @@ class CrossingRefiner(nn.Module):
         for i, rect in zip(picked, moved_rectangles(rects, shift, turn).double().cpu().numpy(), strict=True):
             out[i] = MapElement(MapClass.PED_CROSSING, resample(corners(rect), self.ring_points, closed=True))
         n, k, t = len(picked), self.points, logits.shape[-1]
-        seen = strips[:, [FRONT_CHANNELS - 1, self.channels - 1], :, strips.shape[-1] // 2].amax(1) > 0.5
         prob = logits.softmax(-1).view(n, 4 * k, t)
-        cues[picked] = placement_cues(prob, self.along_normal, seen.view(n, 4 * k)).cpu()
+        cues[picked] = placement_cues(prob, self.along_normal, self.seen(strips).view(n, 4 * k)).cpu()
         return out, cues

@@ -22,13 +22,11 @@ from shared.data.loader import V2IDataset
 from shared.map_elements import CLASSES, MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, resample_elements
 from shared.model.config import Precision
-from shared.model.ground_tile import batch_tiles
 from shared.model.placement_scorer import THRESHOLDS, PlacementScorer, frame_features
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import save_with_fitted
-from shared.training.refine import require_fit_sizes
-from shared.training.rescore import fitting_inputs, modes_for, service_batches
-from shared.training.train import forward_batch
+from shared.training.refine import service_frames
+from shared.training.rescore import fitting_inputs, modes_for, require_fit_sizes
 
 L2 = 1e-3  # ridge on the standardized weights: a class with few rows keeps near the plain score
 
@@ -64,19 +62,15 @@ def collect(
     the vehicle places it -> one row per kept element."""
     features, classes, grades = [], [], []
     cells = model.tile_grid() if model.reads_tiles else None
-    for batch, gts in service_batches(model, datasets, stride, device, "rescore-placed", progress):
-        with torch.no_grad():
-            maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
-        tiles = batch_tiles(batch, cells) if cells is not None else [None] * len(maps)
-        cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
-        for token, items, camera, tile in zip(batch["tokens"], maps, cameras, tiles, strict=True):
-            if not items:
-                continue
-            frame, cues = model.placed_frame(items, camera, tile)
-            x, k = frame_features(frame, cues)
-            features.append(x)
-            classes.append(k)
-            grades.append(torch.from_numpy(grades_of([e for e, _ in frame], gts[token])).float())
+    frames = service_frames(model, datasets, stride, device, "rescore-placed", progress, cells)
+    for items, gt, camera, tile in frames:
+        if not items:
+            continue
+        frame, cues = model.placed_frame(items, camera, tile)
+        x, k = frame_features(frame, cues)
+        features.append(x)
+        classes.append(k)
+        grades.append(torch.from_numpy(grades_of([e for e, _ in frame], gt)).float())
     if not features:
         raise ValueError("the network kept no element in these datasets: nothing to fit")
     return PlacementRows(torch.cat(features), torch.cat(classes), torch.cat(grades))
@@ -136,7 +130,7 @@ def rescore_placed_checkpoint(
     ``out`` in the shipped form (atomically). top_k: the refiners place each frame's best this
     many elements, in the fit and from then on in service (0: all; None: the checkpoint's
     ``refiner.top_k``). Returns what the metadata records."""
-    require_fit_sizes(1, steps, stride)
+    require_fit_sizes(steps=steps, every=stride)
     if top_k is not None and top_k < 0:
         raise ValueError(f"--top-k must be >= 0, got {top_k}")
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "rescored", device)

@@ -30,7 +30,7 @@ from shared.model.ground_tile import TileView, batch_tiles, tile_grid
 from shared.model.refiner import StripRefiner
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import save_with_fitted
-from shared.training.rescore import fitting_inputs, modes_for, service_batches
+from shared.training.rescore import fitting_inputs, modes_for, require_fit_sizes, service_batches
 from shared.training.train import forward_batch
 
 MATCH_M = 1.5  # chamfer distance within which a prediction is the GT element it should become
@@ -126,17 +126,17 @@ def service_frames(
     task: str,
     progress: bool = True,
     tile_cells: BevGrid | None = None,
-) -> Iterator[tuple[list[MapElement], list[MapElement], Camera, TileView | None]]:
+) -> Iterator[tuple[list[tuple[MapElement, float]], list[MapElement], Camera, TileView | None]]:
     """Every ``stride``-th train sample of each dataset, in each of ``modes_for(model)``, as the
-    vehicle decodes it -> (its top-k elements, its GT, its front camera, the RSU ground tile of
-    ``tile_cells`` where the frame has an RSU and a tile is asked for)."""
+    vehicle decodes it -> (its top-k (element, score) pairs, best first, its GT, its front camera,
+    the RSU ground tile of ``tile_cells`` where the frame has an RSU and a tile is asked for)."""
     for batch, gts in service_batches(model, datasets, stride, device, task, progress):
         with torch.no_grad():
             maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
         cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
         frame_tiles = batch_tiles(batch, tile_cells) if tile_cells is not None else [None] * len(maps)
         for token, items, camera, tile in zip(batch["tokens"], maps, cameras, frame_tiles, strict=True):
-            yield [e for e, _ in items], gts[token], camera, tile
+            yield items, gts[token], camera, tile
 
 
 def collect(
@@ -153,10 +153,10 @@ def collect(
     of ``modes_for(model)``; tile_cells: the ground tile's grid, for a refiner that reads it."""
     found = [
         got
-        for elements, gt, camera, tile in service_frames(
+        for items, gt, camera, tile in service_frames(
             model, datasets, stride, device, "refine", progress, tile_cells
         )
-        if (got := examples_of(refiner, elements, gt, camera, match_m, tile)) is not None
+        if (got := examples_of(refiner, [e for e, _ in items], gt, camera, match_m, tile)) is not None
     ]
     if not found:
         raise ValueError("no prediction lies near a GT element in these datasets: nothing to fit")
@@ -236,12 +236,6 @@ def mean_error(refiner: nn.Module, examples: StripExamples, chunk: int = 1024) -
     return total / max(count, 1)
 
 
-def require_fit_sizes(width: int, steps: int, stride: int) -> None:
-    """ValueError naming the options unless the CNN's width, the steps and the sample stride are >= 1."""
-    if width < 1 or steps < 1 or stride < 1:
-        raise ValueError(f"--width, --steps and --every must be >= 1, got {width}, {steps}, {stride}")
-
-
 def refine_checkpoint(
     checkpoint: Path,
     data_dirs: list[Path],
@@ -258,7 +252,7 @@ def refine_checkpoint(
     """Fit ``checkpoint``'s refiner on ``data_dirs`` and write checkpoint + refiner to ``out`` in
     the shipped form (atomically; as ``v2i rescore`` writes it). match_m: how near (chamfer) a
     prediction must lie to a GT element to become an example. Returns what the metadata records."""
-    require_fit_sizes(settings.width, steps, stride)
+    require_fit_sizes(width=settings.width, steps=steps, every=stride)
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "refined", device)
     if settings.rsu_tile_m > 0 and modes_for(model) == ["v"]:
         raise ValueError(

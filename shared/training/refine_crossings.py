@@ -34,8 +34,8 @@ from shared.model.crossing_refiner import (
 from shared.model.ground_tile import TileView
 from shared.model.v2i_hd import V2IHD
 from shared.training.checkpoint import save_with_fitted
-from shared.training.refine import Camera, StripExamples, fit, require_fit_sizes, service_frames
-from shared.training.rescore import fitting_inputs, modes_for
+from shared.training.refine import Camera, StripExamples, fit, service_frames
+from shared.training.rescore import fitting_inputs, modes_for, require_fit_sizes
 
 # the decoder's crossings lie further from their GT than its lines (stage 19: about 1 m off-centre
 # and 1.4 times as deep), so the net for examples is wider than the strip refiner's 1.5 m
@@ -118,8 +118,8 @@ def collect(
     frames = service_frames(model, datasets, stride, device, "refine-crossings", progress, cells)
     found = [
         got
-        for elements, gt, camera, tile in frames
-        if (got := examples_of(refiner, elements, gt, camera, match_m, tile)) is not None
+        for items, gt, camera, tile in frames
+        if (got := examples_of(refiner, [e for e, _ in items], gt, camera, match_m, tile)) is not None
     ]
     if not found:
         raise ValueError("no predicted crossing lies near a GT crossing in these datasets: nothing to fit")
@@ -141,7 +141,7 @@ def refine_crossings_checkpoint(
 ) -> dict:
     """Fit ``checkpoint``'s crossing refiner on ``data_dirs`` and write checkpoint + crossing
     refiner to ``out`` in the shipped form (atomically). Returns what the metadata records."""
-    require_fit_sizes(settings.width, steps, stride)
+    require_fit_sizes(width=settings.width, steps=steps, every=stride)
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "refined", device)
     model.set_precision(precision)
     on = next(model.parameters()).device

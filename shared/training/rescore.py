@@ -186,6 +186,14 @@ def fit(
     return rescorer, total / labels.numel()
 
 
+def require_fit_sizes(**options: int) -> None:
+    """ValueError naming the command-line options (``every=2`` is ``--every``) unless each is >= 1."""
+    if any(v < 1 for v in options.values()):
+        names = [f"--{k.replace('_', '-')}" for k in options]
+        listed = ", ".join(names[:-1]) + " and " + names[-1] if len(names) > 1 else names[0]
+        raise ValueError(f"{listed} must be >= 1, got {', '.join(str(v) for v in options.values())}")
+
+
 def fitting_inputs(
     checkpoint: Path, data_dirs: list[Path], out: Path, what: str, device: str | None
 ) -> tuple[dict, V2IHD, list[V2IDataset]]:
@@ -223,8 +231,7 @@ def rescore_checkpoint(
     the metadata records it. network_features: the rescorer also reads the network's instance
     features and its fused BEV along each element (``pair_features``). Returns what the metadata
     records of the fit."""
-    if hidden < 1 or steps < 1 or stride < 1:
-        raise ValueError(f"--hidden, --steps and --every must be >= 1, got {hidden}, {steps}, {stride}")
+    require_fit_sizes(hidden=hidden, steps=steps, every=stride)
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "rescored", device)
     if model.cfg.loss.seg == 0:
         raise ValueError(
