@@ -69,6 +69,8 @@ def test_evaluate_counts_must_be_whole_and_not_negative(capsys: pytest.CaptureFi
         ("--pictures", "two", "'two' is not"),
         ("--thresholds", "-1", "thresholds must be positive metres: '-1'"),
         ("--seg-rescore", "-1", "-1: expected a number >= 0"),
+        ("--passes", "0", "0: expected 1 or more"),
+        ("--crossing-passes", "0", "0: expected 1 or more"),
     ]
     for option, value, says in cases:
         with pytest.raises(SystemExit) as exit_info:

@@ -142,6 +142,27 @@ def test_refine_replaces_crossings_by_rectangles_and_leaves_the_rest() -> None:
     assert refiner.place([line], image, INTRINSICS, CAM_FROM_EGO)[0] == [line]
 
 
+def test_each_pass_fits_the_rectangle_again_and_reads_its_edges_there() -> None:
+    torch.manual_seed(0)
+    once = CrossingRefiner(4, 6, 1.0, 0.1, ring_points=20).eval()
+    with torch.no_grad():
+        once.head.weight.mul_(300.0)  # peaked strips: every seen point moves
+    twice = CrossingRefiner(4, 6, 1.0, 0.1, ring_points=20, passes=2).eval()
+    twice.load_state_dict(once.state_dict())
+    line = MapElement(MapClass.DIVIDER, np.array([[5.0, 1.0], [15.0, 1.0]]))
+    crossing = MapElement(
+        MapClass.PED_CROSSING, resample(rectangle((10.0, 0.5), 85.0, 8.0, 3.0), 20, closed=True)
+    )
+    image = torch.rand(3, 64, 128)
+    first, _ = once.place([line, crossing], image, INTRINSICS, CAM_FROM_EGO)
+    again, cues = once.place(first, image, INTRINSICS, CAM_FROM_EGO)
+    got, got_cues = twice.place([line, crossing], image, INTRINSICS, CAM_FROM_EGO)
+    assert not np.allclose(again[1].points, first[1].points)  # the second pass moved it on
+    np.testing.assert_allclose(got[1].points, again[1].points, atol=1e-5)
+    torch.testing.assert_close(got_cues, cues)  # the last pass's cues, zero for the line
+    assert got[0] is line
+
+
 def synthetic_edges(count: int, refiner: CrossingRefiner, seed: int = 0) -> StripExamples:
     """Edge strips with a bright band (the stripes inside the crossing) that ends along a random
     line across the points (a turned edge), seen everywhere; each point's target is where it ends."""

@@ -117,18 +117,31 @@ def test_rescore_placed_writes_a_checkpoint_that_scores_with_it(small_dataset: P
         match_m=1e3, progress=False,
     )  # fmt: skip
     out = tmp_path / "placed.pt"
-    fitted = rescore_placed_checkpoint(both, [small_dataset], out, "test", top_k=0, stride=1, progress=False)
+    fitted = rescore_placed_checkpoint(
+        both, [small_dataset], out, "test", top_k=0, passes=2, crossing_passes=3,
+        fill_unsure=[MapClass.DIVIDER], stride=1, progress=False,
+    )  # fmt: skip
     assert fitted["modes"] == ["vi", "v"] and fitted["top_k"] == 0 and fitted["elements"] > 0
+    assert (fitted["passes"], fitted["crossing_passes"], fitted["fill_unsure"]) == (2, 3, ["divider"])
     model, meta = load_model(out)
     assert model.placement_scorer is not None and model.cfg.refiner.top_k == 0
+    assert (model.cfg.refiner.passes, model.refiner.passes) == (2, 2)  # how the service places
+    assert model.cfg.refiner.fill_unsure == [MapClass.DIVIDER] and model.refiner.fill_unsure == (
+        MapClass.DIVIDER,
+    )
+    assert (model.cfg.crossings.passes, model.crossings.passes) == (3, 3)
     assert meta["placement_scorer"]["elements"] == fitted["elements"]
     assert model.placement_scorer.weight.abs().sum() > 0
     original, _ = load_model(both)
     for key, value in original.state_dict().items():  # everything else is unchanged
         torch.testing.assert_close(model.state_dict()[key], value, msg=key)
     after = run_evaluation(out, small_dataset, "vi", tmp_path / "after", pictures=0, progress=False)
-    run_evaluation(both, small_dataset, "vi", tmp_path / "before", pictures=0, refine_top_k=0, progress=False)
-    assert after["placement_rescored"]
+    run_evaluation(
+        both, small_dataset, "vi", tmp_path / "before", pictures=0, refine_top_k=0,
+        placement={"passes": 2, "crossing_passes": 3, "fill_unsure": [MapClass.DIVIDER]}, progress=False,
+    )  # fmt: skip
+    assert after["placement_rescored"] and after["refine_passes"] == {"strips": 2, "crossings": 3}
+    assert after["fill_unsure"] == ["divider"]
     for a, b in zip(vectors(tmp_path / "after"), vectors(tmp_path / "before"), strict=True):
         key = lambda v: json.dumps(v["pts"])  # noqa: E731
         assert sorted(map(key, a["vectors"])) == sorted(map(key, b["vectors"]))  # the same placements
@@ -157,6 +170,25 @@ def test_cli_rescore_placed_reports_bad_input_in_one_line(
     assert main([*args, "--out", str(tmp_path / "o.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "missing.pt" in err and "\n" not in err
-    assert main([*args, "--out", str(tmp_path / "o.pt"), "--top-k", "-1"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "--top-k" in err and "\n" not in err
+    for option in ("--top-k", "--passes", "--crossing-passes"):
+        with pytest.raises(SystemExit):  # argparse: a count below the least it takes
+            main([*args, "--out", str(tmp_path / "o.pt"), option, "-1" if option == "--top-k" else "0"])
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert option in err and "expected" in err
+
+
+def test_set_placement_changes_how_the_refiners_place_and_refuses_bad_settings() -> None:
+    update = {"refiner": RefinerConfig(width=4, points=6), "crossings": CrossingsConfig(width=4, points=6)}
+    model = build_model(tiny_cfg().model_copy(update=update))
+    model.set_placement(passes=3)
+    assert (model.cfg.refiner.passes, model.refiner.passes) == (3, 3)
+    assert (model.cfg.crossings.passes, model.crossings.passes) == (1, 1)  # None keeps a setting
+    assert model.cfg.refiner.top_k == RefinerConfig().top_k
+    model.set_placement(top_k=0, crossing_passes=2, fill_unsure=[MapClass.STOP_LINE])
+    assert (model.cfg.refiner.top_k, model.cfg.refiner.passes, model.crossings.passes) == (0, 3, 2)
+    assert model.refiner.fill_unsure == (MapClass.STOP_LINE,) and model.cfg.refiner.fill_unsure == [
+        "stop_line"
+    ]
+    for bad, says in (({"top_k": -1}, "top_k must be >= 0"), ({"crossing_passes": 0}, "passes must be >= 1")):
+        with pytest.raises(ValueError, match=says):
+            model.set_placement(**bad)

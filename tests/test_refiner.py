@@ -14,7 +14,14 @@ from shared.cli import main
 from shared.map_elements import MapClass, MapElement
 from shared.model.config import RefinerConfig
 from shared.model.projection import project_points
-from shared.model.refiner import StripRefiner, element_normals, offsets, sample_strips, strip_points
+from shared.model.refiner import (
+    StripRefiner,
+    element_normals,
+    filled_shifts,
+    offsets,
+    sample_strips,
+    strip_points,
+)
 from shared.training.average import average_checkpoints
 from shared.training.checkpoint import load_model, read
 from shared.training.evaluate import run_evaluation
@@ -70,6 +77,44 @@ def test_shifts_read_the_peak_and_leave_unseen_or_flat_points() -> None:
     logits[0, 2] = 0.0  # a flat strip: no clear peak
     shifts = refiner.shifts(logits, torch.tensor([[True, False, True]]))
     torch.testing.assert_close(shifts, torch.tensor([[0.2, 0.0, 0.0]]))
+
+
+def test_unsure_points_follow_their_sure_neighbours() -> None:
+    shift = torch.tensor([[0.0, 0.4, 0.0, 0.0, 0.8, 0.0], [0.0, 0.5, 0.0, 0.0, 0.0, 0.0]])
+    sure = torch.tensor([[False, True, False, False, True, False], [False, True, False, False, False, False]])
+    filled = filled_shifts(shift, sure)
+    # between two sure points linearly, past the first and the last the nearest one's shift
+    torch.testing.assert_close(
+        filled[0], torch.tensor([0.4, 0.4, 0.5333, 0.6667, 0.8, 0.8]), atol=1e-4, rtol=0
+    )
+    torch.testing.assert_close(filled[1], shift[1])  # one sure point is not enough to follow
+    # only the classes named follow; the others keep the network's placement where unsure
+    refiner = StripRefiner(4, 6, 1.0, 0.1, fill_unsure=(MapClass.DIVIDER,))
+    logits = torch.full((2, 6, 21), -20.0)
+    logits[:, :, -1] = 20.0  # the marking 1 m to the left ...
+    logits[:, 2:] = 0.0  # ... at the first two points; the rest flat (peak 1/21), unsure
+    seen = torch.ones(2, 6, dtype=torch.bool)
+    got = refiner.shifts(logits, seen, torch.tensor([MapClass.DIVIDER.index, MapClass.STOP_LINE.index]))
+    torch.testing.assert_close(got, torch.tensor([[1.0] * 6, [1.0, 1.0, 0, 0, 0, 0]]))
+    torch.testing.assert_close(refiner.shifts(logits, seen), got[[1, 1]])  # no classes: none follows
+
+
+def test_each_pass_reads_the_strips_again_where_the_last_one_put_the_points() -> None:
+    torch.manual_seed(0)
+    once = StripRefiner(4, 6, 0.8, 0.1).eval()
+    with torch.no_grad():
+        once.head.weight.mul_(300.0)  # peaked strips: every seen point moves
+    twice = StripRefiner(4, 6, 0.8, 0.1, passes=2).eval()
+    twice.load_state_dict(once.state_dict())
+    line = MapElement(MapClass.DIVIDER, np.array([[5.0, 1.0], [15.0, 1.5]]))
+    image = torch.rand(3, 64, 128)
+    first, _ = once.place([line], image, INTRINSICS, CAM_FROM_EGO)
+    again, cues = once.place(first, image, INTRINSICS, CAM_FROM_EGO)
+    got, got_cues = twice.place([line], image, INTRINSICS, CAM_FROM_EGO)
+    assert not np.allclose(again[0].points, first[0].points)  # the second pass moved them on
+    np.testing.assert_allclose(got[0].points, again[0].points, atol=1e-6)
+    torch.testing.assert_close(got_cues, cues)  # the last pass's cues
+    assert twice.place([], image, INTRINSICS, CAM_FROM_EGO)[0] == []
 
 
 def test_normal_offsets_measure_across_and_refuse_points_past_the_end() -> None:

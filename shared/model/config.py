@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveInt, model_validator
 
 from shared.geometry.bev import BevGridModel
 from shared.io import read_yaml_mapping
+from shared.map_elements import MapClass
 
 ImageSize = tuple[PositiveInt, PositiveInt]  # (H, W) pixels
 # how the convolution stacks run (V2IHD.set_precision); one list for every config and flag
@@ -98,6 +99,13 @@ class RefinerConfig(Strict):
     rsu_tile_m: float = Field(
         0.0, ge=0, description="cells of the RSU ground tile the refiner also reads (0: the front image only)"
     )
+    passes: int = Field(
+        1, ge=1, description="times the refiner reads the strips again around where it last put each element"
+    )
+    fill_unsure: list[MapClass] = Field(
+        default_factory=list,
+        description="classes whose points the refiner is not sure of follow the sure points next to them",
+    )
 
 
 class CrossingsConfig(Strict):
@@ -109,6 +117,9 @@ class CrossingsConfig(Strict):
     points: int = Field(16, ge=2, description="points along each edge where the images are read")
     reach_m: float = Field(3.0, gt=0, description="how far each edge may move, each way")
     step_m: float = Field(0.1, gt=0, description="ground spacing of the strip's samples")
+    passes: int = Field(
+        1, ge=1, description="times the refiner reads the edges again around where it last put each rectangle"
+    )
 
 
 class PlacementScorerConfig(Strict):

@@ -134,9 +134,12 @@ class CrossingRefiner(nn.Module):
     side (across the road). Convolutions over the (K, T) strip image, dilated along the edge, so
     that a point between two stripes sees where its neighbours' stripes end."""
 
-    def __init__(self, width: int, points: int, reach_m: float, step_m: float, ring_points: int) -> None:
+    def __init__(
+        self, width: int, points: int, reach_m: float, step_m: float, ring_points: int, passes: int = 1
+    ) -> None:
         super().__init__()
         self.points, self.ring_points = points, ring_points
+        self.passes = passes  # not a weight: how many times ``place`` reads the edges
         self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
         self.channels = FRONT_CHANNELS + TILE_CHANNELS
         self.body = dilated_body(self.channels + 2, width, (1, 1, 2, 4, 1), max_across=2)
@@ -209,11 +212,31 @@ class CrossingRefiner(nn.Module):
         RSU's ground tile if the link brought one -> the same elements, each crossing replaced by
         its refined rectangle as ``ring_points`` points, the others unchanged; and how sure each
         crossing's placement is: (E, 2) ``placement_cues`` over the points of its four edges
-        (zero for the other elements)."""
+        in the last pass (zero for the other elements).
+
+        Each pass after the first fits the rectangle again to the last one and reads its edges
+        there: an edge more than a strip's reach off, or one the turn moved, is then read where
+        it lies (docs/RESULTS.md, stage 22)."""
         cues = torch.zeros(len(elements), 2)
         picked = [i for i, e in enumerate(elements) if e.cls is MapClass.PED_CROSSING]
         if not picked:
             return list(elements), cues
+        out = list(elements)
+        for _ in range(self.passes):
+            out, cues[picked] = self.place_once(out, picked, image, intrinsics, cam_from_ego, tile)
+        return out, cues
+
+    def place_once(
+        self,
+        elements: list[MapElement],
+        picked: list[int],
+        image: Tensor,
+        intrinsics: Tensor,
+        cam_from_ego: Tensor,
+        tile: TileView | None,
+    ) -> tuple[list[MapElement], Tensor]:
+        """One pass of ``place``: the elements with the crossings at ``picked`` (not empty) placed,
+        and their (len(picked), 2) cues."""
         crossings = [elements[i] for i in picked]
         rects, kinds, strips, along = self.strips_of(crossings, image, intrinsics, cam_from_ego, tile)
         logits = self.forward(strips, kinds).float()
@@ -223,5 +246,4 @@ class CrossingRefiner(nn.Module):
             out[i] = MapElement(MapClass.PED_CROSSING, resample(corners(rect), self.ring_points, closed=True))
         n, k, t = len(picked), self.points, logits.shape[-1]
         prob = logits.softmax(-1).view(n, 4 * k, t)
-        cues[picked] = placement_cues(prob, self.along_normal, self.seen(strips).view(n, 4 * k)).cpu()
-        return out, cues
+        return out, placement_cues(prob, self.along_normal, self.seen(strips).view(n, 4 * k)).cpu()

@@ -10,8 +10,10 @@ each element: at each of P points spread along it, T pixels sampled on the groun
 element's normal (``strip_points``), and predicts where on that strip the marking lies (a softmax
 over the T offsets, read out as its expectation). A refiner fitted with ``rsu_tile`` also reads
 the same strips from the RSU's ground tile (shared/model/ground_tile.py), the pole's view of the
-road surface, where the link delivers one. Points no camera sees keep the network's placement.
-The scores are not changed.
+road surface, where the link delivers one. Points no camera sees, or whose strip has no clear
+peak, keep the network's placement, unless their class is one of ``fill_unsure``: then they
+follow the sure points next to them. ``passes`` reads the strips again around the moved points.
+Neither setting is a weight. The scores are not changed.
 Shapes: elements E, points along an element P, offsets along the normal T.
 """
 
@@ -22,13 +24,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from shared.map_elements import CLASSES, MapElement, resample
+from shared.map_elements import CLASSES, MapClass, MapElement, resample
 from shared.model.ground_tile import TileView
 from shared.model.projection import project_points, to_sample_grid
 
 # weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
 FITTED_PREFIX = "refiner."
-MIN_CONFIDENCE = 0.1  # peak probability over the strip under which a point keeps its placement
+MIN_CONFIDENCE = 0.1  # peak probability over the strip under which a point is not sure
+MIN_SURE_POINTS = 2  # sure points an element needs before the others follow them (filled_shifts)
 FRONT_CHANNELS = 4  # RGB and seen, from the front camera
 TILE_CHANNELS = 2  # grey and seen, from the RSU's ground tile
 
@@ -85,6 +88,23 @@ def placement_cues(prob: Tensor, along_normal: Tensor, seen: Tensor) -> Tensor:
     return torch.stack([seen_f.mean(1), mean_spread], dim=1)
 
 
+def filled_shifts(shift: Tensor, sure: Tensor) -> Tensor:
+    """(E, P) shifts along the normals (m), sure (E, P) bool -> (E, P): each point the refiner was
+    not sure of takes the shift of the sure points next to it along the element, interpolated
+    linearly between the nearest one before and after it (the nearest one's past the first or
+    the last). An element with fewer than MIN_SURE_POINTS sure points keeps its shifts."""
+    e, p = shift.shape
+    index = torch.arange(p, device=shift.device).expand(e, p)
+    before = torch.where(sure, index, torch.full_like(index, -1)).cummax(1).values  # nearest sure <= i
+    after = torch.where(sure, index, torch.full_like(index, p)).flip(1).cummin(1).values.flip(1)  # >= i
+    low, high = before.clamp(min=0), after.clamp(max=p - 1)
+    at_low, at_high = shift.gather(1, low), shift.gather(1, high)
+    between = at_low + (at_high - at_low) * (index - low) / (high - low).clamp(min=1)
+    out = torch.where(before < 0, at_high, torch.where(after >= p, at_low, between))
+    enough = sure.sum(1, keepdim=True) >= MIN_SURE_POINTS
+    return torch.where(sure | ~enough, shift, out)
+
+
 def dilated_body(channels: int, width: int, dilations: tuple[int, ...], max_across: int) -> nn.Sequential:
     """(N, channels, P, T) -> (N, width, P, T): 3x3 convolution, batch norm and ReLU per entry of
     ``dilations``, dilated that much along the element (P) and at most ``max_across`` across it
@@ -109,11 +129,22 @@ class StripRefiner(nn.Module):
     sees where its neighbours' marking lies (a line's offset changes smoothly along it)."""
 
     def __init__(
-        self, width: int, points: int, reach_m: float, step_m: float, rsu_tile: bool = False
+        self,
+        width: int,
+        points: int,
+        reach_m: float,
+        step_m: float,
+        rsu_tile: bool = False,
+        passes: int = 1,
+        fill_unsure: tuple[MapClass, ...] = (),
     ) -> None:
         super().__init__()
         self.points = points
         self.rsu_tile = rsu_tile
+        # not weights: how many times ``place`` reads the strips, and the classes whose unsure
+        # points follow their sure neighbours (``filled_shifts``)
+        self.passes = passes
+        self.fill_unsure = fill_unsure
         self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
         self.channels = FRONT_CHANNELS + (TILE_CHANNELS if rsu_tile else 0)
         self.body = dilated_body(self.channels + len(CLASSES), width, (1, 1, 2, 4, 8, 1), max_across=4)
@@ -124,13 +155,21 @@ class StripRefiner(nn.Module):
         onehot = F.one_hot(classes, len(CLASSES)).to(strips.dtype)[:, :, None, None].expand(e, -1, p, t)
         return self.head(self.body(torch.cat([strips, onehot], dim=1)))[:, 0]
 
-    def shifts(self, logits: Tensor, seen: Tensor) -> Tensor:
-        """(E, P, T) logits, seen (E, P) bool -> (E, P) metres along the normal: the expected
-        offset where the camera sees the point and the strip has a clear peak, else 0."""
+    def shifts(self, logits: Tensor, seen: Tensor, classes: Tensor | None = None) -> Tensor:
+        """(E, P, T) logits, seen (E, P) bool, classes (E,) -> (E, P) metres along the normal:
+        the expected offset where the camera sees the point and the strip has a clear peak (the
+        point is sure); else 0, or for an element of a ``fill_unsure`` class what its sure
+        neighbours say (``filled_shifts``: a line's offset changes smoothly along it, and the
+        decoder's error with it)."""
         prob = logits.softmax(-1)
         expected = (prob * self.along_normal).sum(-1)
         sure = seen & (prob.max(-1).values > MIN_CONFIDENCE)
-        return torch.where(sure, expected, torch.zeros_like(expected))
+        shift = torch.where(sure, expected, torch.zeros_like(expected))
+        if not self.fill_unsure or classes is None:
+            return shift
+        follows = torch.tensor([CLASSES[k] in self.fill_unsure for k in classes.tolist()])
+        follows = follows.to(shift.device)
+        return torch.where(follows[:, None], filled_shifts(shift, sure), shift)
 
     def resampled(self, elements: list[MapElement]) -> tuple[Tensor, Tensor, Tensor]:
         """Elements -> points (E, P, 2) metres evenly along each, closed (E,), classes (E,)."""
@@ -176,14 +215,26 @@ class StripRefiner(nn.Module):
         """One frame's elements (ego metres), its front camera (``front_inputs``' tensors) and the
         RSU's ground tile if the link brought one -> the same elements, each as P points moved
         along their normals where the images say, and how sure each placement is: (E, 2)
-        ``placement_cues``."""
+        ``placement_cues`` of the last pass.
+
+        Each pass after the first reads new strips around where the last one put the points: a
+        point that started near the edge of its strip (a marking 1 m or more off) is then read
+        centred on it, and the normals follow the moved line (docs/RESULTS.md, stage 22)."""
         if not elements:
             return [], torch.zeros(0, 2)
-        pts, normals, classes, strips = self.strips_of(elements, image, intrinsics, cam_from_ego, tile)
+        for _ in range(self.passes):
+            elements, cues = self.place_once(elements, (image, intrinsics, cam_from_ego), tile)
+        return elements, cues
+
+    def place_once(
+        self, elements: list[MapElement], camera: tuple[Tensor, Tensor, Tensor], tile: TileView | None
+    ) -> tuple[list[MapElement], Tensor]:
+        """One pass of ``place`` over a non-empty frame; camera: (image, intrinsics, cam_from_ego)."""
+        pts, normals, classes, strips = self.strips_of(elements, *camera, tile)
         seen_flags = [FRONT_CHANNELS - 1] + ([self.channels - 1] if self.rsu_tile else [])
         seen = strips[:, seen_flags, :, strips.shape[-1] // 2].amax(1) > 0.5  # (E, P): the point in view
         logits = self.forward(strips, classes).float()
-        moved = pts + self.shifts(logits, seen)[..., None] * normals
+        moved = pts + self.shifts(logits, seen, classes)[..., None] * normals
         cues = placement_cues(logits.softmax(-1), self.along_normal, seen).cpu()
         placed = [MapElement(e.cls, m.double().cpu().numpy()) for e, m in zip(elements, moved, strict=True)]
         return placed, cues

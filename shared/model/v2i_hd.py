@@ -97,13 +97,16 @@ class V2IHD(nn.Module):
         self.rescorer = Rescorer(rescored.hidden, features) if rescored.hidden > 0 else None
         # element placement from the front image, fitted after training (v2i refine)
         r = cfg.refiner
-        self.refiner = (
-            StripRefiner(r.width, r.points, r.reach_m, r.step_m, r.rsu_tile_m > 0) if r.width > 0 else None
-        )
+        self.refiner = None
+        if r.width > 0:
+            placement = {"passes": r.passes, "fill_unsure": tuple(r.fill_unsure)}
+            self.refiner = StripRefiner(r.width, r.points, r.reach_m, r.step_m, r.rsu_tile_m > 0, **placement)
         # crossings placed as rectangles from the same images, fitted after training (v2i refine-crossings)
         x = cfg.crossings
         self.crossings = (
-            CrossingRefiner(x.width, x.points, x.reach_m, x.step_m, r.points) if x.width > 0 else None
+            CrossingRefiner(x.width, x.points, x.reach_m, x.step_m, r.points, x.passes)
+            if x.width > 0
+            else None
         )
         # scores after placement, from how sure the refiners were, fitted after them (v2i rescore-placed)
         self.placement_scorer = PlacementScorer() if cfg.placement_scorer.fitted else None
@@ -340,6 +343,31 @@ class V2IHD(nn.Module):
             for i, m, c in zip(others, moved, their_cues, strict=True):
                 out[i], cues[i] = m, c
         return out, cues
+
+    def set_placement(
+        self,
+        top_k: int | None = None,
+        passes: int | None = None,
+        crossing_passes: int | None = None,
+        fill_unsure: list[MapClass] | None = None,
+    ) -> None:
+        """Change how the fitted refiners place elements (none of it is a weight; None keeps a
+        setting): the frame's best ``top_k`` (0: all), the strip refiner's and the crossing
+        refiner's passes, and the classes whose unsure points follow their sure neighbours
+        (``refiner.fill_unsure``). ``cfg`` records the result, as a checkpoint saved from it does."""
+        least = {"top_k": (top_k, 0), "passes": (passes, 1), "crossing passes": (crossing_passes, 1)}
+        for field, (value, lowest) in least.items():
+            if value is not None and value < lowest:
+                raise ValueError(f"refiner {field} must be >= {lowest}, got {value}")
+        strip = {"top_k": top_k, "passes": passes, "fill_unsure": fill_unsure}
+        r = self.cfg.refiner.model_copy(update={k: v for k, v in strip.items() if v is not None})
+        edges = {} if crossing_passes is None else {"passes": crossing_passes}
+        x = self.cfg.crossings.model_copy(update=edges)
+        self.cfg = self.cfg.model_copy(update={"refiner": r, "crossings": x})
+        if self.refiner is not None:
+            self.refiner.passes, self.refiner.fill_unsure = r.passes, tuple(r.fill_unsure)
+        if self.crossings is not None:
+            self.crossings.passes = x.passes
 
     @property
     def reads_tiles(self) -> bool:

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from shared.data.format import DatasetError
 from shared.io import folder_problem, validation_message, write_json_atomic
+from shared.map_elements import CLASSES, MapClass
 from shared.metrics.score import flat_thresholds, format_table, thresholds_arg
 from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
 from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, options
@@ -162,6 +163,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             rsu_average=args.rsu_average,
             refine=args.refine,
             refine_top_k=args.refine_top_k,
+            placement=placement_options(args),
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
@@ -279,13 +281,15 @@ def cmd_refine_crossings(args: argparse.Namespace) -> int:
 def cmd_rescore_placed(args: argparse.Namespace) -> int:
     from shared.training.placement_scores import rescore_placed_checkpoint
 
-    fitted = fit_part(rescore_placed_checkpoint, args, top_k=args.top_k)
+    fitted = fit_part(rescore_placed_checkpoint, args, top_k=args.top_k, **placement_options(args))
     if isinstance(fitted, int):
         return fitted
     placed = f"the best {fitted['top_k']}" if fitted["top_k"] else "all"
     print(
         f"wrote {args.out}: placement scorer fitted on {fitted['elements']} elements "
-        f"({', '.join(fitted['modes'])}; the refiners place {placed} of each frame's), "
+        f"({', '.join(fitted['modes'])}; the refiners place {placed} of each frame's, in "
+        f"{fitted['passes']} / {fitted['crossing_passes']} passes, unsure points of "
+        f"{', '.join(fitted['fill_unsure']) or 'no class'} following their neighbours), "
         f"BCE {fitted['bce']}, mean grade {fitted['mean_grade']}"
     )
     return 0
@@ -361,11 +365,44 @@ def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
     add_fitting_arguments(rp, "placement scorer", steps=200, unit="L-BFGS (at most, per class)")
     rp.add_argument(
         "--top-k",
-        type=int,
+        type=count,
         help="the refiners place each frame's best this many elements, in the fit and in service "
         "(0: all; default: the checkpoint's refiner.top_k)",
     )
+    add_placement_options(rp, "in the fit and in service")
     rp.set_defaults(func=cmd_rescore_placed)
+
+
+def placement_options(args: argparse.Namespace) -> dict:
+    """The options of ``add_placement_options`` as ``V2IHD.set_placement`` takes them."""
+    fill = None if args.fill_unsure is None else [MapClass(c) for c in args.fill_unsure]
+    return {"passes": args.passes, "crossing_passes": args.crossing_passes, "fill_unsure": fill}
+
+
+def add_placement_options(parser: argparse.ArgumentParser, where: str) -> None:
+    """--passes, --crossing-passes and --fill-unsure: how the fitted refiners place elements."""
+    parser.add_argument(
+        "--passes",
+        type=frames_count,
+        metavar="N",
+        help=f"the strip refiner reads its strips N times, each around where it last put the points, {where} "
+        "(default: the checkpoint's refiner.passes)",
+    )
+    parser.add_argument(
+        "--crossing-passes",
+        type=frames_count,
+        metavar="N",
+        help=f"the crossing refiner reads the edges N times, each around its last rectangle, {where} "
+        "(default: the checkpoint's crossings.passes)",
+    )
+    parser.add_argument(
+        "--fill-unsure",
+        nargs="*",
+        choices=[c.value for c in CLASSES],
+        metavar="CLASS",
+        help=f"the points of these classes that the strip refiner is not sure of follow its sure points "
+        f"next to them, {where} (none given: no class; default: the checkpoint's refiner.fill_unsure)",
+    )
 
 
 def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
@@ -441,6 +478,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         metavar="K",
         help="refine each frame's best K elements (0: all; default: the checkpoint's refiner.top_k)",
     )
+    add_placement_options(ev, "here")
     add_memory_options(ev)
     ev.add_argument(
         "--rsu-average",

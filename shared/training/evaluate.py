@@ -118,6 +118,7 @@ def run_evaluation(
     rsu_average: int = 1,
     refine: bool = True,
     refine_top_k: int | None = None,
+    placement: dict | None = None,
 ) -> dict:
     """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
     and a few PNGs into out_dir; returns the metrics (with timing).
@@ -135,12 +136,15 @@ def run_evaluation(
     (shared.model.refiner, shared.model.crossing_refiner); False: as the decoder placed them.
     refine_top_k: refine each frame's best this many elements (0: all); None: the checkpoint's
     ``refiner.top_k``.
+    placement: ``V2IHD.set_placement``'s settings of the refiners' passes and ``fill_unsure``
+    (None, or a setting left out: the checkpoint's).
     """
     if rsu_average < 1:
         raise ValueError(f"rsu_average must be >= 1, got {rsu_average}")
     dev = pick_device(device)
     model, meta = load_model(checkpoint, dev)
     model.set_precision(precision)
+    model.set_placement(**(placement or {}))
     cfg = model.cfg
     if mode == "vi":
         require_rsu_half(cfg, checkpoint, "be evaluated with the RSU")
@@ -202,6 +206,8 @@ def run_evaluation(
     metrics["placement_rescored"] = refine and model.placement_scorer is not None
     if metrics["refined"]:
         metrics["refine_top_k"] = cfg.refiner.top_k if refine_top_k is None else refine_top_k
+        metrics["refine_passes"] = {"strips": cfg.refiner.passes, "crossings": cfg.crossings.passes}
+        metrics["fill_unsure"] = [c.value for c in cfg.refiner.fill_unsure]
     if memory is not None:
         metrics["memory"] = memory.model_dump(mode="json")
     metrics["rsu_average"] = rsu_average if average is not None else 1  # what the RSU messages had

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from shared.data.loader import V2IDataset
-from shared.map_elements import CLASSES, MapElement
+from shared.map_elements import CLASSES, MapClass, MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, resample_elements
 from shared.model.config import Precision
 from shared.model.placement_scorer import THRESHOLDS, PlacementScorer, frame_features
@@ -120,6 +120,9 @@ def rescore_placed_checkpoint(
     out: Path,
     command: str,
     top_k: int | None = None,
+    passes: int | None = None,
+    crossing_passes: int | None = None,
+    fill_unsure: list[MapClass] | None = None,
     steps: int = 200,
     stride: int = 2,
     precision: Precision = "bf16",
@@ -129,20 +132,20 @@ def rescore_placed_checkpoint(
     """Fit ``checkpoint``'s placement scorer on ``data_dirs`` and write checkpoint + scorer to
     ``out`` in the shipped form (atomically). top_k: the refiners place each frame's best this
     many elements, in the fit and from then on in service (0: all; None: the checkpoint's
-    ``refiner.top_k``). Returns what the metadata records."""
+    ``refiner.top_k``); passes, crossing_passes, fill_unsure: the strip and the crossing
+    refiner's passes and ``refiner.fill_unsure``, the same way (None: the checkpoint's).
+    Returns what the metadata records."""
     require_fit_sizes(steps=steps, every=stride)
-    if top_k is not None and top_k < 0:
-        raise ValueError(f"--top-k must be >= 0, got {top_k}")
     payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "rescored", device)
     if model.refiner is None and model.crossings is None:
         raise ValueError(
             f"{checkpoint} has no fitted refiner: its scores after placement would read nothing "
             "(fit one first: v2i refine, v2i refine-crossings)"
         )
-    if top_k is not None:
-        refiner_cfg = model.cfg.refiner.model_copy(update={"top_k": top_k})
-        model.cfg = model.cfg.model_copy(update={"refiner": refiner_cfg})
-        payload = {**payload, "config": {**payload["config"], "refiner": refiner_cfg.model_dump(mode="json")}}
+    model.set_placement(top_k, passes, crossing_passes, fill_unsure)
+    placement = {"refiner": model.cfg.refiner.model_dump(mode="json")}
+    placement["crossings"] = model.cfg.crossings.model_dump(mode="json")
+    payload = {**payload, "config": {**payload["config"], **placement}}
     model.set_precision(precision)
     model.placement_scorer = None  # the rows are the placements with the scores they had before
     rows = collect(model, datasets, stride, next(model.parameters()).device, progress)
@@ -152,6 +155,9 @@ def rescore_placed_checkpoint(
         "modes": modes_for(model),
         "elements": len(rows.grades),
         "top_k": model.cfg.refiner.top_k,
+        "passes": model.cfg.refiner.passes,
+        "crossing_passes": model.cfg.crossings.passes,
+        "fill_unsure": [c.value for c in model.cfg.refiner.fill_unsure],
         "steps": steps,
         "precision": precision,
         "thresholds": list(THRESHOLDS),
