@@ -117,12 +117,12 @@ def test_moves_read_the_peaks_and_leave_unseen_or_unclear_edges() -> None:
     bins = ((wanted - refiner.along_normal[0]) / 0.1).round().long()
     logits = torch.full((4, 8, t), -10.0).scatter_(2, bins[..., None], 10.0)
     strips = torch.ones(4, refiner.channels, 8, t)
-    shift, turn = refiner.moves(logits, strips, along)
+    shift, turn = refiner.moves(logits.softmax(-1), strips, along)
     assert shift[0].tolist() == pytest.approx([0.3] * 4, abs=1e-4)
     assert float(turn[0]) == pytest.approx(-np.arctan(0.1), abs=1e-4)
     strips[1, [3, 5]] = 0.0  # the -u edge unseen by both cameras: it stays
     logits[2] = 0.0  # flat logits on the +v edge: no clear peak, it stays
-    shift, _ = refiner.moves(logits, strips, along)
+    shift, _ = refiner.moves(logits.softmax(-1), strips, along)
     assert shift[0].tolist() == pytest.approx([0.3, 0.0, 0.0, 0.3], abs=1e-4)
 
 

@@ -176,15 +176,15 @@ class CrossingRefiner(nn.Module):
         RSU's tile) sees each point of each edge."""
         return strips[:, [FRONT_CHANNELS - 1, self.channels - 1], :, strips.shape[-1] // 2].amax(1) > 0.5
 
-    def moves(self, logits: Tensor, strips: Tensor, along: Tensor) -> tuple[Tensor, Tensor]:
-        """(4 E, K, T) logits, their strips and the points' places along their edges -> (E, 4)
-        outward moves of the edges' midpoints (m) and (E,) turns of the rectangles (radians).
+    def moves(self, prob: Tensor, strips: Tensor, along: Tensor) -> tuple[Tensor, Tensor]:
+        """(4 E, K, T) probabilities over the offsets, their strips and the points' places along
+        their edges -> (E, 4) outward moves of the edges' midpoints (m) and (E,) turns of the
+        rectangles (radians).
 
         Each point counts by its peak probability where a camera sees it and the peak is clear
         (``MIN_CONFIDENCE``); an edge with fewer than MIN_POINTS such points does not move. A
         rectangle's turn is its edges' turns averaged by how well each is pinned, within
         ±MAX_TURN_DEG."""
-        prob = logits.softmax(-1)
         expected = (prob * self.along_normal).sum(-1)  # (4 E, K)
         peak = prob.max(-1).values
         counted = self.seen(strips) & (peak > MIN_CONFIDENCE)
@@ -239,11 +239,11 @@ class CrossingRefiner(nn.Module):
         and their (len(picked), 2) cues."""
         crossings = [elements[i] for i in picked]
         rects, kinds, strips, along = self.strips_of(crossings, image, intrinsics, cam_from_ego, tile)
-        logits = self.forward(strips, kinds).float()
-        shift, turn = self.moves(logits, strips, along)
+        prob = self.forward(strips, kinds).float().softmax(-1)  # (4 n, K, T)
+        shift, turn = self.moves(prob, strips, along)
         out = list(elements)
         for i, rect in zip(picked, moved_rectangles(rects, shift, turn).double().cpu().numpy(), strict=True):
             out[i] = MapElement(MapClass.PED_CROSSING, resample(corners(rect), self.ring_points, closed=True))
-        n, k, t = len(picked), self.points, logits.shape[-1]
-        prob = logits.softmax(-1).view(n, 4 * k, t)
-        return out, placement_cues(prob, self.along_normal, self.seen(strips).view(n, 4 * k)).cpu()
+        n, k, t = len(picked), self.points, prob.shape[-1]
+        seen = self.seen(strips).view(n, 4 * k)
+        return out, placement_cues(prob.view(n, 4 * k, t), self.along_normal, seen).cpu()

@@ -114,7 +114,7 @@ def collect(
 ) -> StripExamples:
     """The edge examples of every ``stride``-th train sample of each dataset, in each of
     ``modes_for(model)``, with the tile the network's strip refiner reads where it reads one."""
-    cells = model.tile_grid() if model.cfg.refiner.rsu_tile_m > 0 else None
+    cells = model.tile_grid() if model.reads_tiles else None
     frames = service_frames(model, datasets, stride, device, "refine-crossings", progress, cells)
     found = [
         got
