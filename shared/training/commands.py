@@ -478,7 +478,7 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         metavar="K",
         help="refine each frame's best K elements (0: all; default: the checkpoint's refiner.top_k)",
     )
-    add_placement_options(ev, "here")
+    add_placement_options(ev, "in this evaluation")
     add_memory_options(ev)
     ev.add_argument(
         "--rsu-average",
