@@ -223,22 +223,20 @@ class CrossingRefiner(nn.Module):
             return list(elements), cues
         out = list(elements)
         for _ in range(self.passes):
-            out, cues[picked] = self.place_once(out, picked, image, intrinsics, cam_from_ego, tile)
+            out, cues[picked] = self.place_once(out, picked, (image, intrinsics, cam_from_ego), tile)
         return out, cues
 
     def place_once(
         self,
         elements: list[MapElement],
         picked: list[int],
-        image: Tensor,
-        intrinsics: Tensor,
-        cam_from_ego: Tensor,
+        camera: tuple[Tensor, Tensor, Tensor],
         tile: TileView | None,
     ) -> tuple[list[MapElement], Tensor]:
         """One pass of ``place``: the elements with the crossings at ``picked`` (not empty) placed,
-        and their (len(picked), 2) cues."""
+        and their (len(picked), 2) cues; camera: (image, intrinsics, cam_from_ego)."""
         crossings = [elements[i] for i in picked]
-        rects, kinds, strips, along = self.strips_of(crossings, image, intrinsics, cam_from_ego, tile)
+        rects, kinds, strips, along = self.strips_of(crossings, *camera, tile)
         prob = self.forward(strips, kinds).float().softmax(-1)  # (4 n, K, T)
         shift, turn = self.moves(prob, strips, along)
         out = list(elements)
