@@ -1,29 +1,40 @@
 """Chamfer-distance average precision for vectorized HD maps, as the MapTR protocol computes it.
 
 Every GT and predicted element is resampled to ``num_points`` (100) points evenly spaced by
-arc length (a ped_crossing ring includes its closing edge: 100 distinct points L/100 apart;
-MapTR's code samples a ring's exterior as a line, its start point twice and L/99 apart, which
-moves a chamfer distance by a few millimetres at most: 21.880 against 21.878 mAP for the shipped
-tiny-vi on data/tiny val). The pair score is the negative
-symmetric chamfer distance ``-(mean_pred->gt + mean_gt->pred) / 2`` in metres. Per frame and
-class, predictions are visited by descending confidence; each takes its single best-scoring GT
-and is a TP when that score >= -threshold and the GT is still free, otherwise a FP (there is
-no fallback to the second-best GT). Detections of all frames are pooled per class, sorted by
-confidence (stable) and scored by the VOC all-point AP; class AP is the mean over thresholds
-and mAP the mean over the three classes.
+arc length. An open polyline (divider, stop_line) is sampled at ``np.linspace(0, L, num_points)``
+along its vertices: both end points included, L/(num_points-1) apart. A ring (ped_crossing,
+stored with or without its closing vertex; both give the same samples) follows ``ring_sampling``:
+
+- ``"maptr"`` (the default; what MapTR's evaluation does with a polygon's exterior coordinates):
+  the ring is the line through its vertices and back to the first one, sampled like an open
+  polyline, so the start vertex is both the first and the last sample and samples are
+  L/(num_points-1) apart along the perimeter L.
+- ``"distinct"``: the ring is walked once around from vertex 0, closing edge included, giving
+  num_points distinct samples L/num_points apart (``shared.map_elements.resample``).
+
+The pair score is the negative symmetric chamfer distance ``-(mean_pred->gt + mean_gt->pred) / 2``
+in metres. Per frame and class, predictions are visited by descending confidence; each takes its
+single best-scoring GT and is a TP when that score >= -threshold and the GT is still free,
+otherwise a FP (there is no fallback to the second-best GT). Detections of all frames are pooled
+per class, sorted by confidence (stable) and scored by the VOC all-point AP; class AP is the mean
+over thresholds and mAP the mean over the three classes.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from shared.map_elements import CLASSES, MapClass, MapElement, resample
+from shared.map_elements import CLASSES, MapClass, MapElement, drop_closing_vertex, resample
 
 NUM_POINTS = 100
+RingSampling = Literal["maptr", "distinct"]
+RING_SAMPLINGS: tuple[str, ...] = ("maptr", "distinct")
+RING_SAMPLING: RingSampling = "maptr"  # the default: MapTR's
 DEFAULT_THRESHOLDS: tuple[float, ...] = (0.2, 0.5, 1.0)
 _CDIST_BUDGET = 4_000_000  # distance-matrix entries held at once by chamfer_scores
 
@@ -51,11 +62,47 @@ def threshold_key(threshold: float) -> str:
     return str(float(threshold))
 
 
-def resample_elements(elements: Sequence[MapElement], num_points: int = NUM_POINTS) -> np.ndarray:
-    """E elements -> (E, num_points, 2) arc-length resampled x, y (closed rings walked once around)."""
+def check_ring_sampling(ring_sampling: str) -> None:
+    """Raise ValueError unless ``ring_sampling`` is one of RING_SAMPLINGS."""
+    if ring_sampling not in RING_SAMPLINGS:
+        raise ValueError(f"ring_sampling must be one of {', '.join(RING_SAMPLINGS)}, got {ring_sampling!r}")
+
+
+def sample_line(points: np.ndarray, num_points: int) -> np.ndarray:
+    """(M, 2) vertices of an open line -> (num_points, 2) at ``np.linspace(0, L, num_points)`` of
+    arc length along them (both end points kept; a line of length 0 repeats its first point)."""
+    pts = np.asarray(points, dtype=np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    if arc[-1] <= 0:
+        return np.repeat(pts[:1], num_points, axis=0)
+    targets = np.linspace(0.0, arc[-1], num_points)
+    return np.stack([np.interp(targets, arc, pts[:, 0]), np.interp(targets, arc, pts[:, 1])], axis=1)
+
+
+def sample_element(
+    element: MapElement, num_points: int = NUM_POINTS, ring_sampling: RingSampling = RING_SAMPLING
+) -> np.ndarray:
+    """One element -> (num_points, 2) arc-length samples of its x, y (see the module docstring)."""
+    check_ring_sampling(ring_sampling)
+    pts = element.points[:, :2]
+    if element.closed and ring_sampling == "distinct":
+        return resample(pts, num_points, True)
+    if element.closed:  # "maptr": the ring's vertices, its first one again at the end, as a line
+        ring = drop_closing_vertex(pts)  # stored with or without its closing vertex: the same ring
+        pts = np.concatenate([ring, ring[:1]])
+    return sample_line(pts, num_points)
+
+
+def resample_elements(
+    elements: Sequence[MapElement],
+    num_points: int = NUM_POINTS,
+    ring_sampling: RingSampling = RING_SAMPLING,
+) -> np.ndarray:
+    """E elements -> (E, num_points, 2) arc-length resampled x, y (rings per ``ring_sampling``)."""
+    check_ring_sampling(ring_sampling)
     if not elements:
         return np.zeros((0, num_points, 2))
-    return np.stack([resample(e.points[:, :2], num_points, e.closed) for e in elements])
+    return np.stack([sample_element(e, num_points, ring_sampling) for e in elements])
 
 
 def chamfer_scores(preds: np.ndarray, gts: np.ndarray) -> np.ndarray:
@@ -163,9 +210,12 @@ def match_frames(
     gt_frames: Sequence[FrameVectors],
     thresholds: Sequence[float],
     num_points: int = NUM_POINTS,
+    ring_sampling: RingSampling = RING_SAMPLING,
 ) -> list[FrameMatches]:
     """Greedy-match every GT frame's predictions at every threshold -> one FrameMatches per GT
-    frame, in GT frame order (a GT frame without a prediction frame has no detections)."""
+    frame, in GT frame order (a GT frame without a prediction frame has no detections).
+    Elements are resampled by ``resample_elements(..., num_points, ring_sampling)``."""
+    check_ring_sampling(ring_sampling)
     gt_index = _index_frames(gt_frames, "GT")
     pred_index = _index_frames(pred_frames, "prediction")
     for token, frame in pred_index.items():
@@ -188,7 +238,8 @@ def match_frames(
                 continue
             pred_elems, pred_conf = pred_split[cls]
             pair = chamfer_scores(
-                resample_elements(pred_elems, num_points), resample_elements(gt_elems, num_points)
+                resample_elements(pred_elems, num_points, ring_sampling),
+                resample_elements(gt_elems, num_points, ring_sampling),
             )
             conf.append(pred_conf)
             tp.append(np.stack([match_frame(pair, pred_conf, t) for t in thresholds]))
@@ -216,6 +267,7 @@ def evaluate(
     gt_frames: Sequence[FrameVectors],
     thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
     num_points: int = NUM_POINTS,
+    ring_sampling: RingSampling = RING_SAMPLING,
 ) -> dict:
     """Chamfer AP of predictions against GT; AP values are percentages (0-100, as papers report).
 
@@ -228,12 +280,13 @@ def evaluate(
                             "num_pred": int, "no_gt": bool}},
          "classes_without_gt": [name, ...], "frames": int}
 
-    A class without any GT gets AP 0 (still averaged into mAP) and ``no_gt`` True.
+    A class without any GT gets AP 0 (still averaged into mAP) and ``no_gt`` True. Rings are
+    sampled per ``ring_sampling`` ("maptr", the default, or "distinct"; see the module docstring).
     """
     thresholds = [float(t) for t in thresholds]
     if not thresholds or any(not np.isfinite(t) or t <= 0 for t in thresholds):
         raise ValueError(f"thresholds must be a non-empty list of positive numbers, got {thresholds}")
-    return summarize(match_frames(pred_frames, gt_frames, thresholds, num_points), thresholds)
+    return summarize(match_frames(pred_frames, gt_frames, thresholds, num_points, ring_sampling), thresholds)
 
 
 def summarize(matches: Sequence[FrameMatches], thresholds: Sequence[float]) -> dict:

@@ -1,9 +1,12 @@
-"""File-level chamfer-AP scoring: ``v2i score PRED.json GT.json [--thresholds ...] [--out metrics.json]``.
+"""File-level chamfer-AP scoring: ``v2i score PRED.json GT.json [--thresholds ...] [--ring-sampling
+{maptr,distinct}] [--out metrics.json]``.
 
 Both files hold ``{"frames": [{"token": str, "vectors": [{"cls": str, "pts": [[x, y], ...],
 "score": float}]}]}``; GT vectors carry no ``score`` (one there is ignored). Files are validated
 with pydantic; any problem raises ``ScoreError`` whose one-line message names the file.
-AP values in the metrics are percentages (0-100), as papers report them.
+AP values in the metrics are percentages (0-100), as papers report them. Rings (ped_crossing)
+are resampled as ``--ring-sampling`` says (default "maptr", MapTR's; see ``chamfer_ap``) and the
+metrics record the choice under "ring_sampling".
 """
 
 from __future__ import annotations
@@ -24,8 +27,11 @@ from shared.map_elements import CLASSES, MapElement
 from shared.metrics.bootstrap import DRIVE, bootstrap
 from shared.metrics.chamfer_ap import (
     DEFAULT_THRESHOLDS,
+    RING_SAMPLING,
+    RING_SAMPLINGS,
     FrameMatches,
     FrameVectors,
+    RingSampling,
     match_frames,
     summarize,
 )
@@ -168,11 +174,13 @@ def score_files(
     resamples: int = 0,
     group: str = DRIVE,
     seed: int = 0,
+    ring_sampling: RingSampling = RING_SAMPLING,
 ) -> dict:
     """Score a predictions file against a GT file -> metrics dict (see ``chamfer_ap.evaluate``).
 
     Keys: "mAP", "mAP_per_threshold", "thresholds", "classes" (per class "AP", "per_threshold",
-    "num_gt", "num_pred", "no_gt"), "classes_without_gt", "frames" (number of GT frames).
+    "num_gt", "num_pred", "no_gt"), "classes_without_gt", "frames" (number of GT frames),
+    "ring_sampling" (how rings were resampled: "maptr", the default, or "distinct").
     baseline_path: a second predictions file on the same GT; adds "baseline" (its "mAP", class
     "AP"s and the "difference" of the two mAPs). resamples > 0: adds "bootstrap" (intervals over
     resampled groups of frames, ``shared.metrics.bootstrap``; paired with the baseline).
@@ -180,6 +188,8 @@ def score_files(
     thresholds = [float(t) for t in thresholds]
     if not thresholds or any(not np.isfinite(t) or t <= 0 for t in thresholds):
         raise ScoreError(f"thresholds must be positive numbers of metres, got {thresholds}")
+    if ring_sampling not in RING_SAMPLINGS:
+        raise ScoreError(f"--ring-sampling: {ring_sampling!r} is not one of {', '.join(RING_SAMPLINGS)}")
     if resamples < 0:
         raise ScoreError(f"--bootstrap: resamples must be >= 0, got {resamples}")
     try:
@@ -192,11 +202,12 @@ def score_files(
         # intervals too narrow, and nothing said (tokens without drives, as DAIR-V2X's, get the
         # default's one group per frame, which the bootstrap record names)
         raise ScoreError(f"--group: {group!r} matches no frame token of {gt_path} (e.g. {gt[0].token!r})")
-    matches = _matched(pred_path, gt, gt_path, thresholds)
+    matches = _matched(pred_path, gt, gt_path, thresholds, ring_sampling)
     metrics = summarize(matches, thresholds)
+    metrics["ring_sampling"] = ring_sampling
     base = None
     if baseline_path is not None:
-        base = _matched(baseline_path, gt, gt_path, thresholds)
+        base = _matched(baseline_path, gt, gt_path, thresholds, ring_sampling)
         other = summarize(base, thresholds)
         metrics["baseline"] = {
             "file": str(baseline_path),
@@ -210,7 +221,11 @@ def score_files(
 
 
 def _matched(
-    pred_path: str | Path, gt: list[FrameVectors], gt_path: str | Path, thresholds: list[float]
+    pred_path: str | Path,
+    gt: list[FrameVectors],
+    gt_path: str | Path,
+    thresholds: list[float],
+    ring_sampling: RingSampling = RING_SAMPLING,
 ) -> list[FrameMatches]:
     """Read a predictions file, check its tokens against the GT, match it at every threshold."""
     preds = load_frames(pred_path, "prediction")
@@ -220,7 +235,7 @@ def _matched(
             raise ScoreError(
                 f"{pred_path}: prediction token {frame.token!r} (frames[{i}]) is not in GT file {gt_path}"
             )
-    return match_frames(preds, gt, thresholds)
+    return match_frames(preds, gt, thresholds, ring_sampling=ring_sampling)
 
 
 def format_table(metrics: dict) -> str:
@@ -236,7 +251,8 @@ def format_table(metrics: dict) -> str:
     per_t = metrics.get("mAP_per_threshold", {})
     cells = "".join(f"{per_t[k]:>9.2f}" if k in per_t else f"{'':>9}" for k in keys)
     lines.append(f"{'mAP':<14}{'':>6}{'':>7}{cells}{metrics['mAP']:>9.2f}")
-    lines.append(f"{metrics['frames']} frames; chamfer thresholds in metres; AP in percent")
+    rings = f"; rings sampled {metrics['ring_sampling']!r}" if "ring_sampling" in metrics else ""
+    lines.append(f"{metrics['frames']} frames; chamfer thresholds in metres; AP in percent{rings}")
     if any(c.get("no_gt") for c in metrics["classes"].values()):
         lines.append("* no GT of this class in any frame: AP counted as 0")
     return "\n".join(lines + comparison_lines(metrics))
@@ -291,7 +307,14 @@ def run_score(args: argparse.Namespace) -> int:
     thresholds = flat_thresholds(args.thresholds)
     try:
         metrics = score_files(
-            args.pred, args.gt, thresholds, args.baseline, args.bootstrap, args.group, args.seed
+            args.pred,
+            args.gt,
+            thresholds,
+            args.baseline,
+            args.bootstrap,
+            args.group,
+            args.seed,
+            args.ring_sampling,
         )
         print(format_table(metrics))
         if args.out is not None:
@@ -303,8 +326,8 @@ def run_score(args: argparse.Namespace) -> int:
 
 
 def add_score_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``score PRED GT [--thresholds ...] [--out FILE] [--baseline B] [--bootstrap N]`` to an
-    argparse subparsers object."""
+    """Add ``score PRED GT [--thresholds ...] [--ring-sampling {maptr,distinct}] [--out FILE]
+    [--baseline B] [--bootstrap N]`` to an argparse subparsers object."""
     parser = subparsers.add_parser(
         "score",
         help="chamfer-distance AP of predicted vector maps against GT (MapTR protocol)",
@@ -318,6 +341,14 @@ def add_score_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         nargs="+",
         default=None,
         help="chamfer thresholds in metres, space- or comma-separated (default: 0.2 0.5 1.0)",
+    )
+    parser.add_argument(
+        "--ring-sampling",
+        choices=RING_SAMPLINGS,
+        default=RING_SAMPLING,
+        help="how a ped_crossing ring is resampled to 100 points: 'maptr' (default, as MapTR's "
+        "evaluation: the ring as a line from its first vertex back to it, that vertex sampled at "
+        "both ends) or 'distinct' (100 distinct points once around); recorded in the metrics",
     )
     parser.add_argument("--out", type=Path, default=None, help="write the metrics JSON here")
     parser.add_argument(
