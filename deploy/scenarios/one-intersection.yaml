@@ -1,10 +1,9 @@
 # One RSU and one vehicle on the same drive, through one router on loopback.
 # Needs demo_out/data (made by `make demo`) or --data DIR; override the port with --port.
 # Every RSU and vehicle entry may also set its process's compute: threads (torch threads,
-# default 1) and precision (fp32 or bf16, default fp32). An RSU's average_frames: K sends the
-# mean of its last K messages (shared/rsu_average.py; default 1, the paper's single frame), and
-# its heartbeat_s the period of its status heartbeat (default 1). A vehicle's memory: DECAY turns
-# on the map memory (shared/map_memory.py), with memory_confirm and memory_fuse as v2i vehicle's.
+# default 1) and precision (fp32 or bf16, default fp32); an RSU's heartbeat_s is the period of
+# its status heartbeat (default 1). profile: full runs every stage after the network on the
+# vehicles, the map memory included (default: the fast default profile; v2i launch --profile).
 name: one-intersection
 data: demo_out/data
 checkpoint: checkpoints/tiny-vi.pt

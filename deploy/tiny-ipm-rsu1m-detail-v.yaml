@@ -1,6 +1,0 @@
-# The seventh stage's vehicle-only configuration: tiny-ipm-rsu1m-detail.yaml without the RSU
-# line head (a vehicle-only model never sees an RSU message to train it on).
-view_transform: {kind: ipm}
-rsu_bev: {front: 45, rear: 45, left: 45, right: 45, resolution: 1.0}
-ground_detail: {width: 32, oversample: 2}
-train: {precision: bf16}
