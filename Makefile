@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint bench bench-gpu clean
+.PHONY: setup demo test test-all lint bench bench-gpu checkpoints checkpoints-smoke clean
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -26,24 +26,33 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
 
+# Both shipped checkpoints from nothing (resumable: run it again after a kill); README states its time.
+checkpoints: $(STAMP)
+	$(BIN)/v2i recipe recipes/tiny.yaml
+
+# The same recipe on small datasets at a few steps per stage (about 2 minutes), into runs/.
+checkpoints-smoke: $(STAMP)
+	$(BIN)/v2i recipe recipes/tiny.yaml --smoke --out runs/recipe-smoke/tiny
+
 # Every benchmark, on the CPU; each prints its numbers and records them in benchmarks/results/
-# (tens of minutes on 2 cores).
-bench: $(STAMP)
+# (about an hour on 2 cores).
+bench: $(STAMP) data/tiny/index.json
 	$(BIN)/python -m benchmarks.bench_generator
+	$(BIN)/python -m benchmarks.bench_pipeline
 	$(BIN)/python -m benchmarks.bench_fps --device cpu --precisions fp32 bf16
 	$(BIN)/python -m benchmarks.bench_fusion_cost
 	$(BIN)/python -m benchmarks.bench_codec
 	$(BIN)/python -m benchmarks.bench_codec --drive --record codec-drive
-	$(BIN)/python -m benchmarks.bench_sparse
-	$(BIN)/python -m benchmarks.bench_sparse --drive --record sparse-drive
 	$(BIN)/python -m benchmarks.bench_system
-	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --record gap-tiny
-	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --memory 0.8 --record gap-memory-tiny
-	$(BIN)/python -m benchmarks.bench_refine_top_k --data data/tiny --record refine-top-k-tiny
+	$(BIN)/python -m benchmarks.bench_gap --data data/tiny
+	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --profile full
+	$(BIN)/python -m benchmarks.bench_tile
 	$(BIN)/python -m benchmarks.bench_coverage
-	$(BIN)/python -m benchmarks.bench_resolution
-	$(BIN)/python -m benchmarks.bench_bev_seg
 	$(BIN)/python -m benchmarks.bench_attention --device cpu --repeats 3
+
+# The benchmarks' validation set: the tiny preset, seed 0 (8 intersections no training set holds).
+data/tiny/index.json: $(STAMP)
+	$(BIN)/v2i dataset generate data/tiny --preset tiny --overwrite
 
 # On a machine with a CUDA GPU (about 5 minutes): paper-r18 and tiny FPS, and the attention
 # comparison, recorded as benchmarks/results/fps_gpu.json and attention_gpu.json.

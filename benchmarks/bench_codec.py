@@ -1,5 +1,5 @@
 """What the codec costs in accuracy and saves in bytes (goal: <= 40 KB a frame, mAP within 1.0
-of uncompressed features).
+of uncompressed features), and how long it takes to encode and decode on the RSU and vehicle.
 
 Evaluates a V&I checkpoint on a val split with every RSU message sent through each codec
 setting (encode -> bytes -> decode, exactly as on the wire), side by side in one run.
@@ -20,13 +20,14 @@ from pathlib import Path
 from benchmarks.common import record
 from benchmarks.drive import make_drive
 from shared.training.evaluate import run_evaluation
-from shared.wire import CodecSpec
+from shared.wire import DEFAULT_CODEC, CodecSpec
 
 SETTINGS = {
     "fp32": CodecSpec(quant="fp32", compression="none"),
     "fp16+zstd": CodecSpec(quant="fp16", compression="zstd"),
     "int8+zstd": CodecSpec(quant="int8", compression="zstd"),
     "int8+zstd19": CodecSpec(quant="int8", compression="zstd", level=19),
+    "default: int8+delta+zstd6": DEFAULT_CODEC,
     "int8+sparse0.2+zstd": CodecSpec(quant="int8", sparse_threshold=0.2, compression="zstd"),
     "int8+sparse0.3+zstd": CodecSpec(quant="int8", sparse_threshold=0.3, compression="zstd"),
     "int8+sparse0.5+zstd": CodecSpec(quant="int8", sparse_threshold=0.5, compression="zstd"),
@@ -67,9 +68,16 @@ def main() -> None:
                     "codec": spec.model_dump(mode="json"),
                     "mAP": round(m["mAP"], 2),
                     "payload_bytes": m["payload_bytes_per_message"],
+                    "encode_ms": m["codec_ms"]["encode_ms"],
+                    "decode_ms": m["codec_ms"]["decode_ms"],
+                    "profile": m["profile"],
                 }
             )
-            print(f"{name:<22} {m['payload_bytes_per_message'] / 1e3:8.1f} KB/message   mAP {m['mAP']:6.2f}")
+            kb, times = m["payload_bytes_per_message"] / 1e3, m["codec_ms"]
+            print(
+                f"{name:<28} {kb:8.1f} KB/message   mAP {m['mAP']:6.2f}   encode {times['encode_ms']:6.1f} ms"
+                f"   decode {times['decode_ms']:5.1f} ms"
+            )
     base = rows[0]["mAP"]
     for r in rows:
         r["mAP_drop"] = round(base - r["mAP"], 2)

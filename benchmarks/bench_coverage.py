@@ -20,7 +20,7 @@ from benchmarks.common import record
 from shared.data.loader import V2IDataset
 from shared.data.sample import Sample
 from shared.map_elements import CLASSES
-from shared.model.config import load_model_config
+from shared.model.config import network_preset
 from shared.model.inputs import scaled_intrinsics, targets_of
 from shared.model.projection import project_points
 
@@ -66,7 +66,7 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--every", type=int, default=5, help="use every N-th sample")
     args = parser.parse_args()
-    cfg = load_model_config("tiny")
+    cfg = network_preset("tiny")
     ego_grid, rsu_grid = cfg.ego_bev.to_grid(), cfg.rsu_bev.to_grid()
     ds = V2IDataset(args.data, split=args.split)
     cells = ego_grid.cell_centers().reshape(-1, 2)  # (He * We, 2) ego-frame metres

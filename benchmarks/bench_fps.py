@@ -1,14 +1,15 @@
 """Vehicle-side compute FPS: front camera -> ego BEV -> fusion with an RSU message -> map decoder
--> vector map, batch 1, and the RSU side (cameras -> message) next to it.
+-> the profile's stages -> vector map, batch 1, and the RSU side (cameras -> message) next to it.
 
     python -m benchmarks.bench_fps [--presets tiny paper-r18] [--checkpoints checkpoints/tiny-vi.pt]
                                    [--device cuda] [--iters 30] [--precisions fp32 bf16]
                                    [--memory-formats channels_last contiguous] [--record fps-NAME]
 
-A preset is timed as the preset builds it (random weights); a checkpoint as it was shipped
-(its own configuration, e.g. IPM instead of the preset's GKT, and its weights). Each model is
-timed in every precision and weight memory format asked for (V2IHD.set_precision; build_model
-makes channels-last, the default), side by side in one run.
+A preset is timed as the preset builds it (random weights, no fitted heads: its top pairs scored
+by the line evidence); a checkpoint as it was shipped (its own network and weights, and its
+default profile). Each model is timed in every precision and weight memory format asked for
+(V2IHD.set_precision; build_network makes channels-last, the default), side by side in one run.
+Inputs are synthetic; benchmarks/bench_pipeline.py times the stages on real frames.
 """
 
 from __future__ import annotations
@@ -22,11 +23,14 @@ from pathlib import Path
 import torch
 
 from benchmarks.common import record
+from shared.checkpoint import load_pipeline
 from shared.geometry import Pose
 from shared.geometry.pose import camera_from_body_mount
-from shared.model.config import PRECISION_NAMES, ModelConfig, Precision, load_model_config
-from shared.model.v2i_hd import V2IHD, build_model
-from shared.training.checkpoint import load_model
+from shared.model.config import PRECISION_NAMES, NetworkConfig, Precision, network_preset
+from shared.model.v2i_hd import build_network
+from shared.pipeline.config import HeadsConfig, network_only
+from shared.pipeline.ground_tile import batch_tiles
+from shared.pipeline.pipeline import FrameInputs, Heads, MapPipeline
 
 
 def intrinsics(size: tuple[int, int], device: torch.device) -> torch.Tensor:
@@ -36,7 +40,7 @@ def intrinsics(size: tuple[int, int], device: torch.device) -> torch.Tensor:
     return torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]], device=device)
 
 
-def inputs(cfg: ModelConfig, device: torch.device, rsu_cams: int = 2) -> dict:
+def inputs(cfg: NetworkConfig, device: torch.device, rsu_cams: int = 2) -> dict:
     (h, w), (hr, wr) = cfg.image_size, cfg.rsu_input_size
     k, kr = intrinsics(cfg.image_size, device), intrinsics(cfg.rsu_input_size, device)
     front = camera_from_body_mount(Pose.from_xyz_ypr(1.6, 0.0, 1.5, 0.0, 0.03))
@@ -80,29 +84,30 @@ MEMORY_FORMATS = {"channels_last": torch.channels_last, "contiguous": torch.cont
 
 def bench(
     name: str,
-    model: V2IHD,
+    pipeline: MapPipeline,
     device: torch.device,
     iters: int,
     precision: Precision = "fp32",
     memory_format: str = "channels_last",
 ) -> dict:
+    model = pipeline.network
     cfg = model.cfg
-    model = model.to(device, memory_format=MEMORY_FORMATS[memory_format]).eval()
+    model.to(device, memory_format=MEMORY_FORMATS[memory_format]).eval()
     model.set_precision(precision)
     x = inputs(cfg, device)
     with torch.no_grad():
         msg = model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
-
         heard, alone = torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)
         camera = (x["front"], x["front_intrinsics"], x["cam_from_ego"])
-        tiles = model.ground_tiles({**x, "rsu_present": heard})  # rendered by the RSU: not timed here
+        cells = pipeline.tile_grid  # rendered by the RSU: not timed here
+        tiles = batch_tiles({**x, "rsu_present": heard}, cells) if cells is not None else [None]
+        with_rsu, without = FrameInputs(heard, *camera, tiles), FrameInputs(alone, *camera, [None])
 
-        def vehicle() -> None:  # as the vehicle runs: placed by the refiner, where one is fitted
-            outputs = model(*camera, msg, x["grid_from_ego"])
-            model.refined(model.vector_maps(outputs, heard), *camera, tiles=tiles)
+        def vehicle() -> None:  # as the vehicle runs it
+            pipeline.frame(model.encode_ego(*camera), with_rsu, msg, x["grid_from_ego"])
 
         def vehicle_only() -> None:
-            model.refined(model.vector_maps(model(*camera), alone), *camera)
+            pipeline.frame(model.encode_ego(*camera), without)
 
         def rsu() -> None:
             model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
@@ -117,34 +122,12 @@ def bench(
             "memory_format": memory_format,
             "image_size": list(cfg.image_size),
             "rsu_image_size": list(cfg.rsu_input_size),
+            "pipeline": pipeline.cfg.model_dump(mode="json"),
         }
-        for name, fn in (("vehicle_vi", vehicle), ("vehicle_only", vehicle_only), ("rsu_2cams", rsu)):
+        for key, fn in (("vehicle_vi", vehicle), ("vehicle_only", vehicle_only), ("rsu_2cams", rsu)):
             t = statistics.median(timed(fn, device, iters))
-            result[name] = {"ms": round(t * 1e3, 2), "fps": round(1 / t, 2)}
-        result["scoring_ms"] = scoring_ms(model, vehicle_outputs(model, x, msg), heard, device, iters)
-        if model.refiner is not None:
-            maps = model.vector_maps(vehicle_outputs(model, x, msg), heard)
-            result["refiner_ms"] = refiner_ms(model, maps, camera, tiles, device, iters)
+            result[key] = {"ms": round(t * 1e3, 2), "fps": round(1 / t, 2)}
     return result
-
-
-def refiner_ms(
-    model: V2IHD,
-    maps: list,
-    camera: tuple[torch.Tensor, ...],
-    tiles: list | None,
-    device: torch.device,
-    iters: int,
-) -> dict:
-    """The refiner on one frame's kept elements (reading the RSU's ground tile where it was
-    fitted to): the file's best ``refiner.top_k`` (as the vehicle runs it) and all of them, timed
-    in alternating rounds so that both see the same minutes."""
-    fns = {
-        "as_shipped": lambda: model.refined(maps, *camera, tiles=tiles),
-        "all_elements": lambda: model.refined(maps, *camera, top_k=0, tiles=tiles),
-    }
-    out = alternating_ms(fns, device, iters, rounds=3)
-    return {**out, "top_k": model.cfg.refiner.top_k, "elements": len(maps[0])}
 
 
 def alternating_ms(
@@ -157,23 +140,6 @@ def alternating_ms(
         for key, fn in fns.items():
             times[key] += timed(fn, device, iters)
     return {k: round(statistics.median(v) * 1e3, 2) for k, v in times.items()}
-
-
-def vehicle_outputs(model: V2IHD, x: dict, msg: torch.Tensor) -> list[dict]:
-    return model(x["front"], x["front_intrinsics"], x["cam_from_ego"], msg, x["grid_from_ego"])
-
-
-def scoring_ms(
-    model: V2IHD, outputs: list[dict], heard: torch.Tensor, device: torch.device, iters: int
-) -> dict:
-    """Network outputs -> top-k elements, as the file scores them (its rescorer, where fitted) and
-    by the line evidence alone, timed in alternating rounds so that both see the same minutes."""
-    power = model.cfg.decoder.seg_rescore
-    fns = {
-        "as_shipped": lambda: model.vector_maps(outputs, heard),
-        "line_evidence": lambda: model.vector_maps(outputs, heard, power),
-    }
-    return {**alternating_ms(fns, device, iters, rounds=5), "rescorer": model.rescorer is not None}
 
 
 def main() -> None:
@@ -189,8 +155,11 @@ def main() -> None:
     parser.add_argument("--record", help="results/<name>.json to write (default fps, or fps_gpu on a GPU)")
     args = parser.parse_args()
     device = torch.device(args.device)
-    models = [(p, build_model(load_model_config(p))) for p in args.presets]
-    models += [(str(c), load_model(c)[0]) for c in args.checkpoints]
+    models = []
+    for preset in args.presets:
+        cfg = network_preset(preset)
+        models.append((preset, MapPipeline(build_network(cfg), Heads(HeadsConfig(), cfg), network_only())))
+    models += [(str(c), load_pipeline(c)[0]) for c in args.checkpoints]
     rows = [
         bench(name, model, device, args.iters, p, f)
         for name, model in models
@@ -203,8 +172,7 @@ def main() -> None:
             f"{r['memory_format']:<13} "
             f"vehicle V&I {r['vehicle_vi']['fps']:7.2f} FPS "
             f"({r['vehicle_vi']['ms']} ms)  vehicle-only {r['vehicle_only']['fps']:7.2f} FPS  "
-            f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS  scoring {r['scoring_ms']['as_shipped']} ms "
-            f"(line evidence alone {r['scoring_ms']['line_evidence']} ms)"
+            f"RSU (2 cams) {r['rsu_2cams']['fps']:7.2f} FPS"
         )
     name = args.record or ("fps" if device.type == "cpu" else "fps_gpu")
     print(f"recorded {record(name, {'rows': rows, 'paper': 'V&I R18 18.8 FPS on an RTX 3090'})}")

@@ -23,8 +23,8 @@ import torch
 
 from benchmarks.bench_fps import inputs, timed
 from benchmarks.common import record
+from shared.checkpoint import load_network, read_checkpoint
 from shared.model.config import PRECISION_NAMES
-from shared.training.checkpoint import load_model
 
 REACH = 2  # cells: the decompressor's two 3 x 3 convolutions
 
@@ -53,8 +53,8 @@ def main() -> None:
     parser.add_argument("--record", default="fusion-cost", help="results/<name>.json to write")
     args = parser.parse_args()
     device = torch.device(args.device)
-    model, _ = load_model(args.checkpoint, device)
-    model.eval().set_precision(args.precision)
+    model = load_network(read_checkpoint(args.checkpoint), device)
+    model.set_precision(args.precision)
     x = inputs(model.cfg, device)
     with torch.no_grad():
         message = model.encode_rsu(

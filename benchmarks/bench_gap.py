@@ -7,13 +7,9 @@ matched once. Then V&I against each of the other two with the paired bootstrap o
 held-out claim is about; a val split has only a handful), and all three by how far ahead of the
 ego the RSU grid's centre lies (the intersection's centre, for generated data): approaching,
 near, in and past the intersection. The written files give ``v2i evaluate``'s own mAP to 1e-4.
-``--memory DECAY`` runs all three with the map memory (``v2i evaluate --memory``);
-``--rsu-average K`` has the RSU send the mean of its last K messages (``v2i evaluate
---rsu-average``; only the V&I run hears the RSU).
+All three run the files' ``--profile`` (default: each file's default).
 
-    python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000] [--memory 0.8
-        [--memory-confirm C] [--memory-fuse W]]
-        [--rsu-average 8]
+    python -m benchmarks.bench_gap --data data/tiny data/unseen7 [--resamples 1000] [--profile full]
 """
 
 from __future__ import annotations
@@ -23,16 +19,13 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from pydantic import ValidationError
 
 from benchmarks.common import record
 from shared.data.loader import V2IDataset
-from shared.io import validation_message
 from shared.metrics.bootstrap import DRIVE, bootstrap
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameMatches, match_frames, pooled_ap, summarize
 from shared.metrics.score import load_frames
-from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from
-from shared.training.commands import frames_count
+from shared.pipeline.config import PROFILE_NAMES
 from shared.training.evaluate import run_evaluation
 
 INTERSECTION = r"^(int\d+)_"  # the generator's tokens: int<k>_d<drive>_f<frame>
@@ -112,49 +105,19 @@ def main() -> None:
     parser.add_argument("--v", type=Path, default=Path("checkpoints/tiny-v.pt"))
     parser.add_argument("--data", type=Path, nargs="+", default=[Path("data/tiny")])
     parser.add_argument("--resamples", type=int, default=1000)
-    parser.add_argument(
-        "--record",
-        help="results/<name>.json to write (default gap, gap-memory, gap-rsu-average or "
-        "gap-memory-rsu-average, as the options ask, so that a variant never overwrites gap.json)",
-    )
-    add_memory_options(parser)  # --memory DECAY and its settings, as v2i evaluate takes them
-    parser.add_argument(
-        "--rsu-average",
-        type=frames_count,
-        default=1,
-        metavar="K",
-        help="RSU messages averaged (rsu_average.py)",
-    )
+    parser.add_argument("--profile", choices=PROFILE_NAMES, default="default", help="the files' profile")
+    parser.add_argument("--record", help="results/<name>.json to write (default gap, or gap-PROFILE)")
     args = parser.parse_args()
     if args.record is None:
-        args.record = (
-            "gap"
-            + ("-memory" if args.memory_decay is not None else "")
-            + ("-rsu-average" if args.rsu_average > 1 else "")
-        )
+        args.record = "gap" if args.profile == "default" else f"gap-{args.profile}"
     files = {"vi": args.vi, "v": args.v}
-    try:
-        memory = memory_from(args)
-    except ValidationError as exc:
-        parser.error(validation_message(exc, "bench_gap", MEMORY_OPTIONS))
-    except ValueError as exc:
-        parser.error(str(exc))
     sets = {}
     with tempfile.TemporaryDirectory() as tmp:
         for data in args.data:
             preds = {}
             for run, (file, mode) in RUNS.items():
                 out = Path(tmp) / data.name / run
-                run_evaluation(
-                    files[file],
-                    data,
-                    mode,
-                    out,
-                    pictures=0,
-                    progress=False,
-                    memory=memory,
-                    rsu_average=args.rsu_average,
-                )
+                run_evaluation(files[file], data, mode, out, pictures=0, progress=False, profile=args.profile)
                 preds[run] = out / "predictions.json"
             matches = match_runs(preds, Path(tmp) / data.name / "vi" / "gt.json")
             sets[str(data)] = compare(matches, args.resamples)
@@ -177,8 +140,7 @@ def main() -> None:
             "checkpoints": {k: str(v) for k, v in files.items()},
             "resamples": args.resamples,
             "thresholds": list(DEFAULT_THRESHOLDS),
-            "memory": memory.model_dump(mode="json") if memory is not None else None,
-            "rsu_average": args.rsu_average,
+            "profile": args.profile,
             "sets": sets,
         },
     )

@@ -9,7 +9,7 @@ so that check covers the radio model and the vehicle's hold timing, and the hop 
 outlasts the latency; the hop itself (publish -> Zenoh delivery) is recorded beside it.
 A vehicle-only run on the same drive gives the baseline mAP.
 
-    python -m benchmarks.bench_system --checkpoint checkpoints/tiny-vi.pt [--frames 16] [--average-frames 8]
+    python -m benchmarks.bench_system --checkpoint checkpoints/tiny-vi.pt [--frames 16]
 """
 
 from __future__ import annotations
@@ -22,15 +22,13 @@ from pathlib import Path
 from benchmarks.common import record
 from benchmarks.drive import SEQUENCE, make_drive
 from shared.launch import RsuSpec, Scenario, VehicleSpec, launch
-from shared.training.commands import frames_count
 from shared.transport.link import get_profile
-from shared.wire import CodecSpec
+from shared.wire import DEFAULT_CODEC, CodecSpec
 
 PROFILES = ["ideal", "dsrc-6mbps", "dsrc-27mbps", "cv2x", "lte", "5g"]
 CODECS = {
+    "default (int8+delta+zstd6)": DEFAULT_CODEC,
     "fp16+zstd": CodecSpec(quant="fp16", compression="zstd"),
-    "int8+zstd": CodecSpec(quant="int8", compression="zstd"),
-    "int8+sparse0.2+zstd": CodecSpec(quant="int8", sparse_threshold=0.2, compression="zstd"),
 }
 
 
@@ -75,7 +73,7 @@ def row(profile: str, codec: str, report: dict) -> dict:
         "received": report["rsu_messages"]["received"],
         "used": report["rsu_messages"]["used"],
         "mAP": round(report["accuracy"]["mAP"], 2),
-        # the RSU ground tiles the refiner read (None: the checkpoint's refiner reads none)
+        # the RSU ground tiles the refiners read (None: the checkpoint's refiners read none)
         "tiles": report.get("tiles"),
     }
 
@@ -86,24 +84,15 @@ def main() -> None:
     parser.add_argument("--vehicle-checkpoint", type=Path, default=Path("checkpoints/tiny-v.pt"))
     parser.add_argument("--frames", type=int, default=16, help="frames in the replayed drive")
     parser.add_argument("--profiles", nargs="+", default=PROFILES)
-    parser.add_argument(
-        "--average-frames",
-        type=frames_count,
-        default=1,
-        metavar="K",
-        help="each RSU message the mean of its last K (v2i rsu --average-frames; default 1)",
-    )
     parser.add_argument("--codecs", nargs="+", choices=list(CODECS), default=list(CODECS))
     parser.add_argument(
         "--tile-every-s",
         type=float,
         default=1.0,
         metavar="S",
-        help="the RSU's ground tile every S seconds, where the checkpoint's refiner reads one (0: none)",
+        help="the RSU's ground tile every S seconds, where the checkpoint's refiners read one (0: none)",
     )
-    parser.add_argument(
-        "--record", help="results/<name>.json (default system, or system-rsu-average with K > 1)"
-    )
+    parser.add_argument("--record", default="system", help="results/<name>.json")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -129,13 +118,7 @@ def main() -> None:
                     port=free_port(),
                     start_delay_s=10,
                     rsus=[
-                        RsuSpec(
-                            sequence=SEQUENCE,
-                            link=profile,
-                            codec=spec,
-                            average_frames=args.average_frames,
-                            tile_every_s=args.tile_every_s,
-                        )
+                        RsuSpec(sequence=SEQUENCE, link=profile, codec=spec, tile_every_s=args.tile_every_s)
                     ],
                     vehicles=[VehicleSpec(sequence=SEQUENCE, sync="sync", deadline_ms=400)],
                 )
@@ -156,11 +139,10 @@ def main() -> None:
                 )
     vehicle_only = None if "error" in baseline else round(baseline["accuracy"]["mAP"], 2)
     path = record(
-        args.record or ("system-rsu-average" if args.average_frames > 1 else "system"),
+        args.record,
         {
             "checkpoint": str(args.checkpoint),
             "frames": args.frames,
-            "average_frames": args.average_frames,
             "tile_every_s": args.tile_every_s,
             "vehicle_only": {"checkpoint": str(args.vehicle_checkpoint), "mAP": vehicle_only},
             "rows": rows,

@@ -19,12 +19,12 @@ from pathlib import Path
 import torch
 
 from benchmarks.common import record
+from shared.checkpoint import read_checkpoint
 from shared.data.loader import V2IDataset
 from shared.geometry import Pose
 from shared.metrics.report import percentiles
-from shared.model.ground_tile import TileRenderer
 from shared.model.inputs import rsu_inputs
-from shared.training.checkpoint import load_model
+from shared.pipeline.ground_tile import TileRenderer, tile_grid
 from shared.wire import (
     GridSpec,
     PoseSpec,
@@ -41,10 +41,11 @@ def ms_since(start: float) -> float:
 
 
 def measure(checkpoint: Path, data: Path, every: int) -> dict:
-    model, _ = load_model(checkpoint)
-    if not model.reads_tiles:
-        raise SystemExit(f"{checkpoint}: its refiner reads no ground tile (refiner.rsu_tile_m is 0)")
-    grid, cfg = model.tile_grid(), model.cfg
+    ckpt = read_checkpoint(checkpoint)
+    if ckpt.heads.tile_m == 0:
+        raise SystemExit(f"{checkpoint}: its refiners read no ground tile (strip_refiner.rsu_tile_m is 0)")
+    cfg = ckpt.network
+    grid = tile_grid(cfg.rsu_bev.to_grid(), ckpt.heads.tile_m)
     ds = V2IDataset(data, "val")
     rows: dict[str, list[float]] = {
         k: [] for k in ("bytes", "setup_ms", "render_ms", "png_ms", "decode_ms", "seen")

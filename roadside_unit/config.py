@@ -10,26 +10,26 @@ from pydantic import Field
 from shared.node import NodeConfig
 from shared.transport.keys import chunk_field
 from shared.transport.link import LinkName
-from shared.wire import CodecSpec
+from shared.wire import DEFAULT_CODEC, CodecSpec
 
 
 class RsuConfig(NodeConfig):
     rsu_id: Annotated[str, chunk_field("rsu_id")] | None = Field(
         None, description="default: the dataset's RSU id of the intersection"
     )
-    codec: CodecSpec = CodecSpec()
+    codec: CodecSpec = DEFAULT_CODEC
     link: LinkName = Field("ideal", description="named link profile (see shared.transport.link)")
-    average_frames: int = Field(
-        1, ge=1, description="send the mean of the last K messages (shared.rsu_average; 1: each frame's own)"
-    )
     stats: Path | None = Field(None, description="write stage timings and counters here at exit")
     heartbeat_s: float = Field(
         1.0, gt=0, le=3600, description="period of the status heartbeat, sent whether or not frames flow"
     )
     tile_every_s: float = Field(
-        1.0, ge=0, le=3600, description="seconds between ground tiles (shared/model/ground_tile.py); 0: none"
+        1.0,
+        ge=0,
+        le=3600,
+        description="seconds between ground tiles (shared/pipeline/ground_tile.py); 0: none",
     )
     tile_m: float | None = Field(
-        None, gt=0, le=5, description="tile cells, metres (default: what the checkpoint's refiner reads)"
+        None, gt=0, le=5, description="tile cells, metres (default: what the checkpoint's refiners read)"
     )
     seed: int = 0

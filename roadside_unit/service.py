@@ -1,6 +1,6 @@
 """`v2i rsu`: replay one intersection's roadside cameras, run the roadside half of the model,
 encode and publish BEV messages over Zenoh through an emulated radio link; every
-``tile_every_s`` also its ground tile (shared/model/ground_tile.py), through the same link.
+``tile_every_s`` also its ground tile (shared/pipeline/ground_tile.py), through the same link.
 
 The loop runs on asyncio (uvloop); the network and the codec run off the loop in one worker
 thread, so the Zenoh callbacks (meta queries) are never blocked by inference.
@@ -19,16 +19,15 @@ import uvloop
 import zenoh
 
 from roadside_unit.config import RsuConfig
+from shared.checkpoint import require_rsu_half
 from shared.data.format import DatasetError
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.metrics.report import percentiles
-from shared.model.ground_tile import TileRenderer, tile_grid
 from shared.model.inputs import rsu_inputs
 from shared.node import load_node
-from shared.rsu_average import RsuAverage
-from shared.training.checkpoint import require_rsu_half
+from shared.pipeline.ground_tile import TileRenderer, tile_grid
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key, tile_key
 from shared.transport.link import LinkSender
@@ -51,14 +50,15 @@ from shared.wire import (
 class Rsu:
     def __init__(self, cfg: RsuConfig) -> None:
         self.cfg = cfg
-        self.ds, self.sequence, self.samples, self.model = load_node(cfg)
-        require_rsu_half(self.model.cfg, cfg.checkpoint, "run on an RSU")
+        self.ds, self.sequence, self.samples, pipeline, ckpt = load_node(cfg)
+        self.network = pipeline.network  # the RSU runs the roadside half only
+        require_rsu_half(ckpt, "run on an RSU")
         first = self.samples[0]
         if not first.roadside or not first.rsu_grids:
             raise ValueError(f"{cfg.data}: sequence '{self.sequence}' has no roadside cameras")
         self.grid_info = first.rsu_grids[0]
         self.rsu_id = cfg.rsu_id or self.grid_info.rsu_id
-        self.grid = GridSpec.of(self.model.cfg.rsu_bev.to_grid())
+        self.grid = GridSpec.of(self.network.cfg.rsu_bev.to_grid())
         self.world_from_grid = PoseSpec.of(self.grid_info.world_from_grid)
         self.stats: dict[str, list[float] | int] = {
             "load_ms": [],
@@ -72,15 +72,14 @@ class Rsu:
             "tile_bytes": [],
         }
         self.encoded_us = 0
-        self.average = RsuAverage(cfg.average_frames)  # K = 1: each frame's own message
         # per camera frame: handed to the link, lost by its radio model, dropped for its backlog,
         # skipped as unreadable; what the link then published comes from its sender (tally)
         self.counts = {"scheduled": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
         self.state, self.last_seq = "starting", 0  # what the heartbeat says: see heartbeats()
         self.beats = 0
         # the ground tile: its cells (None: no tiles), its renderer, when the last one was captured
-        tile_m = cfg.tile_m or self.model.cfg.refiner.rsu_tile_m
-        rsu_grid = self.model.cfg.rsu_bev.to_grid()
+        tile_m = cfg.tile_m or ckpt.heads.tile_m
+        rsu_grid = self.network.cfg.rsu_bev.to_grid()
         self.tile_grid = tile_grid(rsu_grid, tile_m) if tile_m > 0 and cfg.tile_every_s > 0 else None
         self.renderer: TileRenderer | None = None
         # camera time, not wall time: at --speed 0 no wall time passes between frames
@@ -118,14 +117,13 @@ class Rsu:
         t0 = time.perf_counter()
         views = [r.view for r in sample.roadside]
         images = [self.ds.load_image(v) for v in views]
-        x = rsu_inputs(views, images, self.grid_info.world_from_grid, self.model.cfg)
+        x = rsu_inputs(views, images, self.grid_info.world_from_grid, self.network.cfg)
         t1 = time.perf_counter()
         with torch.no_grad():
-            message = self.model.encode_rsu(
+            message = self.network.encode_rsu(
                 *(x[k][None] for k in ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask"))
             )
-            message = self.average(sample.sequence, seq, message[0])  # (C' + 1, Hr, Wr)
-        tensor = message.numpy().astype(np.float32)
+        tensor = message[0].numpy().astype(np.float32)  # (C' + 1, Hr, Wr)
         t2 = time.perf_counter()
         payload, spec = encode_tensor(tensor, self.cfg.codec)
         t3 = time.perf_counter()
@@ -159,7 +157,7 @@ class Rsu:
         start = time.perf_counter()
         calibration = (x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
         if self.renderer is None or not self.renderer.matches(*calibration):
-            self.renderer = TileRenderer(*calibration, self.tile_grid, self.model.cfg.rsu_input_size)
+            self.renderer = TileRenderer(*calibration, self.tile_grid, self.network.cfg.rsu_input_size)
         payload = encode_tile(self.renderer(x["rsu_images"]).numpy())
         header = TileHeader(
             rsu_id=self.rsu_id,
@@ -313,7 +311,6 @@ class Rsu:
             "rsu_id": self.rsu_id,
             "sequence": self.sequence,
             "frames": len(self.samples),
-            "average_frames": self.cfg.average_frames,
             "heartbeats": self.beats,
             **counts,
         }

@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from shared.data.commands import add_dataset_parser
 from shared.io import validation_message
 from shared.metrics.score import add_score_parser
+from shared.pipeline.config import PROFILE_NAMES
 from shared.services import add_service_parsers
 from shared.training.commands import add_training_parsers
 
@@ -22,7 +23,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from shared.launch import format_summary, launch, load_scenario
 
     try:
-        scenario = load_scenario(args.scenario, port=args.port, data=args.data, checkpoint=args.checkpoint)
+        scenario = load_scenario(
+            args.scenario, port=args.port, data=args.data, checkpoint=args.checkpoint, profile=args.profile
+        )
     except ValidationError as exc:
         print(f"error: {validation_message(exc, str(args.scenario))}", file=sys.stderr)
         return 2
@@ -55,6 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--port", type=int, help="router port on 127.0.0.1 (overrides the scenario)")
     launch.add_argument("--data", type=Path, help="dataset (overrides the scenario)")
     launch.add_argument("--checkpoint", type=Path, help="checkpoint (overrides the scenario)")
+    launch.add_argument(
+        "--profile",
+        choices=PROFILE_NAMES,
+        help="the vehicles' stages after the network (overrides the scenario)",
+    )
     launch.set_defaults(func=cmd_launch)
 
     demo = sub.add_parser("demo", help="the end-to-end demo (make demo): fresh data, one RSU, V&I vs V-only")

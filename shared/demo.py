@@ -16,11 +16,10 @@ import cv2
 from shared.data.loader import V2IDataset
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
+from shared.data.viz import SHOW_SCORE, sample_figure
 from shared.launch import RsuSpec, Scenario, VehicleSpec, format_summary, launch
 from shared.map_elements import MapElement
 from shared.metrics.report import format_report
-from shared.viz import SHOW_SCORE, sample_figure
-from shared.wire import CodecSpec
 
 # One val drive of 24 frames (the preset's drives have 8): on 8 frames a single crossing moves
 # the mAP by ten points and V&I came out below vehicle-only; 24 still make a noisy score, which
@@ -45,7 +44,7 @@ def run_demo(out: Path, checkpoint: Path, seed: int, port: int) -> int:
         port=port,
         start_delay_s=12,
         rsus=[
-            RsuSpec(sequence=sequence, link="dsrc-6mbps", codec=CodecSpec(quant="int8", compression="zstd"))
+            RsuSpec(sequence=sequence, link="dsrc-6mbps")  # the default codec: int8, deltas, zstd
         ],
         vehicles=[
             VehicleSpec(sequence=sequence, sync="async"),  # uses the newest RSU frame, whatever its age

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 import tempfile
 from pathlib import Path
 
@@ -104,3 +105,9 @@ def folder_problem(folder: Path) -> str | None:
     if not os.access(existing, os.W_OK | os.X_OK):
         return f"{existing} is not writable"
     return None
+
+
+def fail(message: str) -> int:
+    """A command's one-line error on stderr; returns its exit code, 2."""
+    print(f"error: {message}", file=sys.stderr)
+    return 2

@@ -13,15 +13,16 @@ import time
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset
 from shared.data.replay import check_sequences, now_us
 from shared.io import read_yaml_mapping, write_json_atomic
 from shared.model.config import Precision
+from shared.pipeline.config import Profile
 from shared.transport.link import LinkName
-from shared.wire import CodecSpec
+from shared.wire import DEFAULT_CODEC, CodecSpec
 
 
 class Strict(BaseModel):
@@ -48,8 +49,7 @@ class NodeSpec(Strict):
 class RsuSpec(NodeSpec):
     sequence: str
     link: LinkName = "ideal"
-    codec: CodecSpec = CodecSpec()
-    average_frames: int = Field(1, ge=1, description="v2i rsu --average-frames")
+    codec: CodecSpec = DEFAULT_CODEC
     heartbeat_s: float = Field(1.0, gt=0, le=3600, description="v2i rsu --heartbeat-s")
     tile_every_s: float = Field(1.0, ge=0, le=3600, description="v2i rsu --tile-every-s (0: no ground tiles)")
 
@@ -60,25 +60,15 @@ class VehicleSpec(NodeSpec):
     use_rsu: bool = True
     deadline_ms: float = 300.0
     staleness_ms: float = 600.0
-    memory: float | None = Field(
-        None, gt=0, lt=1, description="the map memory's decay (v2i vehicle --memory)"
-    )
-    memory_confirm: float | None = Field(None, ge=0, le=1, description="v2i vehicle --memory-confirm")
-    memory_fuse: float | None = Field(None, ge=0, description="v2i vehicle --memory-fuse")
-
-    @model_validator(mode="after")
-    def memory_settings_need_the_memory(self) -> VehicleSpec:
-        if self.memory is None and (self.memory_confirm is not None or self.memory_fuse is not None):
-            raise ValueError(
-                "memory_confirm and memory_fuse: only with memory (its decay); it is off without"
-            )
-        return self
 
 
 class Scenario(Strict):
     name: str
     data: Path
     checkpoint: Path
+    profile: Profile = Field(
+        "default", description="the vehicles' stages after the network (v2i vehicle --profile)"
+    )
     region: str = "demo"
     port: int = Field(7447, ge=1024, le=65535, description="router port on 127.0.0.1")
     start_delay_s: float = Field(10.0, ge=0, description="time for every process to load its model")
@@ -122,6 +112,7 @@ def cli(*args: object) -> list[str]:
 def codec_options(codec: CodecSpec) -> list[object]:
     """The ``v2i rsu`` options that select ``codec`` (the inverse of services.cmd_rsu's reading)."""
     out: list[object] = ["--quant", codec.quant, "--compression", codec.compression, "--level", codec.level]
+    out += ["--delta", codec.delta]
     if codec.sparse_threshold is not None:
         out += ["--sparse", codec.sparse_threshold]
     return out
@@ -137,8 +128,6 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
         "--link",
         r.link,
         *codec_options(r.codec),
-        "--average-frames",
-        r.average_frames,
         "--heartbeat-s",
         r.heartbeat_s,
         "--tile-every-s",
@@ -149,16 +138,12 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
     )
 
 
-def vehicle_command(v: VehicleSpec, common: list[object], out: Path) -> list[str]:
-    """The argv of one scenario vehicle, writing its outputs under ``out``."""
+def vehicle_command(v: VehicleSpec, common: list[object], out: Path, profile: str = "default") -> list[str]:
+    """The argv of one scenario vehicle running ``profile``, writing its outputs under ``out``."""
     flags: list[object] = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
+    flags += ["--profile", profile]
     if not v.use_rsu:
         flags.append("--no-rsu")
-    if v.memory is not None:
-        flags += ["--memory", v.memory]
-    for flag, value in (("--memory-confirm", v.memory_confirm), ("--memory-fuse", v.memory_fuse)):
-        if value is not None:
-            flags += [flag, value]
     return cli("vehicle", *common, "--sequence", v.sequence, *flags, *v.compute_options(), "--out", out)
 
 
@@ -198,7 +183,7 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         for i, r in enumerate(sc.rsus):
             rsus.append(start(f"rsu{i}", rsu_command(r, common, out / f"rsu{i}.json")))
         for i, v in enumerate(sc.vehicles):
-            vehicles.append(start(f"vehicle{i}", vehicle_command(v, common, out / f"vehicle{i}")))
+            vehicles.append(start(f"vehicle{i}", vehicle_command(v, common, out / f"vehicle{i}", sc.profile)))
         deadline = time.time() + sc.timeout_s + sc.start_delay_s
         for p in [*vehicles, *rsus]:  # vehicles first: the RSUs finish their drive about when they do
             codes.append(p.wait(timeout=max(1.0, deadline - time.time())))

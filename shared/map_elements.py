@@ -92,6 +92,43 @@ def resample(points: np.ndarray, n: int, closed: bool) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
+def resample_many(points: list[np.ndarray], n: int, closed: list[bool]) -> np.ndarray:
+    """E elements' (M, 2) points -> (E, n, 2), each as ``resample`` gives it (to float rounding):
+    one array operation for the elements that share a vertex count and neither is a ring given
+    with its closing vertex, ``resample`` for the others."""
+    out = np.zeros((len(points), n, 2))
+    groups: dict[tuple[int, bool], list[int]] = {}
+    for i, (pts, ring) in enumerate(zip(points, closed, strict=True)):
+        pts = np.asarray(pts, dtype=np.float64)
+        if len(pts) < 2 or (ring and len(pts) > 1 and np.allclose(pts[0], pts[-1])):
+            out[i] = resample(pts[:, :2], n, ring)
+        else:
+            groups.setdefault((len(pts), bool(ring)), []).append(i)
+    for (_, ring), rows in groups.items():
+        pts = np.stack([np.asarray(points[i], dtype=np.float64)[:, :2] for i in rows])  # (G, M, 2)
+        out[rows] = resample_stacked(pts, n, ring)
+    return out
+
+
+def resample_stacked(pts: np.ndarray, n: int, closed: bool) -> np.ndarray:
+    """(G, M, 2) polylines of one vertex count (rings without their closing vertex) -> (G, n, 2)
+    evenly spaced by arc length, as ``resample``."""
+    if closed:
+        pts = np.concatenate([pts, pts[:, :1]], axis=1)
+    lengths = np.linalg.norm(np.diff(pts, axis=1), axis=2)  # (G, M - 1)
+    arc = np.concatenate([np.zeros((len(pts), 1)), np.cumsum(lengths, axis=1)], axis=1)
+    total = arc[:, -1:]  # (G, 1)
+    targets = np.linspace(0.0, 1.0, n, endpoint=not closed)[None] * total  # (G, n)
+    # the segment each target lies on: the last vertex at or before it (the final one ends the line)
+    seg = np.clip((arc[:, None, :] <= targets[:, :, None]).sum(-1) - 1, 0, pts.shape[1] - 2)  # (G, n)
+    start, end = np.take_along_axis(arc, seg, 1), np.take_along_axis(arc, seg + 1, 1)
+    t = np.clip((targets - start) / np.maximum(end - start, 1e-300), 0.0, 1.0)[..., None]
+    a = np.take_along_axis(pts, seg[..., None], 1)
+    b = np.take_along_axis(pts, seg[..., None] + 1, 1)
+    out = a + t * (b - a)
+    return np.where(total[..., None] > 0, out, pts[:, :1])
+
+
 def permutations(points: np.ndarray, closed: bool) -> np.ndarray:
     """(Nv, 2) -> (P, Nv, 2): the element's equivalent orderings (the paper's Gamma).
 

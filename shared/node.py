@@ -9,12 +9,13 @@ from typing import Annotated
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from shared.checkpoint import Checkpoint, load_pipeline
 from shared.data.loader import V2IDataset
 from shared.data.replay import default_sequence, sequence_samples
 from shared.data.sample import Sample
 from shared.model.config import Precision
-from shared.model.v2i_hd import V2IHD
-from shared.training.checkpoint import load_model
+from shared.pipeline.config import Profile
+from shared.pipeline.pipeline import MapPipeline
 from shared.transport.keys import chunk_field
 
 # Zenoh callbacks and the loop's link timer share the GIL with the inference thread, whose
@@ -45,14 +46,17 @@ class NodeConfig(BaseModel):
         description="bf16: backbone, ground-detail CNN and BEV encoder under bf16 autocast "
         "(CPUs with AMX, GPUs)",
     )
+    profile: Profile = Field(
+        "default", description="the stages after the network (a vehicle's; the RSU runs the network only)"
+    )
 
 
-def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], V2IHD]:
-    """(dataset, sequence, its samples in capture order, model in eval mode)."""
+def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], MapPipeline, Checkpoint]:
+    """(dataset, sequence, its samples in capture order, the checkpoint's pipeline with its
+    network in eval mode, the checkpoint)."""
     torch.set_num_threads(cfg.threads)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     ds = V2IDataset(cfg.data, split=cfg.split)
     sequence = cfg.sequence or default_sequence(ds)
-    model, _ = load_model(cfg.checkpoint)
-    model.set_precision(cfg.precision)
-    return ds, sequence, sequence_samples(ds, sequence), model
+    pipeline, ckpt = load_pipeline(cfg.checkpoint, cfg.profile, precision=cfg.precision)
+    return ds, sequence, sequence_samples(ds, sequence), pipeline, ckpt

@@ -5,22 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import sys
 import threading
 from pathlib import Path
 
 from pydantic import BaseModel, ValidationError
 
 from shared.data.format import DatasetError
-from shared.io import folder_problem, validation_message
+from shared.io import fail, folder_problem, validation_message
 from shared.model.config import PRECISION_NAMES
+from shared.pipeline.config import PROFILE_NAMES
 from shared.transport.link import PROFILES
-from shared.wire import CodecSpec
-
-
-def fail(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return 2
+from shared.wire import DEFAULT_CODEC, CodecSpec
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -53,16 +48,24 @@ def options(*schemas: type[BaseModel], **renamed: str) -> dict[str, str]:
 
 
 def codec_from(args: argparse.Namespace) -> CodecSpec:
-    """The RSU's wire codec from its command line (``launch.codec_options`` writes these)."""
+    """The RSU's wire codec from its command line (``launch.codec_options`` writes these). Without
+    --delta, a dense int8 tensor is sent as the default codec sends it, any other without."""
+    delta = args.delta
+    if delta is None:
+        delta = DEFAULT_CODEC.delta if args.quant == "int8" and args.sparse is None else "none"
     return CodecSpec(
-        quant=args.quant, sparse_threshold=args.sparse, compression=args.compression, level=args.level
+        quant=args.quant,
+        sparse_threshold=args.sparse,
+        delta=delta,
+        compression=args.compression,
+        level=args.level,
     )
 
 
 def cmd_rsu(args: argparse.Namespace) -> int:
     from roadside_unit.config import RsuConfig
     from roadside_unit.service import run_rsu
-    from shared.training.checkpoint import CheckpointError
+    from shared.checkpoint import CheckpointError
 
     try:
         config = config_from(RsuConfig, args, codec=codec_from(args))
@@ -79,91 +82,23 @@ def cmd_rsu(args: argparse.Namespace) -> int:
     return 0
 
 
-# the map memory's fields -> the options that set them, for `v2i evaluate` and `v2i vehicle`
-MEMORY_OPTIONS = {
-    "decay": "--memory",
-    "merge_m": "--memory-merge-m",
-    "confirm": "--memory-confirm",
-    "fuse": "--memory-fuse",
-}
-
-
-def add_memory_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--memory",
-        dest="memory_decay",
-        type=float,
-        metavar="DECAY",
-        help="carry the drive's earlier predictions into later frames with the ego motion, scores "
-        "times DECAY per frame (shared/map_memory.py; e.g. 0.8; default: single frames, as papers score)",
-    )
-    p.add_argument(
-        "--memory-merge-m",
-        type=float,
-        metavar="M",
-        help="with --memory: drop a remembered element within M chamfer of a current one of its class "
-        "(default 1.0)",
-    )
-    p.add_argument(
-        "--memory-confirm",
-        type=float,
-        metavar="C",
-        help="with --memory: a current element that a remembered one scoring r covers gets its score "
-        "s raised to 1 - (1 - s)(1 - C r) (default 1; 0: unchanged)",
-    )
-    p.add_argument(
-        "--memory-fuse",
-        type=float,
-        metavar="W",
-        help="with --memory: place a current element at the point mean of itself and the remembered "
-        "ones that cover it, weighted by its score and W times theirs (default 0.5; 0: as predicted)",
-    )
-
-
-def memory_from(args: argparse.Namespace) -> BaseModel | None:
-    """The MapMemoryConfig of ``add_memory_options`` (None without --memory; raises ValidationError)."""
-    from shared.map_memory import MapMemoryConfig
-
-    given = {
-        field: getattr(args, f"memory_{field}")
-        for field in MEMORY_OPTIONS
-        if field != "decay" and getattr(args, f"memory_{field}") is not None
-    }
-    if args.memory_decay is None:
-        if given:
-            option = MEMORY_OPTIONS[next(iter(given))]
-            raise ValueError(f"{option}: only with --memory DECAY (the map memory is off without it)")
-        return None
-    return MapMemoryConfig(decay=args.memory_decay, **given)
-
-
 def vehicle_config(args: argparse.Namespace) -> BaseModel:
     """The VehicleConfig of a ``v2i vehicle`` command line (raises ValidationError on bad values)."""
     from vehicle_client.config import VehicleConfig
 
-    return config_from(
-        VehicleConfig,
-        args,
-        use_rsu=not args.no_rsu,
-        link_stamps=not args.ignore_link_stamps,
-        memory=memory_from(args),
-    )
+    return config_from(VehicleConfig, args, use_rsu=not args.no_rsu, link_stamps=not args.ignore_link_stamps)
 
 
 def cmd_vehicle(args: argparse.Namespace) -> int:
-    from shared.training.checkpoint import CheckpointError
+    from shared.checkpoint import CheckpointError
     from vehicle_client.config import VehicleConfig
     from vehicle_client.service import run_vehicle
 
     try:
         config = vehicle_config(args)
     except ValidationError as exc:
-        names = options(
-            VehicleConfig, use_rsu="--no-rsu", link_stamps="--ignore-link-stamps", **MEMORY_OPTIONS
-        )
+        names = options(VehicleConfig, use_rsu="--no-rsu", link_stamps="--ignore-link-stamps")
         return fail(validation_message(exc, "v2i vehicle", names))
-    except ValueError as exc:  # options that only go together (memory_from)
-        return fail(f"v2i vehicle: {exc}")
     # before the model loads and the drive runs: the outputs must have somewhere to go
     outputs = [("--out", config.out)] + ([("--report", config.report.parent)] if config.report else [])
     for option, folder in outputs:
@@ -212,18 +147,17 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     rsu = sub.add_parser("rsu", help="roadside unit: replay RSU cameras, encode BEV, publish")
     _common(rsu)
     rsu.add_argument("--rsu-id")
-    codec = CodecSpec()  # the options' defaults are the codec's own
+    codec = DEFAULT_CODEC  # the options' defaults are the default codec's
     rsu.add_argument("--quant", choices=["fp32", "fp16", "int8"], default=codec.quant)
     rsu.add_argument("--sparse", type=float, help="send only cells with confidence >= this (0-1)")
+    rsu.add_argument(
+        "--delta",
+        choices=["none", "rows+cols"],
+        help=f"int8 values as differences to their neighbours (default: {codec.delta} for dense int8)",
+    )
     rsu.add_argument("--compression", choices=["none", "zstd", "lz4"], default=codec.compression)
     rsu.add_argument("--level", type=int, default=codec.level, help="compression level (zstd 1-22, lz4 0-16)")
     rsu.add_argument("--link", default="ideal", help=f"link profile: {', '.join(PROFILES)}")
-    rsu.add_argument(
-        "--average-frames",
-        type=int,
-        metavar="K",
-        help="send the mean of the last K messages (shared/rsu_average.py; default 1: each frame's own)",
-    )
     rsu.add_argument("--stats", type=Path, help="write stage timings here at exit")
     rsu.add_argument(
         "--heartbeat-s",
@@ -242,7 +176,7 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
         "--tile-m",
         type=float,
         metavar="M",
-        help="the tile's cells in metres (default: what the checkpoint's refiner reads; none if none)",
+        help="the tile's cells in metres (default: what the checkpoint's refiners read; none if none)",
     )
     rsu.set_defaults(func=cmd_rsu)
 
@@ -260,7 +194,11 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
         help="read RSU ground tiles up to this old, where the refiner reads them (default 10)",
     )
     veh.add_argument("--no-rsu", action="store_true", help="vehicle-only")
-    add_memory_options(veh)
+    veh.add_argument(
+        "--profile",
+        choices=PROFILE_NAMES,
+        help="the stages after the network: the checkpoint's 'default' (fast) or opt-in 'full' profile",
+    )
     veh.add_argument(
         "--ignore-link-stamps",
         action="store_true",

@@ -10,6 +10,7 @@ import torch
 from pydantic import BaseModel, Field, ValidationError
 
 from roadside_unit.config import RsuConfig
+from shared.checkpoint import read_checkpoint
 from shared.cli import build_parser, main
 from shared.data.loader import V2IDataset
 from shared.io import validation_message
@@ -17,7 +18,6 @@ from shared.launch import RsuSpec, VehicleSpec, codec_options, rsu_command, vehi
 from shared.metrics.score import flat_thresholds
 from shared.node import load_node
 from shared.services import codec_from, config_from
-from shared.training.checkpoint import read
 from shared.wire import CodecSpec
 from tests.test_transport import free_port
 from vehicle_client.config import VehicleConfig
@@ -68,9 +68,7 @@ def test_evaluate_counts_must_be_whole_and_not_negative(capsys: pytest.CaptureFi
         ("--pictures", "-1", "-1: expected 0 or more"),
         ("--pictures", "two", "'two' is not"),
         ("--thresholds", "-1", "thresholds must be positive metres: '-1'"),
-        ("--seg-rescore", "-1", "-1: expected a number >= 0"),
-        ("--passes", "0", "0: expected 1 or more"),
-        ("--crossing-passes", "0", "0: expected 1 or more"),
+        ("--profile", "fast.yaml", "fast.yaml: cannot read pipeline profile"),
     ]
     for option, value, says in cases:
         with pytest.raises(SystemExit) as exit_info:
@@ -89,10 +87,8 @@ def test_evaluate_refuses_before_making_its_out_folder(
 ) -> None:
     out = tmp_path / "never"
     common = ["evaluate", "--checkpoint", str(CHECKPOINT), "--data", "x", "--out", str(out)]
-    line = one_error_line(capsys, [*common, "--memory-merge-m", "2"])
-    assert line.startswith("error: v2i evaluate: --memory-merge-m: only with --memory DECAY")
-    line = one_error_line(capsys, [*common, "--memory", "1.5"])
-    assert line.startswith("error: v2i evaluate: --memory: Input should be less than 1")
+    line = one_error_line(capsys, [*common, "--profile", "fast"])
+    assert line == f"error: {CHECKPOINT}: has no profile 'fast' (it has: default, full)"
     assert not out.exists()
 
 
@@ -100,12 +96,12 @@ def test_bad_model_and_scenario_files_are_named(
     small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     model = tmp_path / "model.yaml"
-    model.write_text("image_size: [144, -256]\n")
+    model.write_text("network: {image_size: [144, -256]}\n")
     line = one_error_line(
         capsys,
         ["train", "--data", str(small_dataset), "--out", str(tmp_path / "run"), "--config", str(model)],
     )
-    assert f"({model})" in line and "image_size.1" in line and "greater than 0" in line
+    assert f"({model})" in line and "network.image_size.1" in line and "greater than 0" in line
     assert not (tmp_path / "run").exists()  # refused before anything is written
     # a bad flag is named as the flag, not as the file or preset it overrides
     line = one_error_line(
@@ -145,7 +141,7 @@ def test_precision_option_reaches_the_services_model(small_dataset: Path) -> Non
     args = build_parser().parse_args(["vehicle", *common, "--precision", "bf16"])
     cfg = config_from(VehicleConfig, args, use_rsu=True, link_stamps=True)
     assert cfg.precision == "bf16"
-    assert load_node(cfg)[3].dense_dtype == torch.bfloat16
+    assert load_node(cfg)[3].network.dense_dtype == torch.bfloat16
     default = config_from(VehicleConfig, build_parser().parse_args(["vehicle", *common]))
     assert default.precision == "fp32"
 
@@ -156,7 +152,7 @@ def test_precision_option_reaches_the_services_model(small_dataset: Path) -> Non
         RsuSpec(sequence="s", threads=2, precision="bf16"),
         VehicleSpec(sequence="s", precision="bf16"),
         RsuSpec(sequence="s"),
-        RsuSpec(sequence="s", average_frames=4, heartbeat_s=0.5, tile_every_s=0),
+        RsuSpec(sequence="s", heartbeat_s=0.5, tile_every_s=0),
     ],
 )
 def test_a_scenarios_threads_and_precision_reach_the_node_config(
@@ -172,7 +168,7 @@ def test_a_scenarios_threads_and_precision_reach_the_node_config(
     # what the entry leaves unset is the process's own default
     assert (cfg.threads, cfg.precision) == (spec.threads or 1, spec.precision or "fp32")
     if isinstance(spec, RsuSpec):
-        assert (cfg.average_frames, cfg.heartbeat_s) == (spec.average_frames, spec.heartbeat_s)
+        assert cfg.heartbeat_s == spec.heartbeat_s
         assert cfg.tile_every_s == spec.tile_every_s
 
 
@@ -182,28 +178,30 @@ def test_train_precision_flag_reaches_the_run_and_the_run_is_kept(
     run = tmp_path / "run"
     small = ["--config", str(tmp_path / "small.yaml")]
     (tmp_path / "small.yaml").write_text(
-        "image_size: [64, 96]\nbackbone: {channels: 16}\n"
-        "decoder: {instances: 4, points: 4, layers: 1, ffn: 32, heads: 2}\n"
+        "network:\n  image_size: [64, 96]\n  backbone: {channels: 16}\n"
+        "  decoder: {instances: 4, points: 4, layers: 1, ffn: 32, heads: 2}\n"
     )
     argv = ["train", "--data", str(small_dataset), "--out", str(run), *small, "--max-steps", "1"]
     assert main([*argv, "--precision", "bf16"]) == 0
-    assert read(run / "model.pt")["config"]["train"]["precision"] == "bf16"
+    assert read_checkpoint(run / "model.pt").training["train"]["precision"] == "bf16"
     capsys.readouterr()
     # a second fresh start into the run is refused, as is a --resume of nothing
     line = one_error_line(capsys, argv)
     assert line == f"error: --out {run} already holds a run (model.pt, last.pt): " + (
         "--resume continues it, --overwrite starts it again"
     )
-    assert read(run / "model.pt")["config"]["train"]["precision"] == "bf16"
+    assert read_checkpoint(run / "model.pt").training["train"]["precision"] == "bf16"
     assert main([*argv, "--overwrite"]) == 0
-    assert read(run / "model.pt")["config"]["train"]["precision"] == "fp32"
+    assert read_checkpoint(run / "model.pt").training["train"]["precision"] == "fp32"
     # --resume without settings flags takes the run's own (its small config, not the tiny preset)
     assert main(["train", "--data", str(small_dataset), "--out", str(run), "--resume"]) == 0
     capsys.readouterr()
     line = one_error_line(
         capsys, ["train", "--data", str(small_dataset), "--out", str(run), "--resume", "--lr", "1"]
     )
-    assert line.startswith(f"error: --resume: {run / 'last.pt'} was trained with image_size = [64, 96], not ")
+    assert line.startswith(
+        f"error: --resume: {run / 'last.pt'} was trained with network.image_size = [64, 96], not "
+    )
     capsys.readouterr()
     line = one_error_line(
         capsys, ["train", "--data", str(small_dataset), "--out", str(tmp_path / "no"), "--resume"]

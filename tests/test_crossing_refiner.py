@@ -10,10 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from shared.cli import main
 from shared.map_elements import MapClass, MapElement, resample
-from shared.model.config import CrossingsConfig
-from shared.model.crossing_refiner import (
+from shared.pipeline.crossing_refiner import (
     CrossingRefiner,
     corners,
     edge_lines,
@@ -22,14 +20,9 @@ from shared.model.crossing_refiner import (
     fit_rectangle,
     moved_rectangles,
 )
-from shared.training.average import average_checkpoints
-from shared.training.checkpoint import load_model, read
-from shared.training.evaluate import run_evaluation
-from shared.training.refine import StripExamples, fit, mean_error
-from shared.training.refine_crossings import edge_targets, mirror_along, refine_crossings_checkpoint
-from shared.training.train import train
+from shared.training.fit_crossing_refiner import edge_targets, mirror_along
+from shared.training.fit_strip_refiner import StripExamples, fit, mean_error
 from tests.test_refiner import CAM_FROM_EGO, INTRINSICS
-from tests.test_training import tiny_cfg
 
 
 def rectangle(centre: tuple[float, float], degrees: float, long_m: float, short_m: float) -> np.ndarray:
@@ -147,8 +140,6 @@ def test_each_pass_fits_the_rectangle_again_and_reads_its_edges_there() -> None:
     once = CrossingRefiner(4, 6, 1.0, 0.1, ring_points=20).eval()
     with torch.no_grad():
         once.head.weight.mul_(300.0)  # peaked strips: every seen point moves
-    twice = CrossingRefiner(4, 6, 1.0, 0.1, ring_points=20, passes=2).eval()
-    twice.load_state_dict(once.state_dict())
     line = MapElement(MapClass.DIVIDER, np.array([[5.0, 1.0], [15.0, 1.0]]))
     crossing = MapElement(
         MapClass.PED_CROSSING, resample(rectangle((10.0, 0.5), 85.0, 8.0, 3.0), 20, closed=True)
@@ -156,7 +147,7 @@ def test_each_pass_fits_the_rectangle_again_and_reads_its_edges_there() -> None:
     image = torch.rand(3, 64, 128)
     first, _ = once.place([line, crossing], image, INTRINSICS, CAM_FROM_EGO)
     again, cues = once.place(first, image, INTRINSICS, CAM_FROM_EGO)
-    got, got_cues = twice.place([line, crossing], image, INTRINSICS, CAM_FROM_EGO)
+    got, got_cues = once.place([line, crossing], image, INTRINSICS, CAM_FROM_EGO, passes=2)
     assert not np.allclose(again[1].points, first[1].points)  # the second pass moved it on
     np.testing.assert_allclose(got[1].points, again[1].points, atol=1e-5)
     torch.testing.assert_close(got_cues, cues)  # the last pass's cues, zero for the line
@@ -202,63 +193,3 @@ def test_fit_learns_where_the_edge_lies() -> None:
 
 def vectors(out_dir: Path) -> list:
     return json.loads((out_dir / "predictions.json").read_text())["frames"]
-
-
-def test_refine_crossings_writes_a_checkpoint_that_places_with_it(
-    small_dataset: Path, tmp_path: Path
-) -> None:
-    ckpt = train(tiny_cfg(), small_dataset, tmp_path / "run", max_steps=2, progress=False)
-    out = tmp_path / "crossings.pt"
-    settings = CrossingsConfig(width=4, points=6, reach_m=1.0)
-    # a network two steps old places nothing near the GT: every crossing counts as an example
-    fitted = refine_crossings_checkpoint(
-        ckpt, [small_dataset], out, "test", settings, steps=5, stride=1, match_m=1e3, progress=False
-    )
-    assert (
-        fitted["modes"] == ["vi", "v"]
-        and fitted["points"] >= 3 * fitted["edges"] > 0
-        and fitted["steps"] == 5
-    )
-    model, meta = load_model(out)
-    assert model.crossings is not None and model.refiner is None and model.cfg.crossings == settings
-    assert meta["crossings"]["edges"] == fitted["edges"]
-    original, _ = load_model(ckpt)
-    for key, value in original.state_dict().items():  # the network itself is unchanged
-        torch.testing.assert_close(model.state_dict()[key], value, msg=key)
-    refined = run_evaluation(out, small_dataset, "vi", tmp_path / "refined", pictures=0, progress=False)
-    run_evaluation(ckpt, small_dataset, "vi", tmp_path / "before", pictures=0, progress=False)
-    assert refined["refined"] and refined["crossings_refined"]
-    for after, before in zip(vectors(tmp_path / "refined"), vectors(tmp_path / "before"), strict=True):
-        assert [v["score"] for v in after["vectors"]] == [v["score"] for v in before["vectors"]]
-        best = zip(after["vectors"][:10], before["vectors"][:10], strict=True)
-        for moved, decoded in best:  # crossings become rectangles; the decoder's lines stay as they were
-            assert (moved == decoded) == (decoded["cls"] != "ped_crossing")
-    # a fine-tune or an average starts from the network, not from its fitted crossing refiner
-    again = train(tiny_cfg(), small_dataset, tmp_path / "again", max_steps=1, init=out, progress=False)
-    assert load_model(again)[0].crossings is None
-    soup = average_checkpoints([out, ckpt], tmp_path / "soup.pt", "test")
-    assert load_model(soup)[0].crossings is None and not any(
-        k.startswith("crossings.") for k in read(soup)["model"]
-    )
-    with pytest.raises(ValueError, match="nothing to fit"):  # nothing within 1 mm
-        refine_crossings_checkpoint(
-            ckpt, [small_dataset], tmp_path / "x.pt", "t", settings, 1, 1, match_m=1e-3, progress=False
-        )
-
-
-def test_training_refuses_a_crossing_refiner_in_its_config(small_dataset: Path, tmp_path: Path) -> None:
-    cfg = tiny_cfg().model_copy(update={"crossings": CrossingsConfig(width=4)})
-    with pytest.raises(ValueError, match="fitted after training"):
-        train(cfg, small_dataset, tmp_path / "run", max_steps=1, progress=False)
-
-
-def test_cli_refine_crossings_reports_bad_input_in_one_line(
-    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    args = ["refine-crossings", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(small_dataset)]
-    assert main([*args, "--out", str(tmp_path / "o.pt")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "missing.pt" in err and "\n" not in err
-    assert main([*args, "--out", str(tmp_path / "o.pt"), "--reach", "-1"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "--reach" in err and "\n" not in err

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from shared.geometry import BevGrid
-from shared.model.config import load_model_config
+from shared.model.config import network_preset
 from shared.model.ground_detail import GroundDetail
-from shared.model.v2i_hd import build_model
-from tests.test_training import TINY
+from shared.model.v2i_hd import build_network
+from tests.test_training import TINY_NETWORK
 from tests.test_view_transforms import GRID, IMAGE_HW, calib, pole_camera
 
 CHANNELS = 8
@@ -78,7 +78,7 @@ def test_a_grid_that_does_not_split_evenly_is_refused() -> None:
         GroundDetail(CHANNELS, odd, IMAGE_HW, width=4, oversample=2)
 
 
-MODEL = {k: v for k, v in TINY.items() if k != "train"}  # the small network of the training tests
+MODEL = TINY_NETWORK  # the small network of the training tests
 
 
 def front_cameras(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -93,8 +93,8 @@ def front_cameras(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, tor
 
 def test_a_network_grown_with_it_starts_out_computing_what_it_did() -> None:
     torch.manual_seed(0)
-    plain = build_model(load_model_config("tiny", overrides=MODEL)).eval()
-    grown = build_model(load_model_config("tiny", overrides={**MODEL, "ground_detail": {"width": 8}})).eval()
+    plain = build_network(network_preset("tiny", MODEL)).eval()
+    grown = build_network(network_preset("tiny", {**MODEL, "ground_detail": {"width": 8}})).eval()
     missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and {k.split(".")[0] for k in missing} == {"rsu_detail", "ego_detail"}
     images, k, pose, mask = front_cameras(2)
@@ -111,7 +111,7 @@ def test_a_network_grown_with_it_starts_out_computing_what_it_did() -> None:
 
 def test_the_detail_runs_in_bf16_and_returns_fp32() -> None:
     torch.manual_seed(0)
-    model = build_model(load_model_config("tiny", overrides={**MODEL, "ground_detail": {"width": 8}})).eval()
+    model = build_network(network_preset("tiny", {**MODEL, "ground_detail": {"width": 8}})).eval()
     torch.nn.init.normal_(model.ego_detail.out.weight, std=0.1)  # not the zero start, so the CNN counts
     images, k, pose, mask = front_cameras(1)
     with torch.no_grad():
@@ -128,7 +128,7 @@ def test_bf16_on_a_cpu_without_native_bf16_says_it_will_be_slow(
 ) -> None:
     # which CPU runs the suite decides the real answer; both answers are exercised here
     monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: native)
-    model = build_model(load_model_config("tiny", overrides=MODEL))
+    model = build_network(network_preset("tiny", MODEL))
     model.set_precision("fp32")
     model.set_precision("bf16")
     err = capsys.readouterr().err

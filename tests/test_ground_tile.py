@@ -7,19 +7,18 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 import torch
 
 from benchmarks.bench_tile import measure
+from shared.checkpoint import load_pipeline
 from shared.geometry import BevGrid
 from shared.map_elements import MapClass, MapElement
-from shared.model.config import RefinerConfig
-from shared.model.ground_tile import TileView, cell_centres, render_tile, tile_grid
 from shared.model.inputs import MEAN, STD
-from shared.model.refiner import StripRefiner
-from shared.training.checkpoint import load_model
+from shared.pipeline.config import PipelineConfig
+from shared.pipeline.ground_tile import TileView, cell_centres, render_tile, tile_grid
+from shared.pipeline.strip_refiner import StripRefiner
 from shared.training.evaluate import run_evaluation
-from shared.training.refine import refine_checkpoint
+from shared.training.fit import FitConfig, fit_heads
 from shared.training.train import train
 from tests.test_refiner import CAM_FROM_EGO, INTRINSICS
 from tests.test_training import tiny_cfg
@@ -105,38 +104,33 @@ def test_a_point_only_the_tile_sees_is_moved_and_without_a_tile_it_stays() -> No
     )
 
 
-def test_refine_with_the_tile_fits_and_serves_with_the_rsu_and_with_the_link_down(
+def test_refiners_fitted_with_the_tile_serve_with_the_rsu_and_with_the_link_down(
     small_dataset: Path, tmp_path: Path
 ) -> None:
     ckpt = train(tiny_cfg(), small_dataset, tmp_path / "run", max_steps=2, progress=False)
     out = tmp_path / "tiled.pt"
-    settings = RefinerConfig(width=4, points=8, rsu_tile_m=0.5)
-    fitted = refine_checkpoint(
-        ckpt, [small_dataset], out, "test", settings, steps=3, stride=1, match_m=1e3, progress=False
+    head = {"width": 4, "points": 8, "rsu_tile_m": 0.5}
+    profile = PipelineConfig(place_top_k=3, strip_passes=1)
+    cfg = FitConfig(
+        rescorer={"head": {"hidden": 8}, "steps": 2, "every": 1},
+        strip_refiner={"head": head, "steps": 3, "every": 1, "match_m": 1e3},
+        profiles={"default": profile},
+        placement_scorer={"profile": "default"},
     )
-    assert fitted["elements"] > 0
-    model, _ = load_model(out)
-    assert model.reads_tiles and model.tile_grid() == tile_grid(model.cfg.rsu_bev.to_grid(), 0.5)
-    assert model.refiner.body[0].in_channels == 6 + 3  # front 4, tile 2, the class one-hot
+    records = fit_heads(ckpt, [small_dataset], out, cfg, stop="strip_refiner", progress=False)
+    assert records["strip_refiner"]["elements"] > 0
+    pipeline, _ = load_pipeline(out)
+    assert pipeline.tile_grid == tile_grid(pipeline.network.cfg.rsu_bev.to_grid(), 0.5)
+    assert pipeline.heads.strip_refiner.body[0].in_channels == 6 + 3  # front 4, tile 2, the class one-hot
     for mode in ("vi", "v"):
         metrics = run_evaluation(out, small_dataset, mode, tmp_path / mode, pictures=1, progress=False)
-        assert metrics["refined"]
+        assert metrics["pipeline"]["strip_passes"] == 1
     # a V&I picture comes with the tile the refiner read; with the link down there is none
     (tile_png,) = (tmp_path / "vi").glob("*_vi_tile.png")
     assert cv2.imread(str(tile_png)).shape[2] == 3 and not list((tmp_path / "v").glob("*_tile.png"))
     frames = json.loads((tmp_path / "vi" / "predictions.json").read_text())["frames"]
-    assert all(len(v["pts"]) == 8 for v in frames[0]["vectors"][: settings.top_k])
+    assert all(len(v["pts"]) == 8 for v in frames[0]["vectors"][: profile.place_top_k])
     # bench_tile measures what the tile of this file costs on the link and at both ends
     cost = measure(out, small_dataset, every=1)
     assert cost["tiles"] == 3 and cost["tile_cells"] == [160, 160] and cost["bytes"]["p50"] > 1000
     assert 0 < cost["seen"]["p50"] < 1 and cost["mbps_at_1hz"] > 0
-
-
-def test_a_vehicle_only_network_gets_no_tile_refiner(small_dataset: Path, tmp_path: Path) -> None:
-    cfg = tiny_cfg()
-    cfg = cfg.model_copy(update={"train": cfg.train.model_copy(update={"mode": "v"})})
-    ckpt = train(cfg, small_dataset, tmp_path / "run", max_steps=1, progress=False)
-    settings = RefinerConfig(width=4, points=8, rsu_tile_m=0.5)
-    with pytest.raises(ValueError, match="--rsu-tile: .*vehicle-only"):
-        refine_checkpoint(ckpt, [small_dataset], tmp_path / "x.pt", "t", settings, 1, 1, progress=False)
-    assert not (tmp_path / "x.pt").exists()

@@ -7,10 +7,9 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from torchvision.ops import sigmoid_focal_loss
 
 from shared.map_elements import CLASSES, MapClass, permutations
-from shared.model.losses import SetCriterion, edge_vectors, quality_focal_loss
+from shared.model.losses import SetCriterion, edge_vectors
 from shared.model.matcher import HungarianMatcher, gt_permutations, point_cost
 
 NV = 6
@@ -247,43 +246,6 @@ def test_cls_loss_lower_for_correct_class():
     loss_right = criterion({"pred_logits": right, "pred_points": points}, [target])["loss_cls"]
     loss_wrong = criterion({"pred_logits": wrong, "pred_points": points}, [target])["loss_cls"]
     assert loss_right < loss_wrong
-
-
-def test_quality_focal_loss_is_torchvision_focal_for_hard_targets_and_least_at_the_target():
-    gen = torch.Generator().manual_seed(3)
-    logits = torch.randn(2, 7, 3, generator=gen) * 3
-    hard = (torch.rand(2, 7, 3, generator=gen) > 0.7).float()
-    expected = sigmoid_focal_loss(logits, hard, 0.25, 2.0, reduction="sum")
-    torch.testing.assert_close(quality_focal_loss(logits, hard, 0.25, 2.0), expected)
-    # for a soft target y the loss over p has its minimum at p = y
-    p = torch.linspace(0.01, 0.99, 99)
-    y = torch.tensor([0.3])
-    losses = torch.stack([quality_focal_loss(torch.logit(q)[None], y, 0.25, 2.0) for q in p])
-    assert p[losses.argmin()].item() == pytest.approx(0.3, abs=0.011)
-
-
-def test_quality_targets_rank_the_better_placed_match_higher():
-    # two GT dividers, each matched by one query; query 1 sits 1.5 m off its GT, query 0 on it
-    target = make_target([MapClass.DIVIDER.index, MapClass.DIVIDER.index], seed=4)
-    outputs = perfect_outputs(target, [0, 1], n_queries=4)
-    outputs["pred_points"][0, 1] += torch.tensor([1.5 / 60.0, 0.0])
-    logits = outputs["pred_logits"].clone().requires_grad_(True)
-    quality = SetCriterion(quality_m=1.0, extent_m=(60.0, 30.0))
-    np.testing.assert_allclose(
-        quality.match_quality(outputs["pred_points"][0, :2], target["points"]).numpy(),
-        [1.0, np.exp(-1.5)],
-        rtol=1e-5,
-    )
-    loss = quality({"pred_logits": logits, "pred_points": outputs["pred_points"]}, [target])["loss_cls"]
-    (grad,) = torch.autograd.grad(loss, logits)
-    divider = MapClass.DIVIDER.index
-    # both start equally confident (logit 8): the misplaced one is pushed down, the exact one is not
-    assert grad[0, 1, divider] > 0.1 > abs(grad[0, 0, divider].item())
-    # quality 0 (off) keeps the one-hot targets: the same loss as the default criterion
-    plain = {"pred_logits": outputs["pred_logits"], "pred_points": outputs["pred_points"]}
-    torch.testing.assert_close(
-        SetCriterion(quality_m=0.0)(plain, [target])["loss_cls"], SetCriterion()(plain, [target])["loss_cls"]
-    )
 
 
 def test_edge_vectors_closing_edge_only_for_closed():

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared.checkpoint import save_atomic
 from shared.io import write_json_atomic
 from shared.map_elements import MapClass, MapElement, resample
 from shared.metrics.chamfer_ap import (
@@ -28,7 +29,6 @@ from shared.metrics.score import (
     vector_json,
     write_metrics,
 )
-from shared.training.checkpoint import save_atomic
 from shared.training.evaluate import frames_json
 
 DIV, PED, STOP = MapClass.DIVIDER, MapClass.PED_CROSSING, MapClass.STOP_LINE

@@ -11,10 +11,11 @@ from shared.geometry.bev import warp_grid
 from shared.geometry.pose import camera_from_body_mount
 from shared.model.backbone import Backbone
 from shared.model.bev_encoder import BevEncoder
-from shared.model.config import load_model_config
+from shared.model.config import network_preset
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.projection import project_points
-from shared.model.v2i_hd import build_model
+from shared.model.v2i_hd import build_network
+from shared.training.config import TrainConfig, load_run_config
 from shared.training.train import build_optimizer
 
 SMALL = {
@@ -27,7 +28,7 @@ SMALL = {
 
 
 def small_cfg(**extra: object):
-    return load_model_config("tiny", overrides={**SMALL, **extra})
+    return network_preset("tiny", {**SMALL, **extra})
 
 
 def inputs(b: int = 2, n: int = 3):
@@ -54,7 +55,7 @@ def inputs(b: int = 2, n: int = 3):
 @pytest.mark.parametrize("attn", ["decoupled", "vanilla"])
 def test_forward_shapes_and_gradients(kind: str, attn: str) -> None:
     cfg = small_cfg(view_transform={"kind": kind}, decoder={**SMALL["decoder"], "self_attn": attn})
-    model = build_model(cfg)
+    model = build_network(cfg)
     x = inputs()
     message = model.encode_rsu(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"])
     assert message.shape == (2, cfg.bottleneck_channels + 1, 20, 20)
@@ -70,7 +71,7 @@ def test_forward_shapes_and_gradients(kind: str, attn: str) -> None:
 
 def test_rsu_cameras_may_run_at_their_own_input_size() -> None:
     cfg = small_cfg(view_transform={"kind": "ipm"}, rsu_image_size=(128, 192))
-    model = build_model(cfg)
+    model = build_network(cfg)
     assert model.rsu_view.image_size == (128, 192) and model.ego_view.image_size == (64, 96)
     x = inputs()
     big = torch.nn.functional.interpolate(x["rsu_images"].flatten(0, 1), size=(128, 192)).unflatten(0, (2, 3))
@@ -84,7 +85,7 @@ def test_rsu_cameras_may_run_at_their_own_input_size() -> None:
 
 @pytest.mark.parametrize("kind", ["gkt", "ipm", "lss"])
 def test_padding_cameras_skip_the_backbone_and_change_nothing(kind: str) -> None:
-    model = build_model(small_cfg(view_transform={"kind": kind}, ground_detail={"width": 8})).eval()
+    model = build_network(small_cfg(view_transform={"kind": kind}, ground_detail={"width": 8})).eval()
     x = inputs()  # item 0 has 3 cameras, item 1 one camera and two padding ones
     seen: list[int] = []
     model.backbone.register_forward_hook(lambda _m, args, _out: seen.append(args[0].shape[0]))
@@ -111,7 +112,7 @@ def test_rsu_view_samples_the_same_ground_point_at_either_input_size() -> None:
     small_cfg_, big_cfg = (
         small_cfg(view_transform={"kind": "ipm"}, rsu_image_size=s) for s in (None, (128, 192))
     )
-    small_view, big_view = build_model(small_cfg_).rsu_view, build_model(big_cfg).rsu_view
+    small_view, big_view = build_network(small_cfg_).rsu_view, build_network(big_cfg).rsu_view
     x = inputs(b=1, n=1)
     k, pose, mask = x["rsu_intrinsics"], x["rsu_cam_from_grid"], torch.ones(1, 1, dtype=torch.bool)
     k2 = k.clone()
@@ -133,7 +134,7 @@ def test_rsu_view_samples_the_same_ground_point_at_either_input_size() -> None:
 def test_absent_rsu_equals_vehicle_only() -> None:
     """The same model serves both: a message marked absent changes nothing."""
     torch.manual_seed(0)
-    model = build_model(small_cfg()).eval()
+    model = build_network(small_cfg()).eval()
     x = inputs()
     with torch.no_grad():
         alone = model(x["front"], x["front_intrinsics"], x["cam_from_ego"])
@@ -154,10 +155,10 @@ def test_absent_rsu_equals_vehicle_only() -> None:
 
 
 def test_outputs_carry_what_the_class_head_reads_and_the_fused_bev() -> None:
-    """The rescorer's network features (shared/model/rescorer.py) are the real tensors: each
+    """The rescorer's network features (shared/pipeline/rescorer.py) are the real tensors: each
     layer's instance_features are what its class head scores, and bev is what the line head reads."""
     torch.manual_seed(0)
-    model = build_model(small_cfg()).eval()
+    model = build_network(small_cfg()).eval()
     x = inputs()
     with torch.no_grad():
         out = model(x["front"], x["front_intrinsics"], x["cam_from_ego"])
@@ -259,7 +260,7 @@ def test_backbone_stride_follows_its_finest_stage(stages: tuple[str, ...], strid
     )
     with pytest.raises(ValueError, match="consecutive"):
         Backbone(stages=("layer1", "layer3"))
-    model = build_model(small_cfg(backbone={"channels": 32, "stages": stages}))
+    model = build_network(small_cfg(backbone={"channels": 32, "stages": stages}))
     out = model(**{k: v for k, v in inputs().items() if not k.startswith("rsu") and k != "grid_from_ego"})
     assert out[-1]["pred_points"].shape == (2, 6, 5, 2)
 
@@ -276,13 +277,13 @@ def test_bev_encoder_keeps_the_grid_and_widens_the_context() -> None:
     with pytest.raises(ValueError, match="bev_encoder.blocks"):
         BevEncoder(8, blocks=0)
     # configs written before the encoder existed (blocks 0) build the network they were trained with
-    assert isinstance(build_model(small_cfg(bev_encoder={"blocks": 0})).bev_encoder, torch.nn.Identity)
+    assert isinstance(build_network(small_cfg(bev_encoder={"blocks": 0})).bev_encoder, torch.nn.Identity)
 
 
 def live_model(**extra: object) -> tuple:
     """(model in eval mode with point heads that depend on the BEV, x, vehicle args, RSU args)."""
     torch.manual_seed(0)
-    model = build_model(small_cfg(**extra)).eval()
+    model = build_network(small_cfg(**extra)).eval()
     for head in model.decoder.reg_heads:  # zero at init: the points would not depend on the BEV yet
         torch.nn.init.normal_(head[-1].weight, std=0.1)
     x = inputs()
@@ -323,7 +324,8 @@ def test_channels_last_weights_compute_what_contiguous_ones_do(kind: str) -> Non
 
 def test_paper_presets_are_the_papers_network_at_maptrs_widths() -> None:
     for preset, resnet in (("paper-r18", "resnet18"), ("paper-r50", "resnet50")):
-        cfg = load_model_config(preset)
+        run = load_run_config(preset)
+        cfg = run.network
         assert (cfg.backbone.name, cfg.backbone.channels, cfg.image_size) == (resnet, 256, (1080, 1920))
         d = cfg.decoder
         assert (d.instances, d.points, d.layers, d.heads, d.ffn, d.self_attn) == (
@@ -334,7 +336,7 @@ def test_paper_presets_are_the_papers_network_at_maptrs_widths() -> None:
             512,
             "decoupled",
         )
-        t = cfg.train
+        t = run.train
         assert (t.lr, t.backbone_lr_mult, t.weight_decay, t.milestones, t.gamma) == (
             2e-4,
             0.1,
@@ -345,15 +347,15 @@ def test_paper_presets_are_the_papers_network_at_maptrs_widths() -> None:
 
 
 def test_only_the_resnet_learns_at_the_backbone_rate() -> None:
-    model = build_model(small_cfg())
-    optimizer, _ = build_optimizer(model, model.cfg, total_steps=10)
+    model = build_network(small_cfg())
+    optimizer, _ = build_optimizer(model, TrainConfig(), total_steps=10)
     slow = {id(p) for p in optimizer.param_groups[1]["params"]}
     assert slow == {id(p) for p in model.backbone.body.parameters()}
     assert not slow & {id(p) for p in [*model.backbone.fpn.parameters(), *model.backbone.mix.parameters()]}
 
 
 def test_an_absent_rsu_does_not_enter_the_decompressors_batch_statistics() -> None:
-    model = build_model(small_cfg()).train()
+    model = build_network(small_cfg()).train()
     features = torch.randn(4, model.cfg.bottleneck_channels, 20, 20)
     features[1:] = 0.0  # three items whose link dropped
     alone = model.decompress(features[:1], torch.tensor([True]))

@@ -1,17 +1,22 @@
-"""Network outputs -> scored vector maps (predict.py), and map elements -> the raster targets
+"""Network outputs -> scored vector maps (scores.py), and map elements -> the raster targets
 the line heads and the RSU confidence learn (inputs.py)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from shared.checkpoint import CheckpointError, load_pipeline
 from shared.geometry import BevGrid, Pose
 from shared.map_elements import MapClass, MapElement
-from shared.model.config import load_model_config
 from shared.model.inputs import rasterize, relevance_mask, rsu_line_masks
-from shared.model.predict import line_scores, line_support, top_elements
+from shared.pipeline.config import PipelineConfig
+from shared.pipeline.scores import line_scores, line_support, top_elements
+from shared.training.train import train
+from tests.test_training import tiny_cfg
 
 
 def test_top_elements_in_metres() -> None:
@@ -54,11 +59,16 @@ def test_line_support_reads_the_bev_line_head_where_the_element_lies() -> None:
     assert plain[0][1] == plain[1][1]  # without the evidence the two tie
 
 
-def test_seg_rescore_needs_a_trained_line_head() -> None:
-    with pytest.raises(ValueError, match="decoder.seg_rescore > 0 reads the BEV line head"):
-        load_model_config("tiny", overrides={"loss": {"seg": 0.0}})
-    off = load_model_config("tiny", overrides={"loss": {"seg": 0.0}, "decoder": {"seg_rescore": 0.0}})
-    assert off.decoder.seg_rescore == 0.0
+def test_line_evidence_needs_a_trained_line_head(small_dataset: Path, tmp_path: Path) -> None:
+    untrained = train(
+        tiny_cfg(loss={"seg": 0.0}), small_dataset, tmp_path / "run", max_steps=1, progress=False
+    )
+    pipeline, _ = load_pipeline(untrained)  # a network without fitted heads: its class scores
+    assert pipeline.cfg.scores == "class"
+    with pytest.raises(
+        CheckpointError, match="line_evidence read the BEV line head, which this network never"
+    ):
+        load_pipeline(untrained, PipelineConfig(scores="line_evidence"))
 
 
 def test_rasterized_lines_land_on_their_cells() -> None:

@@ -6,15 +6,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
-from benchmarks.bench_refine_top_k import top_k_scores
-from shared.cli import main
 from shared.map_elements import MapClass, MapElement
-from shared.model.config import RefinerConfig
 from shared.model.projection import project_points
-from shared.model.refiner import (
+from shared.pipeline.strip_refiner import (
     StripRefiner,
     element_normals,
     filled_shifts,
@@ -22,12 +18,7 @@ from shared.model.refiner import (
     sample_strips,
     strip_points,
 )
-from shared.training.average import average_checkpoints
-from shared.training.checkpoint import load_model, read
-from shared.training.evaluate import run_evaluation
-from shared.training.refine import StripExamples, fit, mean_error, normal_offsets, refine_checkpoint
-from shared.training.train import train
-from tests.test_training import tiny_cfg
+from shared.training.fit_strip_refiner import StripExamples, fit, mean_error, normal_offsets
 
 # a camera 1.5 m over the ego origin looking along x (OpenCV optical frame: x right, y down)
 ROTATION = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -89,14 +80,15 @@ def test_unsure_points_follow_their_sure_neighbours() -> None:
     )
     torch.testing.assert_close(filled[1], shift[1])  # one sure point is not enough to follow
     # only the classes named follow; the others keep the network's placement where unsure
-    refiner = StripRefiner(4, 6, 1.0, 0.1, fill_unsure=(MapClass.DIVIDER,))
+    refiner = StripRefiner(4, 6, 1.0, 0.1)
     logits = torch.full((2, 6, 21), -20.0)
     logits[:, :, -1] = 20.0  # the marking 1 m to the left ...
     logits[:, 2:] = 0.0  # ... at the first two points; the rest flat (peak 1/21), unsure
     seen = torch.ones(2, 6, dtype=torch.bool)
-    got = refiner.shifts(logits, seen, torch.tensor([MapClass.DIVIDER.index, MapClass.STOP_LINE.index]))
+    classes = torch.tensor([MapClass.DIVIDER.index, MapClass.STOP_LINE.index])
+    got = refiner.shifts(logits, seen, classes, fill_unsure=(MapClass.DIVIDER,))
     torch.testing.assert_close(got, torch.tensor([[1.0] * 6, [1.0, 1.0, 0, 0, 0, 0]]))
-    torch.testing.assert_close(refiner.shifts(logits, seen), got[[1, 1]])  # no classes: none follows
+    torch.testing.assert_close(refiner.shifts(logits, seen, classes), got[[1, 1]])  # none named: none follows
 
 
 def test_each_pass_reads_the_strips_again_where_the_last_one_put_the_points() -> None:
@@ -104,17 +96,15 @@ def test_each_pass_reads_the_strips_again_where_the_last_one_put_the_points() ->
     once = StripRefiner(4, 6, 0.8, 0.1).eval()
     with torch.no_grad():
         once.head.weight.mul_(300.0)  # peaked strips: every seen point moves
-    twice = StripRefiner(4, 6, 0.8, 0.1, passes=2).eval()
-    twice.load_state_dict(once.state_dict())
     line = MapElement(MapClass.DIVIDER, np.array([[5.0, 1.0], [15.0, 1.5]]))
     image = torch.rand(3, 64, 128)
     first, _ = once.place([line], image, INTRINSICS, CAM_FROM_EGO)
     again, cues = once.place(first, image, INTRINSICS, CAM_FROM_EGO)
-    got, got_cues = twice.place([line], image, INTRINSICS, CAM_FROM_EGO)
+    got, got_cues = once.place([line], image, INTRINSICS, CAM_FROM_EGO, passes=2)
     assert not np.allclose(again[0].points, first[0].points)  # the second pass moved them on
     np.testing.assert_allclose(got[0].points, again[0].points, atol=1e-6)
     torch.testing.assert_close(got_cues, cues)  # the last pass's cues
-    assert twice.place([], image, INTRINSICS, CAM_FROM_EGO)[0] == []
+    assert once.place([], image, INTRINSICS, CAM_FROM_EGO, passes=2)[0] == []
 
 
 def test_normal_offsets_measure_across_and_refuse_points_past_the_end() -> None:
@@ -153,72 +143,3 @@ def test_fit_learns_where_the_marking_lies() -> None:
 
 def vectors(out_dir: Path) -> list:
     return json.loads((out_dir / "predictions.json").read_text())["frames"]
-
-
-def test_refine_writes_a_checkpoint_that_places_with_it(small_dataset: Path, tmp_path: Path) -> None:
-    ckpt = train(tiny_cfg(), small_dataset, tmp_path / "run", max_steps=2, progress=False)
-    out = tmp_path / "refined.pt"
-    settings = RefinerConfig(width=4, points=8)
-    # a network two steps old places nothing near the GT: every element counts as an example
-    fitted = refine_checkpoint(
-        ckpt, [small_dataset], out, "test", settings, steps=5, stride=1, match_m=1e3, progress=False
-    )
-    assert fitted["modes"] == ["vi", "v"] and fitted["elements"] > 0
-    model, meta = load_model(out)
-    assert model.refiner is not None and model.cfg.refiner == settings and meta["refiner"]["steps"] == 5
-    original, _ = load_model(ckpt)
-    for key, value in original.state_dict().items():  # the network itself is unchanged
-        torch.testing.assert_close(model.state_dict()[key], value, msg=key)
-    refined = run_evaluation(out, small_dataset, "vi", tmp_path / "refined", pictures=0, progress=False)
-    plain = run_evaluation(
-        out, small_dataset, "vi", tmp_path / "plain", pictures=0, progress=False, refine=False
-    )
-    run_evaluation(ckpt, small_dataset, "vi", tmp_path / "before", pictures=0, progress=False)
-    assert refined["refined"] and not json.loads((tmp_path / "plain" / "metrics.json").read_text())["refined"]
-    assert vectors(tmp_path / "plain") == vectors(tmp_path / "before")  # --no-refine: as decoded
-    first = vectors(tmp_path / "refined")[0]["vectors"][0]
-    assert len(first["pts"]) == settings.points and first != vectors(tmp_path / "before")[0]["vectors"][0]
-    # only each frame's best k are moved; the rest stay as decoded, and every score stays
-    one = run_evaluation(
-        out, small_dataset, "vi", tmp_path / "one", pictures=0, progress=False, refine_top_k=1
-    )
-    assert one["refine_top_k"] == 1 and refined["refine_top_k"] == settings.top_k
-    for moved, decoded in zip(vectors(tmp_path / "one"), vectors(tmp_path / "before"), strict=True):
-        assert moved["vectors"][1:] == decoded["vectors"][1:]
-        assert len(moved["vectors"][0]["pts"]) == settings.points
-        assert [v["score"] for v in moved["vectors"]] == [v["score"] for v in decoded["vectors"]]
-    # bench_refine_top_k scores the same placements from one network pass
-    scores = top_k_scores(out, small_dataset, "vi", [1, 0])
-    assert scores == {k: round(m["mAP"], 2) for k, m in (("none", plain), ("1", one), ("0", refined))}
-    # a fine-tune or an average starts from the network, not from its fitted refiner
-    again = train(tiny_cfg(), small_dataset, tmp_path / "again", max_steps=1, init=out, progress=False)
-    assert load_model(again)[0].refiner is None
-    soup = average_checkpoints([out, ckpt], tmp_path / "soup.pt", "test")
-    assert load_model(soup)[0].refiner is None and not any(
-        k.startswith("refiner.") for k in read(soup)["model"]
-    )
-    with pytest.raises(ValueError, match="nothing to fit"):  # nothing within 1 mm
-        refine_checkpoint(
-            ckpt, [small_dataset], tmp_path / "x.pt", "t", settings, 1, 1, match_m=1e-3, progress=False
-        )
-
-
-def test_training_refuses_a_refiner_in_its_config(small_dataset: Path, tmp_path: Path) -> None:
-    cfg = tiny_cfg().model_copy(update={"refiner": RefinerConfig(width=4)})
-    with pytest.raises(ValueError, match="fitted after training"):
-        train(cfg, small_dataset, tmp_path / "run", max_steps=1, progress=False)
-
-
-def test_cli_refine_reports_bad_input_in_one_line(
-    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    args = ["refine", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(small_dataset)]
-    assert main([*args, "--out", str(tmp_path / "o.pt")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "missing.pt" in err and "\n" not in err
-    assert main([*args, "--out", str(tmp_path / "o.pt"), "--reach", "-1"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "--reach" in err and "\n" not in err
-    assert main([*args, "--out", str(tmp_path / "o.pt"), "--top-k", "-1"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "--top-k" in err and "\n" not in err

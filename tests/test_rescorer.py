@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-from shared.cli import main
 from shared.geometry import BevGrid
 from shared.map_elements import CLASSES, MapClass, MapElement
-from shared.model.config import RescorerConfig
-from shared.model.rescorer import (
+from shared.pipeline.rescorer import (
     NUM_FEATURES,
     duplicate_cues,
     num_features,
@@ -21,12 +16,7 @@ from shared.model.rescorer import (
     pair_parts,
     shifted_support,
 )
-from shared.training.average import average_checkpoints
-from shared.training.checkpoint import load_model, read
-from shared.training.evaluate import run_evaluation
-from shared.training.rescore import PairRows, fit, greedy_labels, rescore_checkpoint
-from shared.training.train import train
-from tests.test_training import tiny_cfg
+from shared.training.fit_rescorer import PairRows, fit, greedy_labels
 
 GRID = BevGrid(front=30, rear=30, left=15, right=15, resolution=0.5)  # 120 x 60 cells
 
@@ -137,108 +127,3 @@ def test_pair_rows_hold_each_instance_once_and_give_the_dense_rows() -> None:
     assert torch.equal(rows[picked], flat[picked])
     mean, std = rows.moments()
     assert torch.allclose(mean, flat.mean(0), atol=1e-5) and torch.allclose(std, flat.std(0), atol=1e-4)
-
-
-def prediction_scores(out_dir: Path) -> list[list[float]]:
-    frames = json.loads((out_dir / "predictions.json").read_text())["frames"]
-    return [[v["score"] for v in f["vectors"]] for f in frames]
-
-
-def test_rescore_writes_a_checkpoint_that_scores_with_it(small_dataset: Path, tmp_path: Path) -> None:
-    ckpt = train(tiny_cfg(), small_dataset, tmp_path / "run", max_steps=2, progress=False)
-    out = tmp_path / "rescored.pt"
-    fitted = rescore_checkpoint(
-        ckpt, [small_dataset], out, "test", hidden=8, steps=20, stride=1, progress=False
-    )
-    assert fitted["modes"] == ["vi", "v"] and fitted["pairs"] > 0  # a vi-dropout network: both inputs
-    model, meta = load_model(out)
-    assert model.rescorer is not None and model.cfg.rescorer.hidden == 8 and meta["rescorer"]["steps"] == 20
-    assert model.cfg.rescorer.network_features and meta["rescorer"]["network_features"]
-    assert model.rescorer.mean.shape == (num_features(model.cfg.backbone.channels, True),)
-    original, _ = load_model(ckpt)
-    for key, value in original.state_dict().items():  # the network itself is unchanged
-        torch.testing.assert_close(model.state_dict()[key], value, msg=key)
-    metrics = run_evaluation(out, small_dataset, "vi", tmp_path / "eval", pictures=0, progress=False)
-    assert metrics["scores"] == "rescorer" and metrics["seg_rescore"] is None
-    plain = run_evaluation(
-        out, small_dataset, "vi", tmp_path / "plain", pictures=0, progress=False, seg_rescore=0.5
-    )
-    run_evaluation(ckpt, small_dataset, "vi", tmp_path / "before", pictures=0, progress=False)
-    assert plain["scores"] == "line evidence ** 0.5"
-    scores = {d: prediction_scores(tmp_path / d) for d in ("eval", "plain", "before")}
-    assert scores["plain"] == scores["before"]  # --seg-rescore: the network's own scores, exactly
-    assert scores["eval"] != scores["before"]  # by default the rescorer's
-    # a fine-tune or an average starts from the network, not from its fitted rescorer
-    again = train(tiny_cfg(), small_dataset, tmp_path / "again", max_steps=1, init=out, progress=False)
-    assert load_model(again)[0].rescorer is None
-    last = tmp_path / "run" / "last.pt"  # resumable state: never overwritten by the shipped form
-    with pytest.raises(ValueError, match="training checkpoint"):
-        rescore_checkpoint(last, [small_dataset], last, "test", hidden=8, steps=1, progress=False)
-    cues = tmp_path / "cues.pt"  # the stage-15 form: the 28 cues alone, and it still scores
-    rescore_checkpoint(
-        ckpt, [small_dataset], cues, "test", hidden=8, steps=1, network_features=False, progress=False
-    )
-    payload = read(cues)  # as stage 15 wrote it: a config without the network_features key
-    del payload["config"]["rescorer"]["network_features"]
-    torch.save(payload, cues)
-    assert load_model(cues)[0].rescorer.mean.shape == (NUM_FEATURES,)
-    run_evaluation(cues, small_dataset, "vi", tmp_path / "cues", pictures=0, progress=False)
-    soup = average_checkpoints([out, ckpt], tmp_path / "soup.pt", "test")
-    assert load_model(soup)[0].rescorer is None and not any(
-        k.startswith("rescorer.") for k in read(soup)["model"]
-    )
-
-
-def test_training_refuses_a_rescorer_in_its_config(small_dataset: Path, tmp_path: Path) -> None:
-    cfg = tiny_cfg().model_copy(update={"rescorer": RescorerConfig(hidden=8)})
-    with pytest.raises(ValueError, match="fitted after training"):
-        train(cfg, small_dataset, tmp_path / "run", max_steps=1, progress=False)
-
-
-def test_cli_rescore_reports_bad_input_in_one_line(
-    small_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    missing = tmp_path / "missing.pt"
-    assert (
-        main(
-            [
-                "rescore",
-                "--checkpoint",
-                str(missing),
-                "--data",
-                str(small_dataset),
-                "--out",
-                str(tmp_path / "o.pt"),
-            ]
-        )
-        == 2
-    )
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "missing.pt" in err and "\n" not in err
-    ckpt = train(tiny_cfg(), small_dataset, tmp_path / "run", max_steps=1, progress=False)
-    args = [
-        "rescore",
-        "--checkpoint",
-        str(ckpt),
-        "--data",
-        str(small_dataset),
-        "--out",
-        str(tmp_path / "o.pt"),
-    ]
-    assert main([*args, "--steps", "0"]) == 2
-    assert "steps" in capsys.readouterr().err
-    assert main([*args[:4], str(tmp_path / "nowhere"), *args[5:]]) == 2
-    assert "nowhere" in capsys.readouterr().err and not (tmp_path / "o.pt").exists()
-    not_a_dataset = tmp_path / "empty"
-    not_a_dataset.mkdir()  # a second folder that is no dataset: refused before any forward pass
-    assert main([*args[:5], str(not_a_dataset), *args[5:]]) == 2
-    assert "empty" in capsys.readouterr().err and not (tmp_path / "o.pt").exists()
-    assert main([*args, "--device", "bogus"]) == 2
-    assert capsys.readouterr().err.strip() == "error: --device 'bogus': expected cpu, cuda or cuda:N"
-    misfit = tmp_path / "misfit.pt"  # weights that do not fit the file's own config
-    payload = read(ckpt)
-    payload["config"]["decoder"]["layers"] += 1
-    torch.save(payload, misfit)
-    assert main([*args[:2], str(misfit), *args[3:]]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith(f"error: {misfit}: weights do not fit") and "\n" not in err

@@ -58,15 +58,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
         timeout_s=120,
         # 5g: no loss, 23.5 ms latency + jitter, so the emulated link's receiving end holds
         # every message the loopback hop delivers early
-        # averaging its last 3 messages: the RSU process runs shared/rsu_average.py as evaluate does
-        rsus=[
-            RsuSpec(
-                sequence=SEQUENCE,
-                link="5g",
-                codec=CodecSpec(quant="fp16", compression="zstd"),
-                average_frames=3,
-            )
-        ],
+        rsus=[RsuSpec(sequence=SEQUENCE, link="5g", codec=CodecSpec(quant="fp16", compression="zstd"))],
         vehicles=[
             # sync, with time to wait: the first frame too must find the RSU alive and wait for it
             VehicleSpec(sequence=SEQUENCE, sync="sync", deadline_ms=2000),
@@ -78,13 +70,13 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     vi, v = summary["vehicles"]
     assert vi["frames"] == v["frames"] == 12
     rsu = summary["rsus"][0]
-    assert rsu["average_frames"] == 3 and rsu["published"] >= 8
+    assert rsu["published"] >= 8
     # every frame handed to the link was published by the time the drive ended
     assert rsu["scheduled"] == rsu["published"] and rsu["publish_errors"] == rsu["unsent"] == 0
     said = f"{rsu['published']} of 12 frames published ({rsu['lost_on_link']} lost on the link"
     assert said in (tmp_path / "rsu0.log").read_text()  # the RSU's own last word
     assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0
-    # the shipped refiner reads the RSU's ground tile: one a second went through the same link,
+    # the shipped refiners read the RSU's ground tile: one a second went through the same link,
     # and every frame after the first tile's arrival read it; the vehicle-only run reads none
     assert rsu["tiles_published"] >= 1 and rsu["tiles_scheduled"] == rsu["tiles_published"]
     assert rsu["tile_bytes"]["p50"] > 5000 and rsu["tiles_unrendered"] == rsu["tiles_publish_errors"] == 0
@@ -129,7 +121,7 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
         time.sleep(1.0)
         rsu = subprocess.Popen(cli("rsu", *common), stdout=subprocess.DEVNULL)
         vehicle = subprocess.Popen(
-            # with the map memory on: a real process carries earlier maps across the RSU's loss
+            # the full profile, with the map memory: a real process carries earlier maps across the RSU's loss
             cli(
                 "vehicle",
                 *common,
@@ -137,8 +129,8 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
                 "async",
                 "--staleness-ms",
                 "600",
-                "--memory",
-                "0.8",
+                "--profile",
+                "full",
                 "--out",
                 tmp_path,
             ),
@@ -166,7 +158,7 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
     assert late and all(f["rsu"] is None for f in late)
     assert all(len(f["vectors"]) > 0 for f in got)
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["memory"]["decay"] == 0.8 and report["scores"] == "rescorer"  # the shipped file's
+    assert report["profile"] == "full" and report["pipeline"]["memory"]["decay"] == 0.8  # the shipped file's
 
 
 def client_of(endpoint: str, wait_s: float = 30.0) -> zenoh.Session:

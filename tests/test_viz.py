@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from shared.data.loader import V2IDataset
+from shared.data.viz import PANEL_WIDTH, sample_figure
 from shared.map_elements import MapElement
-from shared.viz import PANEL_WIDTH, sample_figure
 
 
 def shifted(e: MapElement, dy: float) -> MapElement:

@@ -13,6 +13,7 @@ import zstandard
 
 from shared.geometry import BevGrid, Pose
 from shared.wire import (
+    DEFAULT_CODEC,
     DROPPED_LOGIT,
     Auth,
     BevHeader,
@@ -28,7 +29,7 @@ from shared.wire import (
     encode_message,
     encode_tensor,
 )
-from shared.wire.codec import keep_mask
+from shared.wire.codec import delta_decode, delta_encode, keep_mask
 
 REASONS = {"not_msgpack", "bad_version", "bad_type", "bad_header", "too_large", "bad_payload"}
 GRID = BevGrid(45.0, 45.0, 45.0, 45.0, 1.5)  # (60, 60) cells
@@ -312,11 +313,43 @@ def test_malformed_payloads() -> None:
     with pytest.raises(WireError) as caught:
         decode_tensor(dense, crafted, x.shape)
     assert "\n" not in caught.value.message and len(caught.value.message) < 300
-    for spec in ({"quant": "fp8"}, {"quant": "fp16", "extra": 1}, {"compression": "zstd", "level": 99}, [1]):
+    full = CodecSpec().model_dump()
+    for spec in (
+        {**full, "quant": "fp8"},
+        {**full, "extra": 1},
+        {**full, "compression": "zstd", "level": 99},
+        [1],
+    ):
         assert reason_of(decode_tensor, dense, spec, x.shape) == "bad_payload"
     for shape in ((17, 60), (0, 60, 60), (17.0, 60, 60), (True, 60, 60), (4096, 4096, 4096), "abc"):
         assert reason_of(decode_tensor, dense, spec_dict, shape) == "bad_payload"
     assert reason_of(decode_tensor, "text", spec_dict, x.shape) == "bad_payload"
+
+
+def test_deltas_are_lossless_and_make_smooth_features_smaller() -> None:
+    rng = np.random.default_rng(0)
+    q = rng.integers(-128, 128, size=(3, 5, 7), dtype=np.int8)  # every value, wrapping included
+    np.testing.assert_array_equal(delta_decode(delta_encode(q)), q)
+    d = delta_encode(np.full((1, 2, 3), 5, np.int8))
+    np.testing.assert_array_equal(d, [[[5, 0, 0], [0, 0, 0]]])  # a flat field: one value, then zeros
+    x = smooth_features()
+    plain, _ = encode_tensor(x, CodecSpec(quant="int8", compression="zstd", level=6))
+    data, spec = encode_tensor(x, DEFAULT_CODEC)
+    assert spec["delta"] == "rows+cols" and len(data) < 0.9 * len(plain)
+    int8 = CodecSpec(quant="int8", compression="none")  # the same int8 values, decoded exactly
+    np.testing.assert_array_equal(
+        decode_tensor(data, spec, x.shape), decode_tensor(*encode_tensor(x, int8), x.shape)
+    )
+    with pytest.raises(ValueError, match="delta rows\\+cols applies to a dense int8 tensor"):
+        CodecSpec(quant="fp16", delta="rows+cols")
+    with pytest.raises(ValueError, match="dense int8"):
+        CodecSpec(quant="int8", sparse_threshold=0.5, delta="rows+cols")
+    # a header that leaves a stage out is refused, not filled in with a default
+    partial = {k: v for k, v in spec.items() if k != "delta"}
+    with pytest.raises(WireError, match="codec field 'delta': missing") as caught:
+        decode_tensor(data, partial, x.shape)
+    assert caught.value.reason == "bad_payload"
+    assert reason_of(decode_tensor, data, {}, x.shape) == "bad_payload"
 
 
 def test_corrupt_and_bomb_frames() -> None:

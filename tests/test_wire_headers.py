@@ -26,7 +26,7 @@ def test_the_protocols_worked_example_sizes() -> None:
     """docs/PROTOCOL.md section 8 quotes these bytes; a header field added or renamed moves them.
     (The zstd payload sizes it quotes depend on the zstd build, so only the framing is held.)"""
     x = smooth_features(seed=0)
-    for threshold, header_bytes, body_bytes, framing in ((None, 403, 122_400, 55), (0.5, 411, 12_690, 53)):
+    for threshold, header_bytes, body_bytes, framing in ((None, 414, 122_400, 55), (0.5, 422, 12_690, 53)):
         body, _ = encode_tensor(x, CodecSpec(quant="fp16", compression="none", sparse_threshold=threshold))
         data, spec = encode_tensor(
             x, CodecSpec(quant="fp16", compression="zstd", level=3, sparse_threshold=threshold)

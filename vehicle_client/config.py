@@ -7,9 +7,8 @@ from typing import Literal
 
 from pydantic import Field
 
-from shared.map_memory import MapMemoryConfig
+from shared.data.viz import SHOW_SCORE
 from shared.node import NodeConfig
-from shared.viz import SHOW_SCORE
 
 
 class VehicleConfig(NodeConfig):
@@ -25,11 +24,8 @@ class VehicleConfig(NodeConfig):
     )
     out: Path = Field(Path("vehicle_out"), description="frames.jsonl, map.geojson, report.json go here")
     report: Path | None = None
-    # the pictures' threshold: about as many elements a frame as the GT has (shared/viz.py says why)
+    # the pictures' threshold: about as many elements a frame as the GT has (shared/data/viz.py says why)
     show_score: float = Field(SHOW_SCORE, ge=0, le=1, description="GeoJSON keeps elements above this score")
     tile_max_age_s: float = Field(
         10.0, gt=0, le=3600, description="RSU ground tiles older than this are not read (markings are static)"
-    )
-    memory: MapMemoryConfig | None = Field(
-        None, description="carry the drive's earlier predictions into later frames (shared/map_memory.py)"
     )

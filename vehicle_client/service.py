@@ -17,17 +17,17 @@ import torch
 import uvloop
 import zenoh
 
+from shared.checkpoint import require_rsu_half
 from shared.data.format import DatasetError
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
-from shared.map_memory import MapMemory
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.report import build_report, format_report, rsu_warning
-from shared.model.ground_tile import TileView
 from shared.model.inputs import front_inputs
 from shared.node import load_node
-from shared.training.checkpoint import require_rsu_half
+from shared.pipeline.ground_tile import TileView
+from shared.pipeline.pipeline import DrivePosition, FrameInputs
 from shared.transport.bridge import LatestSlot, LivelinessWatcher, Received, subscribe_latest
 from shared.transport.keys import region_wildcard, rsu_of_key
 from shared.transport.link_arrival import ArrivalHold
@@ -38,14 +38,6 @@ from vehicle_client.outputs import MapWriter
 from vehicle_client.rsu_feed import RsuFeed, RsuFrame
 from vehicle_client.tile_feed import TileFeed
 
-
-def with_remembered(memory: MapMemory, sample: Sample, items: list) -> list:
-    """This frame's (element, score) pairs plus those the map memory carries into it."""
-    own = FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items]))
-    merged = memory.step(sample.ego_pose, own, sample.frame)
-    return list(zip(merged.elements, merged.scores.tolist(), strict=True))
-
-
 # how long a vehicle waits at its start for the liveliness tokens of RSUs already up
 LIVELINESS_HISTORY_S = 0.5
 
@@ -53,10 +45,10 @@ LIVELINESS_HISTORY_S = 0.5
 class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
-        self.ds, self.sequence, self.samples, self.model = load_node(cfg)
+        self.ds, self.sequence, self.samples, self.pipeline, ckpt = load_node(cfg)
+        self.network = self.pipeline.network
         if cfg.use_rsu:
-            require_rsu_half(self.model.cfg, cfg.checkpoint, "fuse RSU messages")
-        self.memory = MapMemory(cfg.memory, self.model.ego_grid) if cfg.memory is not None else None
+            require_rsu_half(ckpt, "fuse RSU messages")
         self.frames: list[dict] = []  # per-frame measurements for the report
         self.preds: list[FrameVectors] = []
         self.gts: list[FrameVectors] = []
@@ -65,11 +57,11 @@ class Vehicle:
 
     def encode_front(self, sample: Sample) -> tuple[torch.Tensor, dict, float]:
         """Front camera -> ego BEV (1, C, He, We), the camera's inputs (``front_inputs``, which the
-        refiner reads again) and the ms; runs in the worker thread."""
+        refiners read again) and the ms; runs in the worker thread."""
         start = time.perf_counter()
-        x = front_inputs(sample, self.ds.load_image(sample.front), self.model.cfg)
+        x = front_inputs(sample, self.ds.load_image(sample.front), self.network.cfg)
         with torch.no_grad():
-            ego = self.model.encode_ego(
+            ego = self.network.encode_ego(
                 x["front"][None], x["front_intrinsics"][None], x["cam_from_ego"][None]
             )
         return ego, x, (time.perf_counter() - start) * 1e3
@@ -77,23 +69,21 @@ class Vehicle:
     def decode(
         self, sample: Sample, ego: torch.Tensor, front: dict, rsu: RsuFrame | None, tile: TileView | None
     ) -> tuple[list, float]:
-        """Ego BEV (+ RSU message) -> fused BEV -> top-k map elements, placed by the network's
-        refiner if it has one (reading the RSU's ground tile too, if given), and the ms; worker
-        thread."""
+        """Ego BEV (+ RSU message) -> the frame's scored map (``MapPipeline.frame``: fusion, the
+        decoder and the profile's stages, which read the RSU's ground tile too, if given), and
+        the ms; worker thread."""
         start = time.perf_counter()
-        with torch.no_grad():
-            if rsu is None:
-                outputs = self.model.decode_map(ego)
-            else:
-                world_from_grid = rsu.header.world_from_grid.to_pose()
-                grid_from_ego = torch.from_numpy(
-                    (world_from_grid.inverse() @ sample.ego_pose).as_matrix()
-                ).float()
-                message = torch.from_numpy(rsu.tensor)[None]
-                outputs = self.model.decode_map(ego, message, grid_from_ego[None])
-            items = self.model.vector_maps(outputs, torch.tensor([rsu is not None]))
-            camera = (front[k][None] for k in ("front", "front_intrinsics", "cam_from_ego"))
-            items = self.model.refined(items, *camera, tiles=[tile])[0]
+        camera = (front[k][None] for k in ("front", "front_intrinsics", "cam_from_ego"))
+        drive = [DrivePosition(sample.sequence, sample.frame, sample.ego_pose)]
+        inputs = FrameInputs(torch.tensor([rsu is not None]), *camera, [tile], drive)
+        message = grid_from_ego = None
+        if rsu is not None:
+            world_from_grid = rsu.header.world_from_grid.to_pose()
+            grid_from_ego = torch.from_numpy(
+                (world_from_grid.inverse() @ sample.ego_pose).as_matrix()
+            ).float()[None]
+            message = torch.from_numpy(rsu.tensor)[None]
+        items = self.pipeline.frame(ego, inputs, message, grid_from_ego)
         return items, (time.perf_counter() - start) * 1e3
 
     async def run(self) -> dict:
@@ -101,12 +91,13 @@ class Vehicle:
         loop = asyncio.get_running_loop()
         worker = ThreadPoolExecutor(1)
         slot: LatestSlot[Received] = LatestSlot(loop)
-        mcfg = self.model.cfg
-        rsu_grid = mcfg.rsu_bev.to_grid()
-        feed = RsuFeed(slot, (mcfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
+        ncfg = self.network.cfg
+        rsu_grid = ncfg.rsu_bev.to_grid()
+        feed = RsuFeed(slot, (ncfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
         tile_slot: LatestSlot[Received] = LatestSlot(loop)
-        if cfg.use_rsu and self.model.reads_tiles:
-            self.tiles = TileFeed(tile_slot, GridSpec.of(self.model.tile_grid()), cfg.tile_max_age_s)
+        cells = self.pipeline.tile_grid
+        if cfg.use_rsu and cells is not None:
+            self.tiles = TileFeed(tile_slot, GridSpec.of(cells), cfg.tile_max_age_s)
         # a vehicle-only run (the baseline) has nothing to receive: it needs no router
         session = (
             open_session(cfg.zenoh_config or deploy_config("vehicle"), connect=cfg.connect)
@@ -201,10 +192,6 @@ class Vehicle:
             fused = rsu.header.rsu_id if rsu is not None else None
             tile = self.tiles.view(ego_us, sample.ego_pose, fused)
         items, decode_ms = await loop.run_in_executor(worker, self.decode, sample, ego, front, rsu, tile)
-        if self.memory is not None:  # in the worker too: chamfer distances, not loop work
-            begin = time.perf_counter()
-            items = await loop.run_in_executor(worker, with_remembered, self.memory, sample, items)
-            decode_ms += (time.perf_counter() - begin) * 1e3  # part of the vehicle's compute
         done = now_us()
         self.record(sample, rsu, stale, ego_us, done, waited_ms, encode_ms, decode_ms)
         info = (
@@ -235,12 +222,12 @@ class Vehicle:
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
         report["warning"] = rsu_warning(report)
         report["frame_errors"] = self.frame_errors  # skipped frames; their GT counts as missed
-        # how the map was made: the pair scores (V2IHD.pair_scores) and whether a memory carried it
-        report["scores"] = self.model.scoring()
-        report["memory"] = self.cfg.memory.model_dump(mode="json") if self.cfg.memory is not None else None
+        # how the map was made: the profile's stages and their settings
+        report["profile"] = self.cfg.profile
+        report["pipeline"] = self.pipeline.cfg.model_dump(mode="json")
         if hold is not None:
             report["link_emulation"].update(hold.counts())
-        # the RSU ground tiles the refiner read (None: it reads none, or a vehicle-only run)
+        # the RSU ground tiles the refiners read (None: they read none, or a vehicle-only run)
         report["tiles"] = self.tiles.counts() if self.tiles is not None else None
         write_json_atomic(self.cfg.report or self.cfg.out / "report.json", report, indent=2)
         return report

@@ -1,6 +1,6 @@
 """RSU ground tiles as the vehicle sees them: received, validated, the newest kept per RSU.
 
-A tile (shared/model/ground_tile.py) is the RSU cameras' view of the road surface; the vehicle's
+A tile (shared/pipeline/ground_tile.py) is the RSU cameras' view of the road surface; the vehicle's
 refiner reads strips across its elements from it. The markings it shows are static, so a tile
 serves every frame until a newer one comes, up to ``max_age_s``. Bad messages are rejected and
 counted by reason, as the BEV feed does; times are wall-clock microseconds.
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from shared.geometry import Pose
-from shared.model.ground_tile import TileView
+from shared.pipeline.ground_tile import TileView
 from shared.transport.bridge import LatestSlot, Received
 from shared.wire import GridSpec, TileHeader, WireError, decode_tile
 from vehicle_client.rsu_feed import decoded_from_rsu

@@ -15,14 +15,8 @@ from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset, validate_dataset
 from shared.data.synthetic.config import PRESETS, load_config
 from shared.data.synthetic.generate import generate
-from shared.io import folder_problem, validation_message
-from shared.viz import sample_figure
-
-
-def fail(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return 2
-
+from shared.data.viz import sample_figure
+from shared.io import fail, folder_problem, validation_message
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 

@@ -14,9 +14,6 @@ from torch import Tensor, nn
 from shared.model.attention import build_self_attention
 from shared.model.config import DecoderConfig
 
-# state-dict prefix of the weights only training uses (the one-to-many query group)
-TRAINING_ONLY = ("decoder.o2m_instance_embed.",)
-
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
     x = x.clamp(eps, 1 - eps)
@@ -81,18 +78,12 @@ class DecoderLayer(nn.Module):
 class MapDecoder(nn.Module):
     """BEV (B, C, H, W) -> per layer: class logits (B, N, K), points (B, N, Nv, 2) in [0, 1] and
     the pooled instance features (B, N, C) the class head read (a fitted rescorer reads them too).
-
-    ``extra_instances`` > 0 adds a training-only group of instance queries for one-to-many
-    matching (H-DETR's hybrid matching, as MapTRv2 trains): in training each layer's dict also
-    carries ``o2m_logits`` (B, N2, K) and ``o2m_points`` (B, N2, Nv, 2), decoded by the same
-    layers in a separate pass, so neither group attends to the other; evaluation skips it.
     """
 
-    def __init__(self, cfg: DecoderConfig, dim: int, num_classes: int = 3, extra_instances: int = 0) -> None:
+    def __init__(self, cfg: DecoderConfig, dim: int, num_classes: int = 3) -> None:
         super().__init__()
         self.cfg = cfg
         self.instance_embed = nn.Embedding(cfg.instances, 2 * dim)
-        self.o2m_instance_embed = nn.Embedding(extra_instances, 2 * dim) if extra_instances > 0 else None
         self.point_embed = nn.Embedding(cfg.points, 2 * dim)
         self.reference = nn.Linear(dim, 2)
         self.layers = nn.ModuleList(DecoderLayer(cfg, dim) for _ in range(cfg.layers))
@@ -107,22 +98,8 @@ class MapDecoder(nn.Module):
             nn.init.zeros_(head[-1].weight)
             nn.init.zeros_(head[-1].bias)
 
-    @torch.no_grad()
-    def seed_extra_instances(self, noise: float = 0.02) -> None:
-        """Start the one-to-many group from the trained instance queries (tiled, plus a little
-        noise so that the copies part), not from random places, when fine-tuning a trained file."""
-        if self.o2m_instance_embed is None:
-            return
-        extra, trained = self.o2m_instance_embed.weight, self.instance_embed.weight
-        tiled = trained.repeat(-(-len(extra) // len(trained)), 1)[: len(extra)]
-        extra.copy_(tiled + noise * trained.std() * torch.randn_like(tiled))
-
     def forward(self, bev: Tensor) -> list[dict[str, Tensor]]:
-        outputs = self.decode(self.instance_embed.weight, bev)
-        if self.training and self.o2m_instance_embed is not None:
-            for out, extra in zip(outputs, self.decode(self.o2m_instance_embed.weight, bev), strict=True):
-                out["o2m_logits"], out["o2m_points"] = extra["pred_logits"], extra["pred_points"]
-        return outputs
+        return self.decode(self.instance_embed.weight, bev)
 
     def decode(self, instances: Tensor, bev: Tensor) -> list[dict[str, Tensor]]:
         """instances (N, 2C) query embeddings, bev (B, C, H, W) -> one dict per layer."""

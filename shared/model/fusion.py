@@ -37,10 +37,38 @@ class RsuWarp(nn.Module):
         v = (g.front - xy[..., 0]) / (g.front + g.rear) * 2 - 1  # rows run from front (x max)
         return torch.stack([u, v], dim=-1)
 
-    def forward(self, rsu_bev: Tensor, grid_from_ego: Tensor) -> tuple[Tensor, Tensor]:
-        """rsu_bev (B, C, Hr, Wr), grid_from_ego (B, 4, 4) -> warped (B, C, He, We), valid (B, 1, He, We)."""
+    def window(self, grid_from_ego: Tensor, margin: int) -> tuple[slice, slice]:
+        """grid_from_ego (B, 4, 4) -> the rows and columns of the RSU cells that any ego cell of
+        the batch reads (bilinear, align_corners=False), widened by ``margin`` cells and clipped to
+        the grid; the whole grid when none does. What is computed on this window and then warped
+        (``forward``'s ``window``) is what the whole grid would give, where ``margin`` covers the
+        reach of what was computed."""
+        h, w = self.rsu.shape
+        coords = self.coords(grid_from_ego)
+        col, row = ((coords[..., 0] + 1) * w - 1) / 2, ((coords[..., 1] + 1) * h - 1) / 2
+        reads = (col > -1) & (col < w) & (row > -1) & (row < h)
+        if not bool(reads.any()):
+            return slice(0, h), slice(0, w)
+
+        def span(x: Tensor, size: int) -> slice:
+            lo, hi = int(x[reads].min().floor()) - margin, int(x[reads].max().floor()) + 1 + margin
+            return slice(max(lo, 0), min(hi + 1, size))
+
+        return span(row, h), span(col, w)
+
+    def forward(
+        self, rsu_bev: Tensor, grid_from_ego: Tensor, window: tuple[slice, slice] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """rsu_bev (B, C, Hr, Wr), or only the ``window`` (rows, columns) of the RSU grid it covers,
+        grid_from_ego (B, 4, 4) -> warped (B, C, He, We), valid (B, 1, He, We)."""
         coords = self.coords(grid_from_ego)
         valid = ((coords.abs() <= 1).all(dim=-1))[:, None].to(rsu_bev.dtype)
+        if window is not None:  # the same pixel positions, counted from the window's corner
+            (h, w), (rows, cols) = self.rsu.shape, window
+            x = ((coords[..., 0] + 1) * w - 1) / 2 - cols.start
+            y = ((coords[..., 1] + 1) * h - 1) / 2 - rows.start
+            wh = coords.new_tensor([cols.stop - cols.start, rows.stop - rows.start])
+            coords = (2 * torch.stack([x, y], dim=-1) + 1) / wh - 1
         warped = F.grid_sample(rsu_bev, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
         return warped, valid
 

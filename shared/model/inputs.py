@@ -17,7 +17,7 @@ from torch import Tensor
 from shared.data.sample import CameraView, Sample
 from shared.geometry import BevGrid, Pose
 from shared.map_elements import CLASSES, MapElement, clip_elements, transform_elements
-from shared.model.config import ModelConfig
+from shared.model.config import NetworkConfig
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255
 STD = np.array([0.229, 0.224, 0.225], np.float32) * 255
@@ -38,7 +38,7 @@ def scaled_intrinsics(view: CameraView, size_hw: tuple[int, int]) -> np.ndarray:
     return k
 
 
-def upsampling_note(sample: Sample, cfg: ModelConfig, rsu: bool = True) -> str | None:
+def upsampling_note(sample: Sample, cfg: NetworkConfig, rsu: bool = True) -> str | None:
     """One line naming the cameras (the RSU's too if ``rsu``) whose images are smaller than the
     input the model expects: they are upsampled, which a checkpoint trained on sharper images
     sees as blur. None if none."""
@@ -131,7 +131,7 @@ class Encoded:
     token: str
 
 
-def front_inputs(sample: Sample, image: np.ndarray, cfg: ModelConfig) -> dict[str, Tensor]:
+def front_inputs(sample: Sample, image: np.ndarray, cfg: NetworkConfig) -> dict[str, Tensor]:
     """The vehicle's own camera: front (3, H, W), front_intrinsics (3, 3), cam_from_ego (4, 4)."""
     return {
         "front": image_tensor(image, cfg.image_size),
@@ -141,7 +141,7 @@ def front_inputs(sample: Sample, image: np.ndarray, cfg: ModelConfig) -> dict[st
 
 
 def rsu_inputs(
-    views: list[CameraView], images: list[np.ndarray], world_from_grid: Pose | None, cfg: ModelConfig
+    views: list[CameraView], images: list[np.ndarray], world_from_grid: Pose | None, cfg: NetworkConfig
 ) -> dict[str, Tensor]:
     """Roadside cameras, padded to max_rsu_cameras: rsu_images (Nr, 3, Hi, Wi) with (Hi, Wi) =
     cfg.rsu_input_size, rsu_intrinsics (Nr, 3, 3),
@@ -169,7 +169,7 @@ def encode(
     sample: Sample,
     front_image: np.ndarray,
     rsu_images: list[np.ndarray],
-    cfg: ModelConfig,
+    cfg: NetworkConfig,
     rsu_views: list[CameraView] | None = None,
     rsu_relevance: np.ndarray | None = None,
     rsu_lines: np.ndarray | None = None,

@@ -5,11 +5,7 @@ then three losses are computed and each multiplied by its weight:
 
 * ``loss_cls``: sigmoid focal loss over all (query, class) logits; a matched query's
   target is the one-hot of its GT label, an unmatched query's target is all zeros.
-  Summed and divided by ``num_gt`` (as Deformable-DETR). With ``quality_m`` > 0 a matched
-  query's target is instead its localization quality ``exp(-d / quality_m)``, d the mean
-  distance in metres between its points and its GT's (the matcher's ordering), through the
-  quality focal loss of GFL (Li et al. 2020): the score then ranks by how well an element is
-  placed, which is what chamfer AP sorts by, not only by whether it exists.
+  Summed and divided by ``num_gt`` (as Deformable-DETR).
 * ``loss_pts``: L1 between each matched query's points and its GT's points in the
   ordering the matcher picked, summed over the Nv points and 2 coordinates and divided
   by ``num_gt`` (MapTR's PtsL1Loss with avg_factor = number of positives). It is thus
@@ -50,19 +46,6 @@ def num_gt_instances(targets: list[dict], device: torch.device) -> float:
     return max(float(num.item()), 1.0)
 
 
-def quality_focal_loss(logits: Tensor, target: Tensor, alpha: float, gamma: float) -> Tensor:
-    """Focal loss for soft targets in [0, 1], summed: ``alpha_t * BCE(p, y) * |y - p|^gamma``.
-
-    alpha_t is alpha where y > 0 and 1 - alpha elsewhere; for 0 / 1 targets this is
-    torchvision's ``sigmoid_focal_loss`` (tested equal), and for soft ones its minimum is at
-    p = y, as in GFL's quality focal loss.
-    """
-    p = logits.sigmoid()
-    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
-    alpha_t = torch.where(target > 0, alpha, 1.0 - alpha)
-    return (alpha_t * ce * (target - p).abs().pow(gamma)).sum()
-
-
 def edge_vectors(points: Tensor, closed: Tensor) -> tuple[Tensor, Tensor]:
     """points (M, Nv, 2), closed (M,) -> edges (M, Nv, 2) and mask (M, Nv) bool.
 
@@ -87,11 +70,7 @@ class SetCriterion(nn.Module):
         dir_weight: float = 0.005,
         focal_alpha: float = 0.25,
         focal_gamma: float = 2.0,
-        quality_m: float = 0.0,
-        extent_m: tuple[float, float] = (1.0, 1.0),
     ) -> None:
-        """quality_m > 0: quality targets (module docstring); extent_m: the metres that the
-        normalized x and y span (the ego BEV's length and width), to measure d in metres."""
         super().__init__()
         self.num_classes = num_classes
         self.matcher = matcher if matcher is not None else HungarianMatcher()
@@ -100,30 +79,16 @@ class SetCriterion(nn.Module):
         self.dir_weight = dir_weight
         self.focal_alpha = focal_alpha
         self.focal_gamma = focal_gamma
-        self.quality_m = quality_m
-        self.extent_m = extent_m
 
     def loss_cls(
-        self,
-        logits: Tensor,
-        targets: list[dict],
-        indices: list[MatchIndices],
-        num_gt: float,
-        quality: Tensor | None = None,
+        self, logits: Tensor, targets: list[dict], indices: list[MatchIndices], num_gt: float
     ) -> Tensor:
-        """logits (B, N, K) -> scalar focal loss (unweighted). quality (M_total,): the matched
-        queries' targets in ``indices`` order (None: 1 for every match)."""
+        """logits (B, N, K) -> scalar focal loss (unweighted)."""
         target = torch.zeros_like(logits)  # (B, N, K)
-        start = 0
         for b, (idx_pred, idx_gt, _) in enumerate(indices):
             labels = targets[b]["labels"].to(logits.device)[idx_gt.to(logits.device)]
-            value = 1.0 if quality is None else quality[start : start + len(idx_pred)].to(logits.dtype)
-            target[b, idx_pred.to(logits.device), labels] = value
-            start += len(idx_pred)
-        if quality is None:
-            loss = sigmoid_focal_loss(logits, target, self.focal_alpha, self.focal_gamma, reduction="sum")
-        else:
-            loss = quality_focal_loss(logits, target, self.focal_alpha, self.focal_gamma)
+            target[b, idx_pred.to(logits.device), labels] = 1.0
+        loss = sigmoid_focal_loss(logits, target, self.focal_alpha, self.focal_gamma, reduction="sum")
         return loss / num_gt
 
     def matched_points(
@@ -148,13 +113,6 @@ class SetCriterion(nn.Module):
         src_pts = torch.cat(src)  # (M_total, Nv, 2)
         return src_pts, torch.cat(tgt).to(src_pts.dtype), torch.cat(closed)
 
-    def match_quality(self, src_pts: Tensor, tgt_pts: Tensor) -> Tensor:
-        """(M, Nv, 2) normalized points and their GT's -> (M,) exp(-mean distance m / quality_m),
-        detached: a target, not a path for gradients."""
-        extent = torch.tensor(self.extent_m, dtype=src_pts.dtype, device=src_pts.device)
-        dist = ((src_pts.detach() - tgt_pts) * extent).norm(dim=-1).mean(dim=-1)
-        return torch.exp(-dist / self.quality_m)
-
     def loss_geometry(self, matched: tuple[Tensor, Tensor, Tensor], num_gt: float) -> tuple[Tensor, Tensor]:
         """matched_points' output -> (point L1, edge direction) scalar losses (unweighted)."""
         src_pts, tgt_pts, closed = matched
@@ -176,12 +134,10 @@ class SetCriterion(nn.Module):
         matched = self.matched_points(points, targets, indices)
         if matched is None:  # no GT anywhere: zero losses that still belong to the graph
             loss_pts = loss_dir = points.sum() * 0.0
-            quality = None
         else:
             loss_pts, loss_dir = self.loss_geometry(matched, num_gt)
-            quality = self.match_quality(*matched[:2]) if self.quality_m > 0 else None
         return {
-            "loss_cls": self.cls_weight * self.loss_cls(logits, targets, indices, num_gt, quality),
+            "loss_cls": self.cls_weight * self.loss_cls(logits, targets, indices, num_gt),
             "loss_pts": self.pts_weight * loss_pts,
             "loss_dir": self.dir_weight * loss_dir,
         }

@@ -1,4 +1,4 @@
-"""The V2I-HD network, assembled. ``build_model(cfg)`` is the one place that picks classes.
+"""The V2I-HD network, assembled. ``build_network(cfg)`` is the one place that picks classes.
 
 Data path (shapes for batch B, RSU cameras Nr):
     RSU:     images (B, Nr, 3, H, W) -> backbone -> view transform on the RSU grid (B, C, Hr, Wr)
@@ -19,34 +19,19 @@ import torch
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
-from shared.map_elements import MapClass, MapElement
 from shared.model.backbone import Backbone, feature_stride
 from shared.model.bev_encoder import BevEncoder
 from shared.model.bottleneck import Compressor, Decompressor
-from shared.model.config import ModelConfig, Precision
-from shared.model.crossing_refiner import FITTED_PREFIX as CROSSINGS_PREFIX
-from shared.model.crossing_refiner import CrossingRefiner
+from shared.model.config import NetworkConfig, Precision
 from shared.model.decoder import MapDecoder
 from shared.model.fusion import RsuWarp, UncertaintyFusion
 from shared.model.gkt import GKTTransform
 from shared.model.ground_detail import GroundDetail
-from shared.model.ground_tile import TileView, batch_tiles, tile_grid
 from shared.model.ipm import IPMTransform
 from shared.model.lss import LSSTransform
-from shared.model.placement_scorer import FITTED_PREFIX as PLACEMENT_PREFIX
-from shared.model.placement_scorer import PlacementScorer
-from shared.model.predict import line_scores, top_elements
-from shared.model.refiner import FITTED_PREFIX as REFINER_PREFIX
-from shared.model.refiner import StripRefiner
-from shared.model.rescorer import FITTED_PREFIX as RESCORER_PREFIX
-from shared.model.rescorer import Rescorer, num_features, pair_features
-
-# the parts fitted after training, each to one trained network's outputs: a fine-tune or an
-# average of the network drops them
-FITTED_PREFIXES = (RESCORER_PREFIX, REFINER_PREFIX, CROSSINGS_PREFIX, PLACEMENT_PREFIX)
 
 
-def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int, int]) -> nn.Module:
+def build_view_transform(cfg: NetworkConfig, grid: BevGrid, image_size: tuple[int, int]) -> nn.Module:
     vt, c = cfg.view_transform, cfg.backbone.channels
     stride = feature_stride(cfg.backbone.stages)
     if vt.kind == "gkt":
@@ -56,19 +41,23 @@ def build_view_transform(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int,
     return LSSTransform(c, grid, image_size, stride)
 
 
-def build_ground_detail(cfg: ModelConfig, grid: BevGrid, image_size: tuple[int, int]) -> GroundDetail | None:
+def build_ground_detail(
+    cfg: NetworkConfig, grid: BevGrid, image_size: tuple[int, int]
+) -> GroundDetail | None:
     gd = cfg.ground_detail
     if gd.width == 0:
         return None
     return GroundDetail(cfg.backbone.channels, grid, image_size, gd.width, gd.oversample)
 
 
+# RSU cells on each side of a cell that the decompressor's output there reads (two 3 x 3 convolutions)
+DECOMPRESSOR_REACH = 2
 # Precision -> the autocast dtype of the convolution stacks (None: no autocast)
 PRECISIONS: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16}
 
 
 class V2IHD(nn.Module):
-    def __init__(self, cfg: ModelConfig) -> None:
+    def __init__(self, cfg: NetworkConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.dense_dtype: torch.dtype | None = None  # set_precision
@@ -86,30 +75,11 @@ class V2IHD(nn.Module):
         self.fusion = UncertaintyFusion(c)
         blocks = cfg.bev_encoder.blocks
         self.bev_encoder = BevEncoder(c, blocks) if blocks > 0 else nn.Identity()
-        self.decoder = MapDecoder(cfg.decoder, c, extra_instances=cfg.loss.one_to_many.instances)
+        self.decoder = MapDecoder(cfg.decoder, c)
         # dense auxiliary supervision of the fused BEV (as MapTRv2): where each class's lines are
         self.seg_head = nn.Conv2d(c, 3, 1)
         # the same for the RSU's own BEV over its whole grid, read from the message (training only)
         self.rsu_line_head = nn.Conv2d(c, 3, 1) if cfg.rsu_line_head else None
-        # learned pair scores, fitted after training (v2i rescore)
-        rescored = cfg.rescorer
-        features = num_features(c, rescored.network_features)
-        self.rescorer = Rescorer(rescored.hidden, features) if rescored.hidden > 0 else None
-        # element placement from the front image, fitted after training (v2i refine)
-        r = cfg.refiner
-        self.refiner = None
-        if r.width > 0:
-            placement = {"passes": r.passes, "fill_unsure": tuple(r.fill_unsure)}
-            self.refiner = StripRefiner(r.width, r.points, r.reach_m, r.step_m, r.rsu_tile_m > 0, **placement)
-        # crossings placed as rectangles from the same images, fitted after training (v2i refine-crossings)
-        x = cfg.crossings
-        self.crossings = (
-            CrossingRefiner(x.width, x.points, x.reach_m, x.step_m, r.points, x.passes)
-            if x.width > 0
-            else None
-        )
-        # scores after placement, from how sure the refiners were, fitted after them (v2i rescore-placed)
-        self.placement_scorer = PlacementScorer() if cfg.placement_scorer.fitted else None
         self.ego_grid = cfg.ego_bev.to_grid()  # where the vector maps are drawn
 
     def set_precision(self, precision: Precision) -> None:
@@ -228,7 +198,11 @@ class V2IHD(nn.Module):
             fused = self.fusion(ego, None, None, None)
         else:
             features, confidence = rsu_message[:, :-1], rsu_message[:, -1:]
-            warped, valid = self.warp(self.decompress(features, rsu_present), grid_from_ego)
+            # only the RSU cells the ego grid reads are decompressed: the rest of the grid would
+            # be computed and never looked at
+            rows, cols = window = self.warp.window(grid_from_ego, DECOMPRESSOR_REACH)
+            decoded = self.decompress(features[..., rows, cols], rsu_present)
+            warped, valid = self.warp(decoded, grid_from_ego, window)
             conf, _ = self.warp(confidence, grid_from_ego)
             if rsu_present is not None:
                 valid = valid * rsu_present.to(valid.dtype)[:, None, None, None]
@@ -252,139 +226,8 @@ class V2IHD(nn.Module):
         ego = self.encode_ego(front, front_intrinsics, cam_from_ego)
         return self.decode_map(ego, rsu_message, grid_from_ego, rsu_present)
 
-    def pair_scores(
-        self, outputs: list[dict[str, Tensor]], rsu_present: Tensor, seg_power: float | None = None
-    ) -> Tensor:
-        """The decoder's per-layer outputs, rsu_present (B,) bool -> (B, N, K) score of each
-        (instance, class) pair: the fitted rescorer's where the network has one and no
-        ``seg_power`` is asked for; else the class probability times the BEV line evidence to
-        ``seg_power`` (None: decoder.seg_rescore)."""
-        power = self.cfg.decoder.seg_rescore
-        if self.rescorer is not None and seg_power is None:
-            network = self.cfg.rescorer.network_features
-            features, _ = pair_features(outputs, self.ego_grid, rsu_present, power, network)
-            return self.rescorer.scores(features)
-        last = outputs[-1]
-        power = power if seg_power is None else seg_power
-        return line_scores(last["pred_logits"], last["pred_points"], last["bev_seg"], power)
 
-    def scoring(self, seg_power: float | None = None) -> str:
-        """How ``pair_scores`` scores with this ``seg_power``, as reports name it."""
-        if self.rescorer is not None and seg_power is None:
-            return "rescorer"
-        return f"line evidence ** {self.cfg.decoder.seg_rescore if seg_power is None else seg_power}"
-
-    def vector_maps(
-        self, outputs: list[dict[str, Tensor]], rsu_present: Tensor, seg_power: float | None = None
-    ) -> list[list[tuple[MapElement, float]]]:
-        """The decoder's per-layer outputs -> per batch item the top-k (element, score) pairs, best
-        first, in the ego frame (metres), scored by ``pair_scores``."""
-        scores = self.pair_scores(outputs, rsu_present, seg_power)
-        return top_elements(scores, outputs[-1]["pred_points"], self.ego_grid)
-
-    def refined(
-        self,
-        maps: list[list[tuple[MapElement, float]]],
-        front: Tensor,
-        intrinsics: Tensor,
-        cam_from_ego: Tensor,
-        top_k: int | None = None,
-        tiles: list[TileView | None] | None = None,
-    ) -> list[list[tuple[MapElement, float]]]:
-        """``vector_maps``' output and the batch's front cameras (front (B, 3, H, W), intrinsics
-        (B, 3, 3), cam_from_ego (B, 4, 4), as ``front_inputs`` makes them) -> the same maps with
-        each frame's best ``top_k`` elements (None: ``refiner.top_k``; 0: all) moved where the
-        images place them (shared/model/refiner.py; the crossings as rectangles where a crossing
-        refiner is fitted, shared/model/crossing_refiner.py), the rest kept; every element scored
-        again from how sure its placement is where a placement scorer is fitted
-        (shared/model/placement_scorer.py; ranked best first again), else the scores kept;
-        unchanged for a network with neither refiner fitted. tiles: each frame's RSU ground tile,
-        None where the link brought none (read by a strip refiner fitted with ``rsu_tile_m`` and
-        by the crossing refiner fitted with it)."""
-        if self.refiner is None and self.crossings is None:
-            return maps
-        tiles = [None] * len(maps) if tiles is None else tiles
-        out = []
-        for items, image, k, cam, tile in zip(maps, front, intrinsics, cam_from_ego, tiles, strict=True):
-            frame, cues = self.placed_frame(items, (image, k, cam), tile, top_k)
-            out.append(self.placement_scorer.rescored(frame, cues) if self.placement_scorer else frame)
-        return out
-
-    def placed_frame(
-        self,
-        items: list[tuple[MapElement, float]],
-        camera: tuple[Tensor, Tensor, Tensor],
-        tile: TileView | None,
-        top_k: int | None = None,
-    ) -> tuple[list[tuple[MapElement, float]], Tensor]:
-        """One frame of ``refined``, before any placement scorer: its (element, score) pairs with the
-        best ``top_k`` placed, and (placed, 2) how sure each placement is (``placement_cues``)."""
-        top_k = self.cfg.refiner.top_k if top_k is None else top_k
-        best = items[:top_k] if top_k > 0 else items  # vector_maps ranks best first
-        moved, cues = self.placed([e for e, _ in best], camera, tile)
-        return [(m, s) for m, (_, s) in zip(moved, best, strict=True)] + items[len(best) :], cues
-
-    def placed(
-        self, elements: list[MapElement], camera: tuple[Tensor, Tensor, Tensor], tile: TileView | None
-    ) -> tuple[list[MapElement], Tensor]:
-        """One frame's elements -> the same, each placed by the fitted part for it: crossings by the
-        crossing refiner where there is one (it was fitted on the decoder's own rings), the rest by
-        the strip refiner; and (E, 2) how sure each placement is (``placement_cues``; zero for an
-        element no fitted part placed)."""
-        cues = torch.zeros(len(elements), 2)
-        if self.crossings is None:
-            if self.refiner is None:
-                return list(elements), cues
-            return self.refiner.place(elements, *camera, tile)
-        out, cues = self.crossings.place(elements, *camera, tile)
-        others = [i for i, e in enumerate(elements) if e.cls is not MapClass.PED_CROSSING]
-        if self.refiner is not None and others:
-            moved, their_cues = self.refiner.place([elements[i] for i in others], *camera, tile)
-            for i, m, c in zip(others, moved, their_cues, strict=True):
-                out[i], cues[i] = m, c
-        return out, cues
-
-    def set_placement(
-        self,
-        top_k: int | None = None,
-        passes: int | None = None,
-        crossing_passes: int | None = None,
-        fill_unsure: list[MapClass] | None = None,
-    ) -> None:
-        """Change how the fitted refiners place elements (none of it is a weight; None keeps a
-        setting): the frame's best ``top_k`` (0: all), the strip refiner's and the crossing
-        refiner's passes, and the classes whose unsure points follow their sure neighbours
-        (``refiner.fill_unsure``). ``cfg`` records the result, as a checkpoint saved from it does."""
-        least = {"top_k": (top_k, 0), "passes": (passes, 1), "crossing passes": (crossing_passes, 1)}
-        for field, (value, lowest) in least.items():
-            if value is not None and value < lowest:
-                raise ValueError(f"refiner {field} must be >= {lowest}, got {value}")
-        strip = {"top_k": top_k, "passes": passes, "fill_unsure": fill_unsure}
-        r = self.cfg.refiner.model_copy(update={k: v for k, v in strip.items() if v is not None})
-        edges = {} if crossing_passes is None else {"passes": crossing_passes}
-        x = self.cfg.crossings.model_copy(update=edges)
-        self.cfg = self.cfg.model_copy(update={"refiner": r, "crossings": x})
-        if self.refiner is not None:
-            self.refiner.passes, self.refiner.fill_unsure = r.passes, tuple(r.fill_unsure)
-        if self.crossings is not None:
-            self.crossings.passes = x.passes
-
-    @property
-    def reads_tiles(self) -> bool:
-        """Whether the fitted refiner also reads the RSU's ground tile."""
-        return self.refiner is not None and self.refiner.rsu_tile
-
-    def tile_grid(self) -> BevGrid:
-        """The cells of the ground tile this network's refiner reads (``refiner.rsu_tile_m``)."""
-        return tile_grid(self.cfg.rsu_bev.to_grid(), self.cfg.refiner.rsu_tile_m)
-
-    def ground_tiles(self, batch: dict) -> list[TileView | None] | None:
-        """A collated batch -> each item's RSU ground tile, rendered here from its RSU cameras as
-        the RSU renders it (shared/model/ground_tile.py); None if the refiner reads no tiles."""
-        return batch_tiles(batch, self.tile_grid()) if self.reads_tiles else None
-
-
-def build_model(cfg: ModelConfig) -> V2IHD:
+def build_network(cfg: NetworkConfig) -> V2IHD:
     # channels-last weights make every convolution run channels-last (oneDNN on CPU, cuDNN on
     # GPU): the same numbers, and on the 2-core CPU 1.2-1.4x faster in fp32 and 1.3-1.5x in bf16
     # at batch 1 (bench_fps --memory-formats); state dicts load into it unchanged

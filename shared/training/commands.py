@@ -1,23 +1,24 @@
-"""`v2i train`, `v2i evaluate`, `v2i average`, `v2i rescore`, `v2i refine` and the fits after it."""
+"""`v2i train`, `v2i evaluate`, `v2i average` and `v2i fit`: the offline work on a network."""
 
 from __future__ import annotations
 
 import argparse
-import math
 import shlex
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import ValidationError
 
+from shared.checkpoint import CheckpointError, read_payload
 from shared.data.format import DatasetError
-from shared.io import folder_problem, validation_message, write_json_atomic
-from shared.map_elements import CLASSES, MapClass
+from shared.io import fail, folder_problem, read_yaml_mapping, validation_message, write_json_atomic
 from shared.metrics.score import flat_thresholds, format_table, thresholds_arg
-from shared.model.config import PRECISION_NAMES, PRESETS, TrainConfig, load_model_config
-from shared.services import MEMORY_OPTIONS, add_memory_options, memory_from, options
-from shared.training.checkpoint import CheckpointError, config_of, read
+from shared.model.config import PRECISION_NAMES
+from shared.pipeline.config import PROFILE_NAMES, PipelineConfig
+from shared.services import options
+from shared.training.config import PRESETS, TrainConfig, load_run_config
+from shared.training.fit import HEADS, FitConfig
+from shared.training.resume import run_config_of
 
 
 def whole_number(text: str, minimum: int) -> int:
@@ -40,22 +41,6 @@ def count(text: str) -> int:
 def frames_count(text: str) -> int:
     """An argparse type: a whole number >= 1."""
     return whole_number(text, 1)
-
-
-def power(text: str) -> float:
-    """An argparse type: a finite number >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"{text}: expected a number >= 0")
-    return value
-
-
-def fail(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return 2
 
 
 def this_command() -> str:
@@ -93,9 +78,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     settings_given = args.preset is not None or args.config is not None or bool(overrides["train"])
     try:
         if args.resume and last.is_file() and not settings_given:  # the run's own settings
-            cfg = config_of(last, read(last))
+            from shared.training.config import RunConfig
+
+            cfg = RunConfig(**run_config_of(read_payload(last)))
         else:
-            cfg = load_model_config(args.preset or "tiny", args.config, overrides)
+            cfg = load_run_config(args.preset or "tiny", args.config, overrides)
     except ValidationError as exc:
         what = args.config or "preset " + (args.preset or "tiny")
         return fail(validation_message(exc, f"model settings ({what})"))
@@ -131,6 +118,18 @@ def evaluation_outputs(out: Path) -> tuple[Path, Path | None]:
     return out, None
 
 
+def profile_arg(text: str) -> str | PipelineConfig:
+    """--profile: a checkpoint's profile by name, or a PipelineConfig YAML file."""
+    if text in PROFILE_NAMES or not text.endswith((".yaml", ".yml")):
+        return text
+    try:
+        return PipelineConfig(**read_yaml_mapping(Path(text), "pipeline profile"))
+    except ValidationError as exc:
+        raise argparse.ArgumentTypeError(validation_message(exc, text)) from None
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from shared.training.evaluate import run_evaluation
 
@@ -140,12 +139,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     unwritable = folder_problem(out_dir)
     if unwritable:  # before any forward pass: a run should not end on a folder it cannot write
         return fail(f"--out {args.out}: cannot write {out_dir} ({unwritable})")
-    try:
-        memory = memory_from(args)
-    except ValidationError as exc:
-        return fail(validation_message(exc, "v2i evaluate", MEMORY_OPTIONS))
-    except ValueError as exc:
-        return fail(f"v2i evaluate: {exc}")
     try:
         metrics = run_evaluation(
             args.checkpoint,
@@ -158,12 +151,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             device=args.device,
             limit=args.limit,
             precision=args.precision,
-            seg_rescore=args.seg_rescore,
-            memory=memory,
-            rsu_average=args.rsu_average,
-            refine=args.refine,
-            refine_top_k=args.refine_top_k,
-            placement=placement_options(args),
+            profile=args.profile,
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
@@ -172,15 +160,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if metrics_path is not None:
         write_json_atomic(metrics_path, metrics, indent=2)
     print(format_table(metrics))
-    if memory is not None:
-        print(
-            f"with the map memory (decay {memory.decay}, merge {memory.merge_m} m, confirm "
-            f"{memory.confirm}, fuse {memory.fuse}): "
-            "the drive's earlier predictions included"
-        )
-    if args.rsu_average > 1 and args.mode == "vi":
-        print(f"each RSU message the mean of the RSU's last {args.rsu_average} of the drive")
-    print(f"vehicle-side compute: {metrics['compute_fps']} frames/s; outputs in {out_dir}")
+    print(
+        f"profile {metrics['profile']}; vehicle-side compute: {metrics['compute_fps']} frames/s; "
+        f"outputs in {out_dir}"
+    )
     return 0
 
 
@@ -198,211 +181,59 @@ def cmd_average(args: argparse.Namespace) -> int:
     return 0
 
 
-def fit_part(fit: Callable[..., dict], args: argparse.Namespace, **settings: object) -> dict | int:
-    """``rescore_checkpoint`` or ``refine_checkpoint`` with the options ``add_fitting_arguments``
-    gave and the part's own ``settings`` -> what the fit recorded, or the exit code of its one-line
-    error."""
+def cmd_fit(args: argparse.Namespace) -> int:
+    from shared.training.fit import fit_heads
+
     try:
-        return fit(
+        cfg = FitConfig(**(read_yaml_mapping(args.config, "fit settings") if args.config else {}))
+    except ValidationError as exc:
+        return fail(validation_message(exc, str(args.config)))
+    except ValueError as exc:
+        return fail(str(exc))
+    if args.precision is not None:
+        cfg = cfg.model_copy(update={"precision": args.precision})
+    try:
+        records = fit_heads(
             args.checkpoint,
             args.data,
             args.out,
-            this_command(),
-            steps=args.steps,
-            stride=args.every,
-            precision=args.precision,
+            cfg,
+            start=args.start,
+            stop=args.stop,
+            command=this_command(),
             device=args.device,
-            **settings,
         )
     except (DatasetError, CheckpointError, ValueError) as exc:
         return fail(str(exc))
     except OSError as exc:
         return fail(f"--out {args.out}: cannot write ({exc.strerror or exc})")
-
-
-def cmd_rescore(args: argparse.Namespace) -> int:
-    from shared.training.rescore import rescore_checkpoint
-
-    fitted = fit_part(rescore_checkpoint, args, hidden=args.hidden, network_features=args.network_features)
-    if isinstance(fitted, int):
-        return fitted
-    print(
-        f"wrote {args.out}: rescorer fitted on {fitted['pairs']} pairs ({', '.join(fitted['modes'])}), "
-        f"BCE {fitted['bce']}, true-positive rates {fitted['positive_rate']}"
-    )
+    for head, record in records.items():
+        shown = {k: v for k, v in record.items() if k not in ("data", "modes", "command")}
+        print(f"{head}: {shown}")
+    print(f"wrote {args.out}: {', '.join(records)} fitted; profiles {', '.join(cfg.profiles)}")
     return 0
 
 
-def cmd_refine(args: argparse.Namespace) -> int:
-    from shared.model.config import RefinerConfig
-    from shared.training.refine import refine_checkpoint
+def cmd_recipe(args: argparse.Namespace) -> int:
+    from shared.training.recipe import load_recipe, run_recipe
 
     try:
-        settings = RefinerConfig(
-            width=args.width,
-            points=args.points,
-            reach_m=args.reach,
-            step_m=args.step,
-            top_k=args.top_k,
-            rsu_tile_m=args.rsu_tile,
-        )
+        recipe = load_recipe(args.recipe)
     except ValidationError as exc:
-        return fail(validation_message(exc, "v2i refine", REFINER_OPTIONS))
-    fitted = fit_part(refine_checkpoint, args, settings=settings)
-    if isinstance(fitted, int):
-        return fitted
-    error = fitted["offset_error_m"]
-    print(
-        f"wrote {args.out}: refiner fitted on {fitted['elements']} elements ({', '.join(fitted['modes'])}), "
-        f"mean offset to the GT {error['before']} m -> {error['after']} m"
-    )
-    return 0
-
-
-def cmd_refine_crossings(args: argparse.Namespace) -> int:
-    from shared.model.config import CrossingsConfig
-    from shared.training.refine_crossings import refine_crossings_checkpoint
-
+        return fail(validation_message(exc, str(args.recipe)))
+    except ValueError as exc:
+        return fail(str(exc))
+    out = args.out or Path("runs") / ("recipe-smoke" if args.smoke else "recipe") / args.recipe.stem
+    problem = folder_problem(out)
+    if problem:
+        return fail(f"--out {out}: cannot write there ({problem})")
     try:
-        settings = CrossingsConfig(width=args.width, points=args.points, reach_m=args.reach, step_m=args.step)
-    except ValidationError as exc:
-        return fail(validation_message(exc, "v2i refine-crossings", REFINER_OPTIONS))
-    fitted = fit_part(refine_crossings_checkpoint, args, settings=settings)
-    if isinstance(fitted, int):
-        return fitted
-    error = fitted["offset_error_m"]
-    print(
-        f"wrote {args.out}: crossing refiner fitted on {fitted['edges']} edges ({fitted['points']} points; "
-        f"{', '.join(fitted['modes'])}), mean offset to the GT edge {error['before']} m -> {error['after']} m"
-    )
+        run_recipe(recipe, out, smoke=args.smoke, command=this_command())
+    except (DatasetError, CheckpointError, ValueError) as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        return fail(f"--out {out}: cannot write ({exc.strerror or exc})")
     return 0
-
-
-def cmd_rescore_placed(args: argparse.Namespace) -> int:
-    from shared.training.placement_scores import rescore_placed_checkpoint
-
-    fitted = fit_part(rescore_placed_checkpoint, args, top_k=args.top_k, **placement_options(args))
-    if isinstance(fitted, int):
-        return fitted
-    placed = f"the best {fitted['top_k']}" if fitted["top_k"] else "all"
-    print(
-        f"wrote {args.out}: placement scorer fitted on {fitted['elements']} elements "
-        f"({', '.join(fitted['modes'])}; the refiners place {placed} of each frame's, in "
-        f"{fitted['passes']} / {fitted['crossing_passes']} passes, unsure points of "
-        f"{', '.join(fitted['fill_unsure']) or 'no class'} following their neighbours), "
-        f"BCE {fitted['bce']}, mean grade {fitted['mean_grade']}"
-    )
-    return 0
-
-
-# the refiner settings' fields as v2i refine names them on the command line
-REFINER_OPTIONS = {
-    "width": "--width",
-    "points": "--points",
-    "reach_m": "--reach",
-    "step_m": "--step",
-    "top_k": "--top-k",
-    "rsu_tile_m": "--rsu-tile",
-}
-
-
-def add_fitting_arguments(p: argparse.ArgumentParser, part: str, steps: int, unit: str) -> None:
-    """The options ``v2i rescore`` and ``v2i refine`` share: the network, what to fit its
-    ``part`` on and where to write it, and how long (``steps`` of ``unit``) and how to run."""
-    p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--data", type=Path, nargs="+", required=True, help="datasets whose train split to fit on")
-    p.add_argument("--out", type=Path, required=True, help=f"the checkpoint to write, with the {part}")
-    p.add_argument("--steps", type=int, default=steps, help=f"optimizer steps of {unit}")
-    p.add_argument("--every", type=int, default=2, help="use every N-th train sample")
-    p.add_argument("--precision", choices=PRECISION_NAMES, default="bf16")
-    p.add_argument("--device")
-
-
-def add_refine_parser(subparsers: argparse._SubParsersAction) -> None:
-    rf = subparsers.add_parser(
-        "refine", help="fit a trained network's ground-strip refiner on datasets it was not trained on"
-    )
-    add_fitting_arguments(rf, "refiner", steps=2000, unit="128 elements")
-    rf.add_argument("--width", type=int, default=24, help="channels of the refiner's CNN")
-    rf.add_argument("--points", type=int, default=20, help="points along each element that it moves")
-    rf.add_argument(
-        "--reach", type=float, default=1.6, help="metres each strip looks along the normal, each way"
-    )
-    rf.add_argument("--step", type=float, default=0.1, help="metres between the strip's samples")
-    rf.add_argument(
-        "--top-k",
-        type=int,
-        default=10,
-        help="in service, refine each frame's best this many elements (0: all)",
-    )
-    rf.add_argument(
-        "--rsu-tile",
-        type=float,
-        default=0.0,
-        metavar="M",
-        help="also read the RSU's ground tile, of M-metre cells, where the link brings one (0: the front "
-        "image only)",
-    )
-    rf.set_defaults(func=cmd_refine)
-
-    rc = subparsers.add_parser(
-        "refine-crossings",
-        help="fit a trained network's crossing refiner (rectangles from the images) on datasets it was "
-        "not trained on",
-    )
-    add_fitting_arguments(rc, "crossing refiner", steps=2000, unit="128 edges")
-    rc.add_argument("--width", type=int, default=24, help="channels of the crossing refiner's CNN")
-    rc.add_argument("--points", type=int, default=16, help="points along each edge where the images are read")
-    rc.add_argument("--reach", type=float, default=3.0, help="metres each edge may move, each way")
-    rc.add_argument("--step", type=float, default=0.1, help="metres between the strip's samples")
-    rc.set_defaults(func=cmd_refine_crossings)
-
-    rp = subparsers.add_parser(
-        "rescore-placed",
-        help="fit a refined network's scores after placement (from how sure its refiners were) on "
-        "datasets it was not trained on",
-    )
-    add_fitting_arguments(rp, "placement scorer", steps=200, unit="L-BFGS (at most, per class)")
-    rp.add_argument(
-        "--top-k",
-        type=count,
-        help="the refiners place each frame's best this many elements, in the fit and in service "
-        "(0: all; default: the checkpoint's refiner.top_k)",
-    )
-    add_placement_options(rp, "in the fit and in service")
-    rp.set_defaults(func=cmd_rescore_placed)
-
-
-def placement_options(args: argparse.Namespace) -> dict:
-    """The options of ``add_placement_options`` as ``V2IHD.set_placement`` takes them."""
-    fill = None if args.fill_unsure is None else [MapClass(c) for c in args.fill_unsure]
-    return {"passes": args.passes, "crossing_passes": args.crossing_passes, "fill_unsure": fill}
-
-
-def add_placement_options(parser: argparse.ArgumentParser, where: str) -> None:
-    """--passes, --crossing-passes and --fill-unsure: how the fitted refiners place elements."""
-    parser.add_argument(
-        "--passes",
-        type=frames_count,
-        metavar="N",
-        help=f"the strip refiner reads its strips N times, each around where it last put the points, {where} "
-        "(default: the checkpoint's refiner.passes)",
-    )
-    parser.add_argument(
-        "--crossing-passes",
-        type=frames_count,
-        metavar="N",
-        help=f"the crossing refiner reads the edges N times, each around its last rectangle, {where} "
-        "(default: the checkpoint's crossings.passes)",
-    )
-    parser.add_argument(
-        "--fill-unsure",
-        nargs="*",
-        choices=[c.value for c in CLASSES],
-        metavar="CLASS",
-        help=f"the points of these classes that the strip refiner is not sure of follow its sure points "
-        f"next to them, {where} (none given: no class; default: the checkpoint's refiner.fill_unsure)",
-    )
 
 
 def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
@@ -458,35 +289,12 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--device")
     ev.add_argument("--precision", choices=PRECISION_NAMES, default="fp32", help="bf16: convolutions in bf16")
     ev.add_argument(
-        "--seg-rescore",
-        type=power,
-        metavar="POWER",
-        help="score by the class probability times the BEV line evidence to this power (0: the class "
-        "probability alone; default: as the checkpoint scores, by its fitted rescorer if it has one, "
-        "else with its decoder.seg_rescore)",
-    )
-    ev.add_argument(
-        "--refine",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="place the elements with the checkpoint's fitted refiner if it has one (default; "
-        "--no-refine: as the decoder placed them)",
-    )
-    ev.add_argument(
-        "--refine-top-k",
-        type=count,
-        metavar="K",
-        help="refine each frame's best K elements (0: all; default: the checkpoint's refiner.top_k)",
-    )
-    add_placement_options(ev, "in this evaluation")
-    add_memory_options(ev)
-    ev.add_argument(
-        "--rsu-average",
-        type=frames_count,
-        default=1,
-        metavar="K",
-        help="the RSU sends the mean of its last K messages (shared/rsu_average.py; as v2i rsu "
-        "--average-frames; default 1: each frame's own, as the paper)",
+        "--profile",
+        type=profile_arg,
+        default="default",
+        metavar="NAME|FILE",
+        help="the stages after the network: the checkpoint's 'default' (fast) or 'full' profile, or a "
+        "pipeline profile YAML (shared/pipeline/config.py PipelineConfig)",
     )
     ev.set_defaults(func=cmd_evaluate)
 
@@ -497,17 +305,50 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
     av.add_argument("--out", type=Path, required=True, help="the averaged checkpoint to write")
     av.set_defaults(func=cmd_average)
 
-    rs = subparsers.add_parser(
-        "rescore", help="fit a trained network's pair scores on datasets it was not trained on"
+    ft = subparsers.add_parser(
+        "fit",
+        help="fit the heads after the network (rescorer, strip refiner, crossing refiner, placement "
+        "scorer, in that order) on datasets it was not trained on",
     )
-    add_fitting_arguments(rs, "rescorer", steps=3000, unit="8192 pairs")
-    rs.add_argument("--hidden", type=int, default=64, help="width of the rescorer's two hidden layers")
-    rs.add_argument(
-        "--network-features",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="also read the last decoder layer's instance feature and the fused BEV along each "
-        "element (default; --no-network-features: the 28 cues alone, as stage 15 fitted)",
+    ft.add_argument("--checkpoint", type=Path, required=True, help="a trained network")
+    ft.add_argument(
+        "--data", type=Path, nargs="+", required=True, help="datasets whose train split to fit on"
     )
-    rs.set_defaults(func=cmd_rescore)
-    add_refine_parser(subparsers)
+    ft.add_argument("--out", type=Path, required=True, help="the checkpoint to write, with its heads")
+    ft.add_argument(
+        "--config",
+        type=Path,
+        help="fit settings and the profiles to ship (YAML, shared/training/fit.py FitConfig)",
+    )
+    ft.add_argument(
+        "--from",
+        dest="start",
+        choices=HEADS,
+        default=HEADS[0],
+        help="fit this head and every one after it, keeping those before it (default: the first)",
+    )
+    ft.add_argument(
+        "--to",
+        dest="stop",
+        choices=HEADS,
+        default=HEADS[-1],
+        help="the last head to fit; the heads after it stay unfitted (default: the last)",
+    )
+    ft.add_argument(
+        "--precision", choices=PRECISION_NAMES, help="the network's forward passes (default fp32)"
+    )
+    ft.add_argument("--device")
+    ft.set_defaults(func=cmd_fit)
+
+    rc = subparsers.add_parser(
+        "recipe",
+        help="rebuild the shipped checkpoints from nothing: datasets, training, average, heads (resumable)",
+    )
+    rc.add_argument("recipe", type=Path, help="recipes/NAME.yaml")
+    rc.add_argument("--out", type=Path, help="datasets and runs (default runs/recipe/NAME)")
+    rc.add_argument(
+        "--smoke",
+        action="store_true",
+        help="the same steps on small datasets at a few steps each, shipped into --out (a check, minutes)",
+    )
+    rc.set_defaults(func=cmd_recipe)

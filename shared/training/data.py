@@ -1,26 +1,42 @@
 """The training/evaluation view of a dataset: samples encoded as tensors, with the RSU
-present, absent (vehicle-only or a dropped link) or delayed (the RSU's previous frame)."""
+present, absent (vehicle-only or a dropped link) or delayed (the RSU's previous frame); and a
+batch through both halves of the network on one machine (``forward_batch``)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+import torch
+from torch import Tensor
 from torch.utils.data import Dataset
 
 from shared.data.loader import V2IDataset
 from shared.data.sample import Sample
-from shared.model.config import ModelConfig
-from shared.model.inputs import Encoded, encode, relevance_mask, rsu_line_masks
+from shared.model.config import NetworkConfig
+from shared.model.inputs import BATCH_TENSORS, Encoded, encode, relevance_mask, rsu_line_masks
+from shared.model.v2i_hd import V2IHD
+from shared.training.config import TrainConfig
 
 
 class MapDataset(Dataset):
     """mode: "v" (never RSU), "vi" (always), "vi-dropout" (when ``augment``, the RSU is dropped
-    or one frame late at random; otherwise as "vi").
+    or one frame late at random, with ``link``'s probabilities; otherwise as "vi").
 
     Random draws depend on (seed, epoch, index) only, so a resumed run sees the same data.
     """
 
-    def __init__(self, ds: V2IDataset, cfg: ModelConfig, mode: str, augment: bool, seed: int = 0) -> None:
+    def __init__(
+        self,
+        ds: V2IDataset,
+        cfg: NetworkConfig,
+        mode: str,
+        augment: bool,
+        seed: int = 0,
+        link: TrainConfig | None = None,
+    ) -> None:
         self.ds, self.cfg, self.mode, self.augment, self.seed = ds, cfg, mode, augment, seed
+        self.link = link or TrainConfig()
         self.epoch = 0
         self._rsu_targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -33,7 +49,7 @@ class MapDataset(Dataset):
             return None
         if self.mode != "vi-dropout" or not self.augment:
             return sample
-        t = self.cfg.train
+        t = self.link
         draw = np.random.default_rng([self.seed, self.epoch, i]).random()
         if draw < t.rsu_drop_prob:
             return None
@@ -65,3 +81,45 @@ class MapDataset(Dataset):
             lines = rsu_line_masks(world_map, grid, world_from_grid) if self.cfg.rsu_line_head else None
             self._rsu_targets[key] = (relevance_mask(world_map, grid, world_from_grid), lines)
         return self._rsu_targets[key]
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    out = dict(batch)
+    for k in (*BATCH_TENSORS, "rsu_present"):
+        out[k] = batch[k].to(device, non_blocking=True)
+    out["targets"] = [{k: v.to(device) for k, v in t.items()} for t in batch["targets"]]
+    return out
+
+
+def forward_batch(
+    model: V2IHD,
+    batch: dict,
+    link: Callable[[Tensor], Tensor] | None = None,
+    rsu_lines: bool | None = None,
+) -> list[dict[str, Tensor]]:
+    """Both halves on one machine: the RSU half only for the items that have roadside images.
+
+    link: what happens to the RSU message on its way (e.g. a codec round trip), (B, C'+1, H, W) in and out.
+    rsu_lines: also run the RSU line head (a model with one); None: in training only.
+    """
+    present = batch["rsu_present"]
+    args = (batch["front"], batch["front_intrinsics"], batch["cam_from_ego"])
+    if not bool(present.any()):
+        return model(*args)
+    idx = present.nonzero()[:, 0]
+    part = model.encode_rsu(
+        batch["rsu_images"][idx],
+        batch["rsu_intrinsics"][idx],
+        batch["rsu_cam_from_grid"][idx],
+        batch["rsu_mask"][idx],
+    )
+    sent = part if link is None else link(part)
+    message = sent.new_zeros((len(present), *sent.shape[1:]))
+    message[idx] = sent
+    outputs = model(*args, rsu_message=message, grid_from_ego=batch["grid_from_ego"], rsu_present=present)
+    outputs[-1]["rsu_logit"], outputs[-1]["rsu_index"] = part[:, -1], idx  # (Bp, Hr, Wr), (Bp,)
+    wanted = model.training if rsu_lines is None else rsu_lines  # a training-only head: evaluation skips it
+    if wanted and model.rsu_line_head is not None:
+        # from the message before the link, so that the cells a sparse link drops are taught too
+        outputs[-1]["rsu_lines"] = model.rsu_lines(part)  # (Bp, K, Hr, Wr)
+    return outputs

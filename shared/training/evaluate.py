@@ -1,35 +1,32 @@
-"""`v2i evaluate`: run a checkpoint over a dataset split, write predictions, metrics and pictures."""
+"""`v2i evaluate`: a checkpoint's pipeline over a dataset split: predictions, metrics and pictures."""
 
 from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
+from shared.checkpoint import load_pipeline, require_rsu_half
 from shared.data.loader import V2IDataset
 from shared.data.sample import Sample
+from shared.data.viz import SHOW_SCORE, sample_figure, tile_figure
 from shared.io import write_json_atomic
 from shared.map_elements import MapElement, transform_elements
-from shared.map_memory import MapMemoryConfig, with_memory
 from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS, FrameVectors, evaluate
 from shared.metrics.score import vector_json
 from shared.model.config import Precision
-from shared.model.ground_tile import render_tile
 from shared.model.inputs import collate, rsu_inputs, upsampling_note
-from shared.model.v2i_hd import V2IHD
-from shared.rsu_average import RsuAverage
-from shared.training.checkpoint import load_model, require_rsu_half
-from shared.training.data import MapDataset
+from shared.pipeline.config import PipelineConfig
+from shared.pipeline.ground_tile import batch_tiles, render_tile
+from shared.pipeline.pipeline import DrivePosition, FrameInputs, MapPipeline
+from shared.training.data import MapDataset, forward_batch, to_device
 from shared.training.device import pick_device
-from shared.training.train import forward_batch, to_device
-from shared.viz import SHOW_SCORE, sample_figure, tile_figure
 from shared.wire import CodecSpec, decode_tensor, encode_tensor
 
 
@@ -43,59 +40,35 @@ def frames_json(frames: list[FrameVectors]) -> dict:
     return {"frames": out}
 
 
-def frame_vectors(
-    model: V2IHD,
-    outputs: list[dict],
-    batch: dict,
-    seg_power: float | None = None,
-    refine: bool = True,
-    refine_top_k: int | None = None,
-) -> list[FrameVectors]:
-    """One batch's network outputs (every decoder layer) -> one scored vector map per token, as
-    ``v2i evaluate`` writes and scores them (``V2IHD.vector_maps``), placed by the network's
-    fitted refiner unless ``refine`` is False (``V2IHD.refined``, its best ``refine_top_k``)."""
-    items = model.vector_maps(outputs, batch["rsu_present"], seg_power)
-    if refine:
-        camera = batch["front"], batch["front_intrinsics"], batch["cam_from_ego"]
-        items = model.refined(items, *camera, top_k=refine_top_k, tiles=model.ground_tiles(batch))
-    tokens = batch["tokens"]
-    return [
-        FrameVectors(token, [e for e, _ in frame], np.array([s for _, s in frame]))
-        for token, frame in zip(tokens, items, strict=True)
-    ]
+def batch_inputs(pipeline: MapPipeline, batch: dict, samples: dict[str, Sample]) -> FrameInputs:
+    """What the pipeline's stages read of a collated batch: the RSU ground tiles its refiners
+    read, rendered as each frame's RSU renders them, and where each frame lies in its drive
+    (for the map memory)."""
+    cells = pipeline.tile_grid
+    tiles = batch_tiles(batch, cells) if cells is not None else None
+    drives = None
+    if pipeline.memory is not None:
+        picked = [samples[t] for t in batch["tokens"]]
+        drives = [DrivePosition(s.sequence, s.frame, s.ego_pose) for s in picked]
+    return FrameInputs.of_batch(batch, tiles, drives)
 
 
-def check_capture_order(data_dir: Path, drives: list[tuple[str, int]]) -> None:
-    """Raise ValueError unless each drive's frames come together and in capture order, as the
-    RSU averaging (which keeps one drive's history at a time) reads them."""
-    done: set[str] = set()
-    for (drive, frame), (before, last) in zip(drives[1:], drives[:-1], strict=True):
-        if drive != before:
-            done.add(before)
-            if drive in done:
-                raise ValueError(
-                    f"{data_dir}: drive {drive} is split; --rsu-average needs each drive's frames together"
-                )
-        elif frame <= last:
-            raise ValueError(
-                f"{data_dir}: drive {drive} frame {frame} after {last}; --rsu-average needs capture order"
-            )
+def codec_link(codec: CodecSpec, seen: dict[str, list[float]]):
+    """A ``forward_batch`` link that sends every RSU message through ``codec`` (encode -> bytes ->
+    decode), as the deployed system does, and appends each message's size and encode and decode
+    ms to ``seen["bytes"]``, ``seen["encode_ms"]`` and ``seen["decode_ms"]``."""
 
-
-def averaged_link(
-    average: RsuAverage,
-    drives: list[tuple[str, int]],
-    present: torch.Tensor,
-    then: Callable[[torch.Tensor], torch.Tensor] | None,
-) -> Callable[[torch.Tensor], torch.Tensor]:
-    """A ``forward_batch`` link that averages each RSU message with the drive's earlier ones
-    (``RsuAverage``), then hands them to ``then`` (the codec) where given. drives: each batch
-    item's (drive, frame); present (B,) bool: the items whose messages the link receives."""
-    sending = [d for d, p in zip(drives, present.tolist(), strict=True) if p]
-
-    def link(message: torch.Tensor) -> torch.Tensor:  # (Bp, C' + 1, Hr, Wr)
-        out = torch.stack([average(d, f, m) for (d, f), m in zip(sending, message, strict=True)])
-        return out if then is None else then(out)
+    def link(message: torch.Tensor) -> torch.Tensor:
+        out = []
+        for item in message.cpu().numpy():
+            start = time.perf_counter()
+            data, spec = encode_tensor(item, codec)
+            encoded = time.perf_counter()
+            out.append(decode_tensor(data, spec, item.shape))
+            seen["encode_ms"].append((encoded - start) * 1e3)
+            seen["decode_ms"].append((time.perf_counter() - encoded) * 1e3)
+            seen["bytes"].append(len(data))
+        return torch.from_numpy(np.stack(out)).to(message.device)
 
     return link
 
@@ -113,131 +86,94 @@ def run_evaluation(
     progress: bool = True,
     codec: CodecSpec | None = None,
     precision: Precision = "fp32",
-    seg_rescore: float | None = None,
-    memory: MapMemoryConfig | None = None,
-    rsu_average: int = 1,
-    refine: bool = True,
-    refine_top_k: int | None = None,
-    placement: dict | None = None,
+    profile: str | PipelineConfig = "default",
 ) -> dict:
-    """mode "v": vehicle only; "vi": with the RSU. Writes predictions.json, gt.json, metrics.json
-    and a few PNGs into out_dir; returns the metrics (with timing).
+    """mode "v": vehicle only; "vi": with the RSU. Runs the checkpoint's ``profile`` (a name, or
+    a whole PipelineConfig) and writes predictions.json, gt.json, metrics.json and a few PNGs
+    into out_dir; returns the metrics (with timing).
 
-    codec: send every RSU message through this wire codec (encode -> bytes -> decode), as the
-    deployed system does; the metrics then carry the measured bytes per message.
-    precision: "fp32" or "bf16" (V2IHD.set_precision).
-    seg_rescore: score by the class probability times the BEV line evidence to this power
-    (shared.model.predict); None: as the checkpoint scores, by its fitted rescorer if it has one
-    (shared.model.rescorer), else with its ``decoder.seg_rescore``.
-    memory: carry each drive's earlier predictions forward (shared.map_memory); None: single frames.
-    rsu_average: the RSU sends the mean of its last this many messages of the drive
-    (shared.rsu_average), before the codec, as ``v2i rsu --average-frames`` does; 1: each frame's own.
-    refine: place the elements with the checkpoint's fitted refiners if it has them
-    (shared.model.refiner, shared.model.crossing_refiner); False: as the decoder placed them.
-    refine_top_k: refine each frame's best this many elements (0: all); None: the checkpoint's
-    ``refiner.top_k``.
-    placement: ``V2IHD.set_placement``'s settings of the refiners' passes and ``fill_unsure``
-    (None, or a setting left out: the checkpoint's).
+    codec: send every RSU message through this wire codec, as the deployed system does; the
+    metrics then carry the measured bytes per message. precision: "fp32" or "bf16"
+    (V2IHD.set_precision). Frames are run in capture order within each drive, as a vehicle
+    meets them (the map memory of a profile that has one reads the drive's earlier frames).
     """
-    if rsu_average < 1:
-        raise ValueError(f"rsu_average must be >= 1, got {rsu_average}")
     dev = pick_device(device)
-    model, meta = load_model(checkpoint, dev)
-    model.set_precision(precision)
-    model.set_placement(**(placement or {}))
-    cfg = model.cfg
+    pipeline, ckpt = load_pipeline(checkpoint, profile, dev, precision)
     if mode == "vi":
-        require_rsu_half(cfg, checkpoint, "be evaluated with the RSU")
-    seg_power = cfg.decoder.seg_rescore if seg_rescore is None else seg_rescore
-    if seg_power < 0:
-        raise ValueError(f"seg_rescore must be >= 0, got {seg_power}")
+        require_rsu_half(ckpt, "be evaluated with the RSU")
+    network = pipeline.network
     ds = V2IDataset(data_dir, split=split)
-    view = MapDataset(ds, cfg, "v" if mode == "v" else "vi", augment=False)
+    view = MapDataset(ds, network.cfg, "v" if mode == "v" else "vi", augment=False)
     # the first sample with RSU cameras (if any) shows every camera kind the split holds
     first = next((s for s in ds if s.roadside), ds[0]) if len(ds) else None
-    note = upsampling_note(first, cfg, rsu=mode != "v") if first is not None else None
+    note = upsampling_note(first, network.cfg, rsu=mode != "v") if first is not None else None
     if note:
         print(note, file=sys.stderr)
     indices = list(range(len(view)))[:limit]
-    samples = [ds[i] for i in indices]
-    drive_of = {s.token: (s.sequence, s.frame) for s in samples}
-    average = None
-    if rsu_average > 1 and mode == "vi":
-        check_capture_order(data_dir, [drive_of[s.token] for s in samples])
-        average = RsuAverage(rsu_average)
-    loader = DataLoader(torch.utils.data.Subset(view, indices), batch_size=4, collate_fn=collate)
+    loaded = [ds[i] for i in indices]
+    samples = {s.token: s for s in loaded}
+    order = sorted(indices, key=lambda i: (loaded[i].sequence, loaded[i].frame))
+    loader = DataLoader(Subset(view, order), batch_size=4, collate_fn=collate)
     preds, compute_s = [], 0.0
-    wire_bytes: list[int] = []
-
-    def through_codec(message: torch.Tensor) -> torch.Tensor:
-        out = []
-        for item in message.cpu().numpy():
-            data, spec = encode_tensor(item, codec)
-            wire_bytes.append(len(data))
-            out.append(decode_tensor(data, spec, item.shape))
-        return torch.from_numpy(np.stack(out)).to(message.device)
-
+    wire: dict[str, list[float]] = {"bytes": [], "encode_ms": [], "decode_ms": []}
+    link = codec_link(codec, wire) if codec is not None else None
     with torch.no_grad():
         for batch in tqdm(loader, disable=not progress, desc=f"evaluate {mode}", unit="batch"):
             batch = to_device(batch, dev)
+            inputs = batch_inputs(pipeline, batch, samples)  # the tiles are the RSU's work: not timed
             start = time.perf_counter()
-            link = through_codec if codec is not None else None
-            if average is not None:
-                drives = [drive_of[t] for t in batch["tokens"]]
-                link = averaged_link(average, drives, batch["rsu_present"], link)
-            outputs = forward_batch(model, batch, link)
-            frames = frame_vectors(model, outputs, batch, seg_rescore, refine, refine_top_k)
+            maps = pipeline.maps(forward_batch(network, batch, link), inputs)
             compute_s += time.perf_counter() - start
-            preds += frames
-    gts = [FrameVectors(sample.token, sample.gt) for sample in samples]
-    if memory is not None:
-        drives = [(s.sequence, s.frame, s.ego_pose) for s in samples]
-        start = time.perf_counter()
-        preds = with_memory(preds, drives, memory, model.ego_grid)
-        compute_s += time.perf_counter() - start  # the vehicle runs it too
+            for token, items in zip(batch["tokens"], maps, strict=True):
+                preds.append(FrameVectors(token, [e for e, _ in items], np.array([s for _, s in items])))
+    gts = [FrameVectors(s.token, s.gt) for s in loaded]
     metrics = evaluate(preds, gts, thresholds)
-    metrics["mode"] = mode
-    metrics["checkpoint"] = str(checkpoint)
-    metrics["precision"] = precision
-    metrics["scores"] = model.scoring(seg_rescore)
-    metrics["seg_rescore"] = None if metrics["scores"] == "rescorer" else seg_power
-    metrics["refined"] = refine and (model.refiner is not None or model.crossings is not None)
-    metrics["crossings_refined"] = refine and model.crossings is not None
-    metrics["placement_rescored"] = refine and model.placement_scorer is not None
-    if metrics["refined"]:
-        metrics["refine_top_k"] = cfg.refiner.top_k if refine_top_k is None else refine_top_k
-        metrics["refine_passes"] = {"strips": cfg.refiner.passes, "crossings": cfg.crossings.passes}
-        metrics["fill_unsure"] = [c.value for c in cfg.refiner.fill_unsure]
-    if memory is not None:
-        metrics["memory"] = memory.model_dump(mode="json")
-    metrics["rsu_average"] = rsu_average if average is not None else 1  # what the RSU messages had
-    metrics["compute_fps"] = round(len(indices) / max(compute_s, 1e-9), 2)
-    if codec is not None:
+    metrics.update(
+        {
+            "mode": mode,
+            "checkpoint": str(checkpoint),
+            "profile": profile if isinstance(profile, str) else "given",
+            "pipeline": pipeline.cfg.model_dump(mode="json"),
+            "precision": precision,
+            "compute_fps": round(len(indices) / max(compute_s, 1e-9), 2),
+        }
+    )
+    if codec is not None and wire["bytes"]:
         metrics["codec"] = codec.model_dump(mode="json")
-        metrics["payload_bytes_per_message"] = round(float(np.mean(wire_bytes)), 1) if wire_bytes else 0.0
+        metrics["payload_bytes_per_message"] = round(float(np.mean(wire["bytes"])), 1)
+        metrics["codec_ms"] = {k: round(float(np.median(wire[k])), 2) for k in ("encode_ms", "decode_ms")}
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out_dir / "predictions.json", frames_json(preds))
+    by_token = {p.token: p for p in preds}
+    write_json_atomic(out_dir / "predictions.json", frames_json([by_token[g.token] for g in gts]))
     write_json_atomic(out_dir / "gt.json", frames_json(gts))
     write_json_atomic(out_dir / "metrics.json", metrics, indent=2)
-    for i in indices[:: max(1, len(indices) // max(pictures, 1))][:pictures]:
-        sample = ds[i]
-        shown = [e for e, s in zip(preds[i].elements, preds[i].scores, strict=True) if s >= SHOW_SCORE]
-        images = [ds.load_image(r.view) for r in sample.roadside]
-        figure = sample_figure(sample, ds.load_image(sample.front), images, predictions=shown)
-        cv2.imwrite(str(out_dir / f"{sample.token}_{mode}.png"), figure)
-        if mode == "vi" and model.reads_tiles and sample.rsu_grids:
-            picture = tile_picture(model, sample, images, shown)
-            cv2.imwrite(str(out_dir / f"{sample.token}_{mode}_tile.png"), picture)
+    for sample in loaded[:: max(1, len(loaded) // max(pictures, 1))][:pictures]:
+        write_pictures(pipeline, ds, sample, by_token[sample.token], mode, out_dir)
     return metrics
 
 
+def write_pictures(
+    pipeline: MapPipeline, ds: V2IDataset, sample: Sample, pred: FrameVectors, mode: str, out_dir: Path
+) -> None:
+    """The sample's cameras and BEV with its GT and the predictions scoring SHOW_SCORE or more;
+    in V&I mode with refiners that read the RSU's ground tile, that tile with both over it too."""
+    shown = [e for e, s in zip(pred.elements, pred.scores, strict=True) if s >= SHOW_SCORE]
+    images = [ds.load_image(r.view) for r in sample.roadside]
+    figure = sample_figure(sample, ds.load_image(sample.front), images, predictions=shown)
+    cv2.imwrite(str(out_dir / f"{sample.token}_{mode}.png"), figure)
+    if mode == "vi" and pipeline.tile_grid is not None and sample.rsu_grids:
+        cv2.imwrite(
+            str(out_dir / f"{sample.token}_{mode}_tile.png"), tile_picture(pipeline, sample, images, shown)
+        )
+
+
 def tile_picture(
-    model: V2IHD, sample: Sample, images: list[np.ndarray], shown: list[MapElement]
+    pipeline: MapPipeline, sample: Sample, images: list[np.ndarray], shown: list[MapElement]
 ) -> np.ndarray:
     """The ground tile the sample's RSU sends, with its GT and the shown predictions over it."""
     world_from_grid = sample.rsu_grids[0].world_from_grid
-    x = rsu_inputs([r.view for r in sample.roadside], images, world_from_grid, model.cfg)
-    grid = model.tile_grid()
+    x = rsu_inputs([r.view for r in sample.roadside], images, world_from_grid, pipeline.network.cfg)
+    grid = pipeline.tile_grid
     tile = render_tile(x["rsu_images"], x["rsu_intrinsics"], x["rsu_cam_from_grid"], x["rsu_mask"], grid)
     grid_from_ego = world_from_grid.inverse() @ sample.ego_pose
     in_grid = [transform_elements(e, grid_from_ego) for e in (sample.gt, shown)]

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from shared.model.config import ModelConfig
+from shared.training.config import RunConfig
 
 
-def resumed_total(state: dict, cfg: ModelConfig, last: Path, total: int, max_steps: int | None) -> int:
+def run_config_of(state: dict) -> dict:
+    """A training checkpoint's run settings, as ``RunConfig.model_dump`` lays them out."""
+    return {"network": state["network"]["config"], **state["training"]}
+
+
+def resumed_total(state: dict, cfg: RunConfig, last: Path, total: int, max_steps: int | None) -> int:
     """The schedule length a resumed run continues: its own. ValueError (one line) when the
     settings given now differ from the run's, which would make it another run."""
-    run_cfg, now = state["config"], cfg.model_dump(mode="json")
+    run_cfg, now = run_config_of(state), cfg.model_dump(mode="json")
     if run_cfg != now:
         key, then_value, now_value = first_difference(run_cfg, now)
         raise ValueError(

@@ -8,7 +8,7 @@ Pure bytes in, bytes out: no Zenoh here. Key expressions, sessions, queryables a
 are in ``shared.transport``.
 """
 
-from shared.wire.codec import DROPPED_LOGIT, CodecSpec, WireError, decode_tensor, encode_tensor
+from shared.wire.codec import DEFAULT_CODEC, DROPPED_LOGIT, CodecSpec, WireError, decode_tensor, encode_tensor
 from shared.wire.messages import (
     KINDS,
     MAX_MESSAGE_SIZE,
@@ -37,6 +37,7 @@ __all__ = [
     "BevHeader",
     "CameraSpec",
     "CodecSpec",
+    "DEFAULT_CODEC",
     "Decoded",
     "GridSpec",
     "HeartbeatHeader",

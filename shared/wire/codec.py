@@ -1,11 +1,17 @@
 """The BEV tensor codec: what the payload of a ``bev`` message holds (docs/PROTOCOL.md).
 
-Three stages, each optional, always applied in this order on encode (and reversed on decode):
+Four stages, each optional, always applied in this order on encode (and reversed on decode):
 
 1. sparsify  (Where2comm-style): keep only the cells whose sigmoid(confidence) >= threshold;
    the body starts with a packed bitmask of the kept cells, then the values are (C, K).
 2. quantize: fp32, fp16, or int8 with a symmetric per-channel scale (scale = max|x| / 127).
-3. compress: none, zstd or lz4 (frame format) over the whole body.
+3. delta (dense int8 only): each int8 value replaced by its difference to the one above it,
+   then by that difference's difference to the one on its left (as PNG's filters, mod 256): a
+   BEV is smooth, so the differences are small numbers the compressor packs far better.
+4. compress: none, zstd or lz4 (frame format) over the whole body.
+
+``DEFAULT_CODEC`` is what an RSU sends unless told otherwise: the smallest setting within 1 mAP
+of uncompressed features (benchmarks/bench_codec.py).
 
 Decoding handles untrusted bytes: anything malformed raises ``WireError("bad_payload", ...)``
 and nothing else, and decompression never produces more than the body size the shape allows.
@@ -59,6 +65,9 @@ class CodecSpec(BaseModel):
     confidence_channel: int = Field(
         -1, description="channel holding the confidence logit (negative: from the end)"
     )
+    delta: Literal["none", "rows+cols"] = Field(
+        "none", description="rows+cols: int8 values as differences to the cell above, then to the left"
+    )
     compression: Literal["none", "zstd", "lz4"] = "zstd"
     level: int = Field(3, description="zstd 1..22, lz4 0..16 (>= 3: high compression); ignored for none")
 
@@ -67,7 +76,16 @@ class CodecSpec(BaseModel):
         lo, hi = LEVELS[self.compression]
         if not lo <= self.level <= hi:
             raise ValueError(f"level {self.level} is outside {lo}..{hi} for compression '{self.compression}'")
+        if self.delta != "none" and (self.quant != "int8" or self.sparse_threshold is not None):
+            raise ValueError(
+                f"delta {self.delta} applies to a dense int8 tensor (quant int8, no sparse_threshold)"
+            )
         return self
+
+
+# int8 with differences along both axes and zstd 6: 1.6x smaller than int8 + zstd 19, at a tenth
+# of the encode time, and decoded to exactly the same int8 values
+DEFAULT_CODEC = CodecSpec(quant="int8", delta="rows+cols", compression="zstd", level=6)
 
 
 # ---------------------------------------------------------------------------- stage 1: sparsify
@@ -124,7 +142,22 @@ def dequantize(body: memoryview, quant: str, channels: int, n: int) -> np.ndarra
     return values
 
 
-# ---------------------------------------------------------------------------- stage 3: compress
+# ---------------------------------------------------------------------------- stage 3: delta
+
+
+def delta_encode(q: np.ndarray) -> np.ndarray:
+    """(C, H, W) int8 -> the same shape: differences to the row above, then to the column on the
+    left (the first row and column against 0), wrapping as int8 does."""
+    rows = np.diff(q, axis=1, prepend=np.zeros_like(q[:, :1]))
+    return np.diff(rows, axis=2, prepend=np.zeros_like(rows[:, :, :1]))
+
+
+def delta_decode(d: np.ndarray) -> np.ndarray:
+    """Inverse of delta_encode (cumulative sums along the columns, then the rows, mod 256)."""
+    return np.cumsum(np.cumsum(d, axis=2, dtype=np.int8), axis=1, dtype=np.int8)
+
+
+# ---------------------------------------------------------------------------- stage 4: compress
 
 
 def compress(body: bytes, compression: str, level: int) -> bytes:
@@ -197,6 +230,9 @@ def encode_tensor(x: np.ndarray, spec: CodecSpec | None = None) -> tuple[bytes, 
         head = np.packbits(mask, bitorder="big").tobytes()
         flat = flat[:, mask]
     body = head + quantize(flat, spec.quant)
+    if spec.delta != "none":
+        q = np.frombuffer(body, np.int8, c * h * w, offset=4 * c).reshape(c, h, w)
+        body = body[: 4 * c] + delta_encode(q).tobytes()
     return compress(body, spec.compression, spec.level), spec.model_dump()
 
 
@@ -214,6 +250,9 @@ def _check_shape(shape: Sequence[int], max_elements: int) -> tuple[int, int, int
 def _check_spec(spec: CodecSpec | Mapping) -> CodecSpec:
     if isinstance(spec, CodecSpec):
         return spec
+    missing = sorted(set(CodecSpec.model_fields) - set(spec)) if isinstance(spec, Mapping) else []
+    if missing:  # a sender states every stage: a default filled in could decode the wrong one
+        raise WireError("bad_payload", f"codec field '{missing[0]}': missing (every codec key is required)")
     try:
         return CodecSpec.model_validate(spec, strict=True)
     except ValidationError as exc:
@@ -256,6 +295,9 @@ def decode_tensor(
         raise WireError(
             "bad_payload", f"body is {len(body)} bytes, expected {expected} for {c}x{n} {spec.quant} values"
         )
+    if spec.delta != "none":
+        d = np.frombuffer(body, np.int8, c * n, offset=offset + 4 * c).reshape(c, h, w)
+        body = memoryview(bytes(body[: offset + 4 * c]) + delta_decode(d).tobytes())
     values = dequantize(body[offset:], spec.quant, c, n)
     if mask is None:
         return values.reshape(c, h, w)

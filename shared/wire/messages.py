@@ -129,7 +129,7 @@ class HeartbeatHeader(WireModel):
 
 
 class TileHeader(WireModel):
-    """Header of a ``tile`` message, the RSU's ground tile (shared/model/ground_tile.py); the
+    """Header of a ``tile`` message, the RSU's ground tile (shared/pipeline/ground_tile.py); the
     payload is one 8-bit greyscale PNG of the grid's (H, W) cells (shared/wire/tile.py)."""
 
     rsu_id: Chunk

@@ -1,6 +1,6 @@
 """The payload of a ``tile`` message: the RSU's ground tile as one 8-bit greyscale PNG.
 
-The tile (shared/model/ground_tile.py) is uint8, 0 where no RSU camera sees the cell; PNG keeps
+The tile (shared/pipeline/ground_tile.py) is uint8, 0 where no RSU camera sees the cell; PNG keeps
 it exactly, so the vehicle's refiner reads what it was fitted on. Decoding handles untrusted
 bytes: the PNG's own header must declare the header's grid shape, 8-bit greyscale, before
 anything is decompressed (a small file cannot unpack into a huge image), and anything else

@@ -27,14 +27,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from shared.geometry import BevGrid
-from shared.model.predict import line_support, sample_along
+from shared.metrics.chamfer_ap import DEFAULT_THRESHOLDS  # one output / grade per threshold
+from shared.pipeline.scores import line_support, sample_along
 
-THRESHOLDS = (0.2, 0.5, 1.0)  # metres: the paper's chamfer thresholds, one output each
 SHIFT_M = 1.0  # how far the element is moved to compare the line evidence beside it
 DUPLICATE_M = 1.0  # chamfer distance under which another pair of the class counts as a duplicate
 NUM_FEATURES = 28  # the cues; network_features adds 3 C (C: the BEV / decoder channels)
-# weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
-FITTED_PREFIX = "rescorer."
 
 
 def metric(points: Tensor, grid: BevGrid) -> Tensor:
@@ -46,9 +44,12 @@ def metric(points: Tensor, grid: BevGrid) -> Tensor:
 def shifted_support(seg_logits: Tensor, points: Tensor, grid: BevGrid) -> Tensor:
     """(B, K, He, We), (B, N, Nv, 2) -> (B, N, K, 4): ``line_support`` with the element moved by
     SHIFT_M forward, back, left and right."""
+    b, n = points.shape[:2]
     span = points.new_tensor([grid.front + grid.rear, grid.left + grid.right])
     moves = ((SHIFT_M, 0.0), (-SHIFT_M, 0.0), (0.0, SHIFT_M), (0.0, -SHIFT_M))
-    return torch.stack([line_support(seg_logits, points + points.new_tensor(m) / span) for m in moves], -1)
+    moved = torch.cat([points + points.new_tensor(m) / span for m in moves], dim=1)  # (B, 4 N, Nv, 2)
+    support = line_support(seg_logits, moved)  # (B, 4 N, K): one sampling for the four moves
+    return support.view(b, len(moves), n, -1).permute(0, 2, 3, 1)
 
 
 def pair_chamfer(points_m: Tensor) -> Tensor:
@@ -141,7 +142,7 @@ def pair_features(
     """The decoder's per-layer outputs (the last with bev_seg, and with network_features its
     instance_features and bev), rsu_present (B,) bool -> (features (B, N, K, num_features),
     base scores (B, N, K)): the base score is the class probability times the line evidence to
-    ``seg_power``, as ``shared.model.predict.line_scores`` scores. Each row is the instance's
+    ``seg_power``, as ``shared.pipeline.scores.line_scores`` scores. Each row is the instance's
     shared features, then the class's own (``pair_parts``)."""
     instance, per_class, base = pair_parts(outputs, grid, rsu_present, seg_power, network_features)
     k = per_class.shape[2]
@@ -149,7 +150,7 @@ def pair_features(
 
 
 class Rescorer(nn.Module):
-    """features (..., F) -> logits (..., len(THRESHOLDS)) of a true positive at each
+    """features (..., F) -> logits (..., len(DEFAULT_THRESHOLDS)) of a true positive at each
     threshold. The features are standardized with the statistics of the samples it was fitted on."""
 
     def __init__(self, hidden: int, features: int = NUM_FEATURES) -> None:
@@ -161,7 +162,7 @@ class Rescorer(nn.Module):
             nn.GELU(),
             nn.Linear(hidden, hidden),
             nn.GELU(),
-            nn.Linear(hidden, len(THRESHOLDS)),
+            nn.Linear(hidden, len(DEFAULT_THRESHOLDS)),
         )
 
     def forward(self, features: Tensor) -> Tensor:

@@ -5,7 +5,7 @@ probability that the network's own BEV line head (``bev_seg``) gives the class a
 element, to a power (``decoder.seg_rescore``). The decoder's class head sees one pooled feature
 per instance and knows little about where exactly its points lie; the line head sees every cell,
 so an element drawn off its line loses rank against one drawn on it. A network with a fitted
-rescorer scores its pairs with that instead (shared/model/rescorer.py, ``V2IHD.pair_scores``).
+rescorer scores its pairs with that instead (shared/pipeline/rescorer.py, ``V2IHD.pair_scores``).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The RSU's ground tile: its cameras' view of the road surface as one grey image over its grid.
 
-The refiner (shared/model/refiner.py) places each decoded element's points from images of the
+The refiner (shared/pipeline/strip_refiner.py) places each decoded element's points from images of the
 ground. The vehicle's front camera sees a crossing 25 m ahead at about 1.5 m of depth per pixel;
 the RSU's cameras look down on it from the pole. The RSU renders what its cameras see of the
 ground plane onto a fine grid fixed in its intersection frame (the RSU grid's extent, cells of
@@ -129,7 +129,10 @@ def sample_tile(tile: Tensor, grid: BevGrid, grid_from_ego: Tensor, strips: Tens
     flat = strips.reshape(-1, 2).float()
     rot, trans = grid_from_ego[:2, :2].float(), grid_from_ego[:2, 3].float()
     xy = flat @ rot.T + trans  # (E P T, 2) grid frame
-    coords = torch.from_numpy(grid.to_grid_sample(xy.detach().cpu().numpy())).to(xy)[None, None]
+    # BevGrid.to_grid_sample in torch: u runs along the columns (left = y max), v along the rows
+    u = (grid.left - xy[:, 1]) / (grid.left + grid.right) * 2 - 1
+    v = (grid.front - xy[:, 0]) / (grid.front + grid.rear) * 2 - 1
+    coords = torch.stack([u, v], dim=-1)[None, None]
     image = tile.to(strips.device).float()[None, None]
     seen = F.grid_sample((image > 0).float(), coords, mode="nearest", align_corners=False)[0, 0, 0]
     grey = F.grid_sample(image / 255.0, coords, mode="bilinear", align_corners=False)[0, 0, 0]

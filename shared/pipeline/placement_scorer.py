@@ -1,6 +1,6 @@
 """Scores after placement: how likely each element is to lie on its GT once the refiners placed it.
 
-The rescorer (shared/model/rescorer.py) scores the decoder's elements before the refiners move
+The rescorer (shared/pipeline/rescorer.py) scores the decoder's elements before the refiners move
 them, so it cannot know which placements the images pinned down. The refiners can: where a
 strip's probability over the offsets is peaked, the marking was found; where it is flat, or no
 camera saw the element, the placement is the decoder's guess. Measured on the shipped tiny-vi's
@@ -24,11 +24,8 @@ from torch import Tensor, nn
 
 from shared.map_elements import CLASSES, MapElement
 
-THRESHOLDS = (0.2, 0.5, 1.0)  # metres: the paper's chamfer thresholds, the targets' grades
 NUM_FEATURES = 4  # logit of the score, seen share, spread (m), not placed
 EPS = 1e-6  # scores are clamped this far from 0 and 1 before their logit
-# weights fitted to one refined network's outputs: a fine-tune or an average of it drops them
-FITTED_PREFIX = "placement_scorer."
 
 
 def placement_features(scores: Tensor, cues: Tensor, placed: Tensor) -> Tensor:

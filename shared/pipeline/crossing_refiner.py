@@ -2,7 +2,7 @@
 read from the images.
 
 A crossing is a painted rectangle across an arm of the road, but the decoder draws it as a ring
-of 20 points, and the strip refiner (shared/model/refiner.py) moves each point on its own along
+of 20 points, and the strip refiner (shared/pipeline/strip_refiner.py) moves each point on its own along
 a normal that turns at the corners; on the val set the predicted crossings came out 1.38 times
 as deep as their GT and about 1 m off-centre (docs/RESULTS.md, stage 19). With the two edges
 across the road where their GT lies, and nothing else changed, the crossings' AP goes from 8.7
@@ -26,9 +26,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from shared.map_elements import MapClass, MapElement, resample
-from shared.model.ground_tile import TileView
-from shared.model.refiner import (
+from shared.map_elements import MapClass, MapElement, resample_many
+from shared.pipeline.ground_tile import TileView
+from shared.pipeline.strip_refiner import (
     FRONT_CHANNELS,
     MIN_CONFIDENCE,
     TILE_CHANNELS,
@@ -36,10 +36,9 @@ from shared.model.refiner import (
     offsets,
     placement_cues,
     sample_strips,
+    strip_input,
 )
 
-# weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
-FITTED_PREFIX = "crossings."
 RING_SAMPLES = 100  # points the predicted ring is resampled to before its rectangle is fitted
 # the share of the ring's points trimmed off each end of each axis before the extent is read: the
 # decoder's rings bulge at the corners, and an enclosing box (cv2.minAreaRect) made the val
@@ -53,18 +52,26 @@ MAX_TURN_DEG = 20.0  # the largest turn fitted (the fit's examples turn by at mo
 
 def fit_rectangle(ring: np.ndarray) -> np.ndarray:
     """(N, 2) metres, a closed ring -> (6,): centre x, y, the long axis' unit direction x, y, and
-    the half extents along it and across it."""
-    dense = resample(ring.astype(np.float64), RING_SAMPLES, closed=True)
-    (cx, cy), (w, h), angle = cv2.minAreaRect(dense.astype(np.float32))
-    theta = np.deg2rad(angle if w >= h else angle + 90.0)
-    u = np.array([np.cos(theta), np.sin(theta)])
-    v = np.array([-u[1], u[0]])
-    along, across = (dense - [cx, cy]) @ u, (dense - [cx, cy]) @ v
-    lo_u, hi_u = np.percentile(along, [TRIM_LONG, 100 - TRIM_LONG])
-    lo_v, hi_v = np.percentile(across, [TRIM_SHORT, 100 - TRIM_SHORT])
-    centre = np.array([cx, cy]) + u * (lo_u + hi_u) / 2 + v * (lo_v + hi_v) / 2
-    half = np.maximum([(hi_u - lo_u) / 2, (hi_v - lo_v) / 2], MIN_HALF_M)
-    return np.concatenate([centre, u, half])
+    the half extents along it and across it (``fit_rectangles`` of one)."""
+    return fit_rectangles([ring])[0]
+
+
+def fit_rectangles(rings: list[np.ndarray]) -> np.ndarray:
+    """E closed rings, (N, 2) metres each -> (E, 6) rectangles, as ``fit_rectangle`` describes:
+    the minimum-area rectangle's axes (cv2.minAreaRect) and the ring's trimmed extents along them."""
+    dense = resample_many(rings, RING_SAMPLES, [True] * len(rings))  # (E, S, 2)
+    boxes = [cv2.minAreaRect(d.astype(np.float32)) for d in dense]
+    centre = np.array([b[0] for b in boxes], dtype=np.float64)  # (E, 2)
+    theta = np.deg2rad([angle if w >= h else angle + 90.0 for _, (w, h), angle in boxes])
+    u = np.stack([np.cos(theta), np.sin(theta)], axis=1)  # (E, 2)
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    rel = dense - centre[:, None]
+    along, across = (rel * u[:, None]).sum(-1), (rel * v[:, None]).sum(-1)  # (E, S)
+    lo_u, hi_u = np.percentile(along, [TRIM_LONG, 100 - TRIM_LONG], axis=1)
+    lo_v, hi_v = np.percentile(across, [TRIM_SHORT, 100 - TRIM_SHORT], axis=1)
+    centre = centre + u * ((lo_u + hi_u) / 2)[:, None] + v * ((lo_v + hi_v) / 2)[:, None]
+    half = np.maximum(np.stack([(hi_u - lo_u) / 2, (hi_v - lo_v) / 2], axis=1), MIN_HALF_M)
+    return np.concatenate([centre, u, half], axis=1)
 
 
 def edges(rects: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -134,12 +141,10 @@ class CrossingRefiner(nn.Module):
     side (across the road). Convolutions over the (K, T) strip image, dilated along the edge, so
     that a point between two stripes sees where its neighbours' stripes end."""
 
-    def __init__(
-        self, width: int, points: int, reach_m: float, step_m: float, ring_points: int, passes: int = 1
-    ) -> None:
+    def __init__(self, width: int, points: int, reach_m: float, step_m: float, ring_points: int) -> None:
         super().__init__()
         self.points, self.ring_points = points, ring_points
-        self.passes = passes  # not a weight: how many times ``place`` reads the edges
+        self.channels_last = False  # for_inference
         self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
         self.channels = FRONT_CHANNELS + TILE_CHANNELS
         self.body = dilated_body(self.channels + 2, width, (1, 1, 2, 4, 1), max_across=2)
@@ -148,28 +153,26 @@ class CrossingRefiner(nn.Module):
     def forward(self, strips: Tensor, kinds: Tensor) -> Tensor:
         n, _, k, t = strips.shape
         onehot = F.one_hot(kinds, 2).to(strips.dtype)[:, :, None, None].expand(n, -1, k, t)
-        return self.head(self.body(torch.cat([strips, onehot], dim=1)))[:, 0]
+        return self.head(self.body(strip_input(self, torch.cat([strips, onehot], dim=1))))[:, 0]
 
     def strips_of(
         self,
-        crossings: list[MapElement],
+        rects: Tensor,
         image: Tensor,
         intrinsics: Tensor,
         cam_from_ego: Tensor,
         tile: TileView | None = None,
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Crossings (ego metres), one camera and the RSU tile if any -> their rectangles (E, 6),
-        the edges' kinds (4 E,), the strips (4 E, S, K, T) the CNN reads and where its points lie
-        along each edge (4 E, K) metres."""
-        rects = torch.from_numpy(np.stack([fit_rectangle(c.points[:, :2]) for c in crossings])).float()
-        rects = rects.to(image.device)
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Rectangles (E, 6) (``fit_rectangles``), one camera and the RSU tile if any -> the edges'
+        kinds (4 E,), the strips (4 E, S, K, T) the CNN reads and where its points lie along each
+        edge (4 E, K) metres."""
         pts, normals, along = edge_points(rects, self.points)
         ground = pts[:, :, None] + self.along_normal[None, None, :, None] * normals[:, :, None]
         strips = sample_strips(image, intrinsics, cam_from_ego, ground)
         n, _, k, t = strips.shape
         rsu = strips.new_zeros(n, TILE_CHANNELS, k, t) if tile is None else tile.strips(ground).to(strips)
-        kinds = torch.tensor([0, 0, 1, 1], device=image.device).repeat(len(crossings))
-        return rects, kinds, torch.cat([strips, rsu], dim=1), along
+        kinds = torch.tensor([0, 0, 1, 1], device=image.device).repeat(len(rects))
+        return kinds, torch.cat([strips, rsu], dim=1), along
 
     def seen(self, strips: Tensor) -> Tensor:
         """(4 E, S, K, T) edge strips -> (4 E, K) bool: whether a camera (the front one or the
@@ -207,6 +210,7 @@ class CrossingRefiner(nn.Module):
         intrinsics: Tensor,
         cam_from_ego: Tensor,
         tile: TileView | None = None,
+        passes: int = 1,
     ) -> tuple[list[MapElement], Tensor]:
         """One frame's elements (ego metres), its front camera (``front_inputs``' tensors) and the
         RSU's ground tile if the link brought one -> the same elements, each crossing replaced by
@@ -214,34 +218,35 @@ class CrossingRefiner(nn.Module):
         crossing's placement is: (E, 2) ``placement_cues`` over the points of its four edges
         in the last pass (zero for the other elements).
 
-        Each pass after the first fits the rectangle again to the last one and reads its edges
-        there: an edge more than a strip's reach off, or one the turn moved, is then read where
-        it lies (docs/RESULTS.md, stage 22)."""
+        Each of ``passes`` after the first fits the rectangle again to the last one's ring and
+        reads its edges there: an edge more than a strip's reach off, or one the turn moved, is
+        then read where it lies."""
         cues = torch.zeros(len(elements), 2)
         picked = [i for i, e in enumerate(elements) if e.cls is MapClass.PED_CROSSING]
         if not picked:
             return list(elements), cues
+        rings = [elements[i].points[:, :2] for i in picked]
+        for _ in range(passes):
+            rects = torch.from_numpy(fit_rectangles(rings)).float().to(image.device)
+            rects, cues[picked] = self.moved(rects, (image, intrinsics, cam_from_ego), tile)
+            # the next pass fits its rectangle to this ring again: measured, that beats moving
+            # the rectangle on as it is (its trimmed extents steady the edges each pass)
+            corners_m = [corners(r) for r in rects.double().cpu().numpy()]
+            rings = list(resample_many(corners_m, self.ring_points, [True] * len(rects)))
         out = list(elements)
-        for _ in range(self.passes):
-            out, cues[picked] = self.place_once(out, picked, (image, intrinsics, cam_from_ego), tile)
+        for i, ring in zip(picked, rings, strict=True):
+            out[i] = MapElement(MapClass.PED_CROSSING, ring)
         return out, cues
 
-    def place_once(
-        self,
-        elements: list[MapElement],
-        picked: list[int],
-        camera: tuple[Tensor, Tensor, Tensor],
-        tile: TileView | None,
-    ) -> tuple[list[MapElement], Tensor]:
-        """One pass of ``place``: the elements with the crossings at ``picked`` (not empty) placed,
-        and their (len(picked), 2) cues; camera: (image, intrinsics, cam_from_ego)."""
-        crossings = [elements[i] for i in picked]
-        rects, kinds, strips, along = self.strips_of(crossings, *camera, tile)
-        prob = self.forward(strips, kinds).float().softmax(-1)  # (4 n, K, T)
+    def moved(
+        self, rects: Tensor, camera: tuple[Tensor, Tensor, Tensor], tile: TileView | None
+    ) -> tuple[Tensor, Tensor]:
+        """One pass of ``place``: rectangles (E, 6) -> the same moved and turned where the images
+        put their edges, and their (E, 2) cues; camera: (image, intrinsics, cam_from_ego)."""
+        kinds, strips, along = self.strips_of(rects, *camera, tile)
+        prob = self.forward(strips, kinds).float().softmax(-1)  # (4 E, K, T)
         shift, turn = self.moves(prob, strips, along)
-        out = list(elements)
-        for i, rect in zip(picked, moved_rectangles(rects, shift, turn).double().cpu().numpy(), strict=True):
-            out[i] = MapElement(MapClass.PED_CROSSING, resample(corners(rect), self.ring_points, closed=True))
-        n, k, t = len(picked), self.points, prob.shape[-1]
+        n, k, t = len(rects), self.points, prob.shape[-1]
         seen = self.seen(strips).view(n, 4 * k)
-        return out, placement_cues(prob.view(n, 4 * k, t), self.along_normal, seen).cpu()
+        cues = placement_cues(prob.view(n, 4 * k, t), self.along_normal, seen).cpu()
+        return moved_rectangles(rects, shift, turn), cues

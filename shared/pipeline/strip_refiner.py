@@ -9,7 +9,7 @@ predictions for samples it was not trained on (``v2i refine``), looks at the fro
 each element: at each of P points spread along it, T pixels sampled on the ground along the
 element's normal (``strip_points``), and predicts where on that strip the marking lies (a softmax
 over the T offsets, read out as its expectation). A refiner fitted with ``rsu_tile`` also reads
-the same strips from the RSU's ground tile (shared/model/ground_tile.py), the pole's view of the
+the same strips from the RSU's ground tile (shared/pipeline/ground_tile.py), the pole's view of the
 road surface, where the link delivers one. Points no camera sees, or whose strip has no clear
 peak, keep the network's placement, unless their class is one of ``fill_unsure``: then they
 follow the sure points next to them. ``passes`` reads the strips again around the moved points.
@@ -19,17 +19,17 @@ Shapes: elements E, points along an element P, offsets along the normal T.
 
 from __future__ import annotations
 
-import numpy as np
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from shared.map_elements import CLASSES, MapClass, MapElement, resample
-from shared.model.ground_tile import TileView
+from shared.map_elements import CLASSES, MapClass, MapElement, resample_many
 from shared.model.projection import project_points, to_sample_grid
+from shared.pipeline.ground_tile import TileView
 
-# weights fitted to one trained network's outputs: a fine-tune or an average of it drops them
-FITTED_PREFIX = "refiner."
 MIN_CONFIDENCE = 0.1  # peak probability over the strip under which a point is not sure
 MIN_SURE_POINTS = 2  # sure points an element needs before the others follow them (filled_shifts)
 FRONT_CHANNELS = 4  # RGB and seen, from the front camera
@@ -80,7 +80,7 @@ def placement_cues(prob: Tensor, along_normal: Tensor, seen: Tensor) -> Tensor:
     """(E, P, T) probabilities over the offsets (T,) metres, seen (E, P) bool -> (E, 2) how sure
     each element's placement is: the share of its points a camera sees, and the mean spread (m,
     the standard deviation) of where the strips put the marking at those points (0 if none is
-    seen). A fitted placement scorer reads them (shared/model/placement_scorer.py)."""
+    seen). A fitted placement scorer reads them (shared/pipeline/placement_scorer.py)."""
     expected = (prob * along_normal).sum(-1, keepdim=True)
     spread = (prob * (along_normal - expected) ** 2).sum(-1).sqrt()  # (E, P)
     seen_f = seen.float()
@@ -105,6 +105,23 @@ def filled_shifts(shift: Tensor, sure: Tensor) -> Tensor:
     return torch.where(sure | ~enough, shift, out)
 
 
+def for_inference(refiner: nn.Module) -> nn.Module:
+    """A copy of a fitted refiner for inference only: each batch norm folded into the convolution
+    before it (``fuse_conv_bn_eval``: the same numbers to float rounding) and the weights
+    channels-last, which oneDNN runs 1.3-1.7 times faster on these small strips. Its weights no
+    longer load into a fitted one's state dict: it is never saved."""
+    fast = copy.deepcopy(refiner).eval()
+    layers, fused = list(fast.body), []
+    while layers:
+        layer = layers.pop(0)
+        if isinstance(layer, nn.Conv2d) and layers and isinstance(layers[0], nn.BatchNorm2d):
+            layer = fuse_conv_bn_eval(layer, layers.pop(0))
+        fused.append(layer)
+    fast.body = nn.Sequential(*fused)
+    fast.channels_last = True
+    return fast.to(memory_format=torch.channels_last)
+
+
 def dilated_body(channels: int, width: int, dilations: tuple[int, ...], max_across: int) -> nn.Sequential:
     """(N, channels, P, T) -> (N, width, P, T): 3x3 convolution, batch norm and ReLU per entry of
     ``dilations``, dilated that much along the element (P) and at most ``max_across`` across it
@@ -121,6 +138,11 @@ def dilated_body(channels: int, width: int, dilations: tuple[int, ...], max_acro
     return nn.Sequential(*layers)
 
 
+def strip_input(refiner: nn.Module, x: Tensor) -> Tensor:
+    """A refiner CNN's input in the memory format its weights have (``for_inference``)."""
+    return x.contiguous(memory_format=torch.channels_last) if refiner.channels_last else x
+
+
 class StripRefiner(nn.Module):
     """(E, S, P, T) strips, classes (E,) -> (E, P, T) logits over the offsets along the normal;
     S = 4 front channels, then 2 of the RSU tile's if ``rsu_tile``.
@@ -129,22 +151,12 @@ class StripRefiner(nn.Module):
     sees where its neighbours' marking lies (a line's offset changes smoothly along it)."""
 
     def __init__(
-        self,
-        width: int,
-        points: int,
-        reach_m: float,
-        step_m: float,
-        rsu_tile: bool = False,
-        passes: int = 1,
-        fill_unsure: tuple[MapClass, ...] = (),
+        self, width: int, points: int, reach_m: float, step_m: float, rsu_tile: bool = False
     ) -> None:
         super().__init__()
         self.points = points
         self.rsu_tile = rsu_tile
-        # not weights: how many times ``place`` reads the strips, and the classes whose unsure
-        # points follow their sure neighbours (``filled_shifts``)
-        self.passes = passes
-        self.fill_unsure = fill_unsure
+        self.channels_last = False  # for_inference
         self.register_buffer("along_normal", offsets(reach_m, step_m), persistent=False)
         self.channels = FRONT_CHANNELS + (TILE_CHANNELS if rsu_tile else 0)
         self.body = dilated_body(self.channels + len(CLASSES), width, (1, 1, 2, 4, 8, 1), max_across=4)
@@ -153,9 +165,15 @@ class StripRefiner(nn.Module):
     def forward(self, strips: Tensor, classes: Tensor) -> Tensor:
         e, _, p, t = strips.shape
         onehot = F.one_hot(classes, len(CLASSES)).to(strips.dtype)[:, :, None, None].expand(e, -1, p, t)
-        return self.head(self.body(torch.cat([strips, onehot], dim=1)))[:, 0]
+        return self.head(self.body(strip_input(self, torch.cat([strips, onehot], dim=1))))[:, 0]
 
-    def shifts(self, logits: Tensor, seen: Tensor, classes: Tensor | None = None) -> Tensor:
+    def shifts(
+        self,
+        logits: Tensor,
+        seen: Tensor,
+        classes: Tensor | None = None,
+        fill_unsure: tuple[MapClass, ...] = (),
+    ) -> Tensor:
         """(E, P, T) logits, seen (E, P) bool, classes (E,) -> (E, P) metres along the normal:
         the expected offset where the camera sees the point and the strip has a clear peak (the
         point is sure); else 0, or for an element of a ``fill_unsure`` class what its sure
@@ -165,20 +183,18 @@ class StripRefiner(nn.Module):
         expected = (prob * self.along_normal).sum(-1)
         sure = seen & (prob.max(-1).values > MIN_CONFIDENCE)
         shift = torch.where(sure, expected, torch.zeros_like(expected))
-        if not self.fill_unsure or classes is None:
+        if not fill_unsure or classes is None:
             return shift
-        follows = torch.tensor([CLASSES[k] in self.fill_unsure for k in classes.tolist()])
+        follows = torch.tensor([CLASSES[k] in fill_unsure for k in classes.tolist()])
         follows = follows.to(shift.device)
         return torch.where(follows[:, None], filled_shifts(shift, sure), shift)
 
     def resampled(self, elements: list[MapElement]) -> tuple[Tensor, Tensor, Tensor]:
         """Elements -> points (E, P, 2) metres evenly along each, closed (E,), classes (E,)."""
-        pts = torch.from_numpy(
-            np.stack([resample(e.points[:, :2], self.points, e.closed) for e in elements])
-        ).float()
-        closed = torch.tensor([e.closed for e in elements])
+        rings = [e.closed for e in elements]
+        pts = torch.from_numpy(resample_many([e.points for e in elements], self.points, rings)).float()
         classes = torch.tensor([e.cls.index for e in elements])
-        return pts.view(len(elements), self.points, 2), closed, classes
+        return pts, torch.tensor(rings), classes
 
     def strips_of(
         self,
@@ -211,30 +227,37 @@ class StripRefiner(nn.Module):
         intrinsics: Tensor,
         cam_from_ego: Tensor,
         tile: TileView | None = None,
+        passes: int = 1,
+        fill_unsure: tuple[MapClass, ...] = (),
     ) -> tuple[list[MapElement], Tensor]:
         """One frame's elements (ego metres), its front camera (``front_inputs``' tensors) and the
         RSU's ground tile if the link brought one -> the same elements, each as P points moved
         along their normals where the images say, and how sure each placement is: (E, 2)
         ``placement_cues`` of the last pass.
 
-        Each pass after the first reads new strips around where the last one put the points: a
-        point that started near the edge of its strip (a marking 1 m or more off) is then read
-        centred on it, and the normals follow the moved line (docs/RESULTS.md, stage 22)."""
+        Each of ``passes`` after the first reads new strips around where the last one put the
+        points: a point that started near the edge of its strip is then read centred on it, and
+        the normals follow the moved line. The points of a ``fill_unsure`` class that are not
+        sure follow their sure neighbours (``shifts``)."""
         if not elements:
             return [], torch.zeros(0, 2)
-        for _ in range(self.passes):
-            elements, cues = self.place_once(elements, (image, intrinsics, cam_from_ego), tile)
+        for _ in range(passes):
+            elements, cues = self.place_once(elements, (image, intrinsics, cam_from_ego), tile, fill_unsure)
         return elements, cues
 
     def place_once(
-        self, elements: list[MapElement], camera: tuple[Tensor, Tensor, Tensor], tile: TileView | None
+        self,
+        elements: list[MapElement],
+        camera: tuple[Tensor, Tensor, Tensor],
+        tile: TileView | None,
+        fill_unsure: tuple[MapClass, ...] = (),
     ) -> tuple[list[MapElement], Tensor]:
         """One pass of ``place`` over a non-empty frame; camera: (image, intrinsics, cam_from_ego)."""
         pts, normals, classes, strips = self.strips_of(elements, *camera, tile)
         seen_flags = [FRONT_CHANNELS - 1] + ([self.channels - 1] if self.rsu_tile else [])
         seen = strips[:, seen_flags, :, strips.shape[-1] // 2].amax(1) > 0.5  # (E, P): the point in view
         logits = self.forward(strips, classes).float()
-        moved = pts + self.shifts(logits, seen, classes)[..., None] * normals
+        moved = pts + self.shifts(logits, seen, classes, fill_unsure)[..., None] * normals
         cues = placement_cues(logits.softmax(-1), self.along_normal, seen).cpu()
         placed = [MapElement(e.cls, m.double().cpu().numpy()) for e, m in zip(elements, moved, strict=True)]
         return placed, cues

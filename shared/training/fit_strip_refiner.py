@@ -1,19 +1,16 @@
-"""`v2i refine`: fit a trained network's ground-strip refiner (shared/model/refiner.py).
+"""Fitting the strip refiner (shared/pipeline/strip_refiner.py), the second head ``v2i fit`` fits.
 
-The network runs over the train split of datasets it was not trained on, as the vehicle runs it
-(a V&I network with the RSU and with the link down, ``modes_for``), and keeps its top-k elements
-as ``v2i evaluate`` does. Each element that lies within MATCH_M chamfer of a GT element of its
-class becomes a fitting example: its P points, the front image along their normals, and for each
+The network and the rescorer run over the fitting data as in service and keep each frame's best
+pairs (``fit.service_frames``). Each element that lies within ``match_m`` chamfer of a GT element
+of its class becomes an example: its P points, the front image along their normals, and for each
 point the signed distance along its normal to that GT element (a refiner that reads the RSU's
-ground tile gets the tile each frame's RSU would have sent). Only the refiner learns; the
-network's weights, and its rescorer's, are copied unchanged.
+ground tile gets the tile each frame's RSU would have sent).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import shapely
@@ -21,19 +18,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from shared.data.loader import V2IDataset
 from shared.geometry import BevGrid
 from shared.map_elements import MapElement
 from shared.metrics.chamfer_ap import chamfer_scores, resample_elements
-from shared.model.config import Precision, RefinerConfig
-from shared.model.ground_tile import TileView, batch_tiles, tile_grid
-from shared.model.refiner import StripRefiner
-from shared.model.v2i_hd import V2IHD
-from shared.training.checkpoint import save_with_fitted
-from shared.training.rescore import fitting_inputs, modes_for, require_fit_sizes, service_batches
-from shared.training.train import forward_batch
+from shared.pipeline.config import StripRefinerHead
+from shared.pipeline.ground_tile import TileView
+from shared.pipeline.strip_refiner import StripRefiner
+from shared.training.fit import FitContext, ServiceFrame, service_frames
 
-MATCH_M = 1.5  # chamfer distance within which a prediction is the GT element it should become
 ALONG_M = 0.3  # a point whose nearest GT point lies further along the element has no target
 MIN_POINTS = 3  # an element with fewer points that have a target is not an example
 
@@ -81,7 +73,7 @@ def examples_of(
     elements: list[MapElement],
     gt: list[MapElement],
     camera: tuple[Tensor, Tensor, Tensor],
-    match_m: float = MATCH_M,
+    match_m: float,
     tile: TileView | None = None,
 ) -> StripExamples | None:
     """One frame's predicted elements, its GT, its front camera (image, intrinsics, cam_from_ego)
@@ -115,52 +107,36 @@ def examples_of(
     )
 
 
-Camera = tuple[Tensor, Tensor, Tensor]  # one frame's front image, intrinsics, cam_from_ego
-
-
-def service_frames(
-    model: V2IHD,
-    datasets: list[V2IDataset],
+def gather_examples(
+    context: FitContext,
     stride: int,
-    device: torch.device,
     task: str,
-    progress: bool = True,
-    tile_cells: BevGrid | None = None,
-) -> Iterator[tuple[list[tuple[MapElement, float]], list[MapElement], Camera, TileView | None]]:
-    """Every ``stride``-th train sample of each dataset, in each of ``modes_for(model)``, as the
-    vehicle decodes it -> (its top-k (element, score) pairs, best first, its GT, its front camera,
-    the RSU ground tile of ``tile_cells`` where the frame has an RSU and a tile is asked for)."""
-    for batch, gts in service_batches(model, datasets, stride, device, task, progress):
-        with torch.no_grad():
-            maps = model.vector_maps(forward_batch(model, batch), batch["rsu_present"])
-        cameras = zip(batch["front"], batch["front_intrinsics"], batch["cam_from_ego"], strict=True)
-        frame_tiles = batch_tiles(batch, tile_cells) if tile_cells is not None else [None] * len(maps)
-        for token, items, camera, tile in zip(batch["tokens"], maps, cameras, frame_tiles, strict=True):
-            yield items, gts[token], camera, tile
-
-
-def collect(
-    model: V2IHD,
-    refiner: StripRefiner,
-    datasets: list[V2IDataset],
-    stride: int,
-    device: torch.device,
-    match_m: float = MATCH_M,
-    progress: bool = True,
-    tile_cells: BevGrid | None = None,
+    tile_cells: BevGrid | None,
+    examples: Callable[[ServiceFrame], StripExamples | None],
 ) -> StripExamples:
-    """The examples (``examples_of``) of every ``stride``-th train sample of each dataset, in each
-    of ``modes_for(model)``; tile_cells: the ground tile's grid, for a refiner that reads it."""
-    found = [
-        got
-        for items, gt, camera, tile in service_frames(
-            model, datasets, stride, device, "refine", progress, tile_cells
-        )
-        if (got := examples_of(refiner, [e for e, _ in items], gt, camera, match_m, tile)) is not None
-    ]
+    """Every ``stride``-th fitting sample, in each of the context's modes, through the pipeline
+    fitted so far -> the ``examples`` each frame gives, as one set (ValueError if none does);
+    ``task`` names the progress bar, ``tile_cells`` the ground tile the fitted head reads."""
+    frames = service_frames(
+        context.pipeline(), context.datasets, stride, context.modes, task, context.progress, tile_cells
+    )
+    found = [got for frame in frames if (got := examples(frame)) is not None]
     if not found:
-        raise ValueError("no prediction lies near a GT element in these datasets: nothing to fit")
+        raise ValueError(f"{task}: no prediction lies near a GT element in these datasets: nothing to fit")
     return StripExamples.cat(found)
+
+
+def collect(context: FitContext, refiner: StripRefiner, stride: int, match_m: float) -> StripExamples:
+    """The examples (``examples_of``) of every ``stride``-th fitting sample, with the RSU ground
+    tile where the refiner reads one."""
+    cells = context.tile_cells(context.cfg.strip_refiner.head.rsu_tile_m)
+    return gather_examples(
+        context,
+        stride,
+        "strip refiner",
+        cells,
+        lambda f: examples_of(refiner, [e for e, _ in f.items], f.gt, f.camera, match_m, f.tile),
+    )
 
 
 def strip_loss(refiner: nn.Module, logits: Tensor, offsets: Tensor, usable: Tensor) -> Tensor:
@@ -236,47 +212,25 @@ def mean_error(refiner: nn.Module, examples: StripExamples, chunk: int = 1024) -
     return total / max(count, 1)
 
 
-def refine_checkpoint(
-    checkpoint: Path,
-    data_dirs: list[Path],
-    out: Path,
-    command: str,
-    settings: RefinerConfig,
-    steps: int = 2000,
-    stride: int = 2,
-    precision: Precision = "bf16",
-    match_m: float = MATCH_M,
-    device: str | None = None,
-    progress: bool = True,
-) -> dict:
-    """Fit ``checkpoint``'s refiner on ``data_dirs`` and write checkpoint + refiner to ``out`` in
-    the shipped form (atomically; as ``v2i rescore`` writes it). match_m: how near (chamfer) a
-    prediction must lie to a GT element to become an example. Returns what the metadata records."""
-    require_fit_sizes(width=settings.width, steps=steps, every=stride)
-    payload, model, datasets = fitting_inputs(checkpoint, data_dirs, out, "refined", device)
-    if settings.rsu_tile_m > 0 and modes_for(model) == ["v"]:
+def fit_strip_refiner(context: FitContext) -> tuple[StripRefiner, StripRefinerHead, dict]:
+    """``v2i fit``'s second head: the strip refiner, its settings and what the metadata records."""
+    settings = context.cfg.strip_refiner
+    head = settings.head
+    if head.rsu_tile_m > 0 and context.modes == ["v"]:
         raise ValueError(
-            f"--rsu-tile: {checkpoint} was trained vehicle-only (train.mode v): it never fuses an RSU, "
-            "so its refiner would never see a tile"
+            f"strip_refiner.head.rsu_tile_m: {context.ckpt.path} was trained vehicle-only (train.mode v): "
+            "it never fuses an RSU, so its refiner would never see a tile"
         )
-    model.set_precision(precision)
-    on = next(model.parameters()).device
-    model.refiner = None  # the examples are the network's own placements, not an earlier refiner's
-    reads_tile = settings.rsu_tile_m > 0
-    refiner = StripRefiner(settings.width, settings.points, settings.reach_m, settings.step_m, reads_tile)
-    cells = tile_grid(model.cfg.rsu_bev.to_grid(), settings.rsu_tile_m) if reads_tile else None
-    examples = collect(model, refiner, datasets, stride, on, match_m, progress, cells)
+    refiner = StripRefiner(head.width, head.points, head.reach_m, head.step_m, head.rsu_tile_m > 0)
+    examples = collect(context, refiner, settings.every, settings.match_m)
     before = float((examples.offsets.abs() * examples.usable).sum() / examples.usable.sum())
-    after = fit(refiner, examples, steps)
-    fitted = {
-        "data": [str(d) for d in data_dirs],
-        "modes": modes_for(model),
+    after = fit(refiner, examples, settings.steps)
+    record = {
         "elements": len(examples),
-        "steps": steps,
-        "precision": precision,
-        "match_m": match_m,
+        "steps": settings.steps,
+        "every": settings.every,
+        "precision": context.cfg.precision,
+        "match_m": settings.match_m,
         "offset_error_m": {"before": round(before, 4), "after": round(after, 4)},
-        "command": command,
     }
-    save_with_fitted(payload, out, "refiner", refiner, settings.model_dump(mode="json"), fitted)
-    return fitted
+    return refiner, head, record

@@ -175,21 +175,3 @@ def aligned(reference: np.ndarray, other: np.ndarray, closed: bool) -> np.ndarra
     orders = np.concatenate([other[index], other[::-1][index]])  # (2 S, P, 2)
     errors = np.linalg.norm(orders - reference, axis=2).mean(axis=1)
     return orders[int(np.argmin(errors))]
-
-
-def with_memory(
-    frames: list[FrameVectors], drives: list[tuple[str, int, Pose]], cfg: MapMemoryConfig, bev: BevGrid
-) -> list[FrameVectors]:
-    """Frames of several drives, in any order, with each frame's (drive, frame index,
-    world_from_ego) -> the same frames, in the same order, with the memory applied: each drive
-    stepped in frame order, the memory reset between drives."""
-    memory = MapMemory(cfg, bev)
-    out = list(frames)
-    current = None
-    for i in sorted(range(len(frames)), key=lambda i: drives[i][:2]):
-        drive, _, world_from_ego = drives[i]
-        if drive != current:
-            memory.reset()
-            current = drive
-        out[i] = memory.step(world_from_ego, frames[i], drives[i][1])
-    return out
