@@ -9,7 +9,8 @@ import subprocess
 import time
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS_IN_REPO = "benchmarks/results"
+RESULTS = Path(__file__).parent.parent / RESULTS_IN_REPO
 
 
 def machine() -> dict:
@@ -32,13 +33,22 @@ def machine() -> dict:
 
 def commit() -> str:
     """HEAD's short hash, with "-dirty" when tracked files differ from it (numbers measured on
-    code not yet committed)."""
+    code not yet committed). Result files are left out of the check, so that a benchmark run
+    after another one in the same `make bench` still records a clean tree."""
     try:
         head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
         ).stdout.strip()
         changed = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            [
+                "git",
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                ":(top)",
+                f":(exclude,top){RESULTS_IN_REPO}",
+            ],
             capture_output=True,
             text=True,
             check=True,
