@@ -1,5 +1,5 @@
-"""Crossing refinement: the rectangle geometry, the edge targets, the fit, and
-`v2i refine-crossings` end to end."""
+"""Crossing refinement: the rectangle geometry, the edge targets and the fit (`v2i fit` end to
+end: tests/test_fit.py)."""
 
 from __future__ import annotations
 

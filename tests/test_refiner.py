@@ -1,4 +1,5 @@
-"""Ground-strip refinement: the strip geometry, the sampling, the fit, and `v2i refine` end to end."""
+"""Ground-strip refinement: the strip geometry, the sampling and the fit (`v2i fit` end to end:
+tests/test_fit.py)."""
 
 from __future__ import annotations
 

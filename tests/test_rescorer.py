@@ -1,4 +1,5 @@
-"""Learned pair scores: the features, the greedy labels, the fit, and `v2i rescore` end to end."""
+"""Learned pair scores: the features, the greedy labels and the fit (`v2i fit` end to end:
+tests/test_fit.py)."""
 
 from __future__ import annotations
 

@@ -17,10 +17,9 @@ COLORS = {
 }
 PANEL_WIDTH = 640
 PREDICTION_COLOR = (255, 255, 255)  # predictions are white lines (with class-coloured points in BEV)
-# Pictures draw predictions above this score; metrics use all top-k. With the fitted rescorer
-# (stage 15; its scores are true-positive probabilities) 0.1 keeps 5.6 elements a frame of
-# data/tiny val (GT 7.6) at an F1 within 1 m of 0.52, the best of 0.03-0.2 with 0.15 (0.05:
-# 7.5 at 0.49). With the BEV line evidence alone (decoder.seg_rescore) it kept 7.0 at 0.41.
+# Pictures and map.geojson draw predictions above this score; metrics use every kept one. The
+# fitted scores are true-positive probabilities, so 0.1 keeps about as many elements a frame as
+# the GT holds (chosen for the best F1 within 1 m over 0.03-0.2 on data/tiny val).
 SHOW_SCORE = 0.1
 
 

@@ -3,18 +3,16 @@ read from the images.
 
 A crossing is a painted rectangle across an arm of the road, but the decoder draws it as a ring
 of 20 points, and the strip refiner (shared/pipeline/strip_refiner.py) moves each point on its own along
-a normal that turns at the corners; on the val set the predicted crossings came out 1.38 times
-as deep as their GT and about 1 m off-centre (docs/RESULTS.md, stage 19). With the two edges
-across the road where their GT lies, and nothing else changed, the crossings' AP goes from 8.7
-to 20.1. This refiner fits a rectangle to each predicted ring (``fit_rectangle``), then for each
+a normal that turns at the corners, so a ring's depth and centre drift apart from the stripes'.
+This refiner fits a rectangle to each predicted ring (``fit_rectangle``), then for each
 edge reads the front image, and the RSU's ground tile where the link brought one, on K points
 along the edge and T offsets along its outward normal, and predicts where on each strip the edge
 lies; a line fitted through those (weighted by how sure each is) moves and turns the edge as one,
 so the evidence of every stripe end along it counts, where a point of the ring sees at most one.
-The decoder's rectangles are turned by 7 degrees (median; 17 at the 75th percentile) from their
-GT, which misplaces a 10 m edge's ends by 0.6 m: the four edges' turns, each weighted by how well
-its points pin it, turn the rectangle, and its corners follow from the four edges.
-Fitted after training by ``v2i refine-crossings``; the scores are not changed.
+A turned rectangle misplaces a long edge's ends, so the four edges' turns, each weighted by how
+well its points pin it, turn the rectangle, and its corners follow from the four edges.
+Fitted after training by ``v2i fit`` (shared/training/fit_crossing_refiner.py); the scores are
+not changed.
 Shapes: crossings E, edges 4 E, points along an edge K, offsets T, channels S.
 """
 

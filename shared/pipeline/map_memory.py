@@ -1,9 +1,8 @@
 """Map memory: a drive's earlier vector maps carried into the current frame with the ego motion.
 
 The decoder sees one frame. On the approach it places the crossings and stop lines ahead well
-(docs/RESULTS.md: 29.8 mAP there) and inside the intersection almost nothing (2.8), although
-it mapped that same ground a few frames before (with the memory: 30.7 and 7.0, and 20.6 mAP
-over the val split against 17.7). The memory keeps each frame's own predictions
+and inside the intersection, where the ground lies beside and behind it, far worse, although it
+mapped that same ground a few frames before. The memory keeps each frame's own predictions
 in the world frame; at the next frames it moves them into the ego frame with the poses
 (odometry the vehicle has anyway), clips them to the BEV, multiplies their scores by
 ``decay`` per frame of age and adds those that no current prediction of the same class already
@@ -15,7 +14,7 @@ averages out some of each frame's placement noise. Only predictions
 scoring ``min_score`` or more are remembered or cover a remembered one: the top-k tail below it
 would cost chamfer comparisons by the hundred per frame and add almost nothing. Only what the vehicle itself
 predicted earlier is used, never a later frame, so it runs live as it runs in evaluation.
-Off unless asked for: the paper and the chamfer-AP literature score single frames.
+Only the full profile runs it: the paper and the chamfer-AP literature score single frames.
 """
 
 from __future__ import annotations

@@ -3,15 +3,15 @@
 The rescorer (shared/pipeline/rescorer.py) scores the decoder's elements before the refiners move
 them, so it cannot know which placements the images pinned down. The refiners can: where a
 strip's probability over the offsets is peaked, the marking was found; where it is flat, or no
-camera saw the element, the placement is the decoder's guess. Measured on the shipped tiny-vi's
-refined elements (data/tiny val, stage 21), that spread ranks their chamfer distance to the GT
-about as well as the score itself (Spearman 0.56-0.66 against 0.47-0.75), and the two together
-rank better than either.
+camera saw the element, the placement is the decoder's guess. That spread ranks an element's
+chamfer distance to the GT about as well as its score does, and the two together rank better
+than either.
 
 So per class, a logistic regression over four numbers per element: the logit of its score, the
 share of its points a camera sees, the mean spread of the strips there (``placement_cues``), and
-whether the refiners placed it at all (a frame's elements past ``refiner.top_k`` keep the
-decoder's placement). Fitted after the refiners (``v2i rescore-placed``) on the network's own
+whether the refiners placed it at all (a frame's elements past the profile's ``place_top_k`` keep
+the decoder's placement). Fitted after the refiners (``v2i fit``,
+shared/training/fit_placement_scorer.py) on the network's own
 refined elements for datasets it never trained on; the target is the share of the evaluation
 thresholds within which the element lies of a GT element of its class. Shapes: elements E,
 classes K, features F.

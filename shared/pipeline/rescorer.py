@@ -1,10 +1,9 @@
 """Learned pair scores: how likely each (instance, class) pair is a true positive.
 
 The class head scores one pooled feature per instance and ranks the predictions poorly by where
-they lie: ranked by their true chamfer distance, the stage-12 tiny-vi's own predictions would
-score 27.3 mAP on data/tiny val instead of 17.7 (21.9 with this rescorer). This small MLP,
-fitted after training on the network's outputs for samples it was not trained on (``v2i
-rescore``), reads cues the network already computes and the class head cannot see together:
+they lie. This small MLP, fitted after training on the network's outputs for samples it was not
+trained on (``v2i fit``, shared/training/fit_rescorer.py), reads cues the network already
+computes and the class head cannot see together:
 - the class probabilities of the last two decoder layers and how far the last layer still moved
   the points (a query that is still moving has not settled on a marking);
 - the BEV line head's evidence along the element, and along it shifted 1 m each way (an element
@@ -16,7 +15,7 @@ rescore``), reads cues the network already computes and the class head cannot se
   layer's pooled instance feature (what its class head reads) and the fused BEV's features along
   the element (mean and max over its points and edge midpoints), 3 C more numbers.
 Its output is the probability of a true positive at each evaluation threshold; the score is their
-mean (``Rescorer.scores``, used by ``V2IHD.pair_scores``). Shapes: batch B, instances N,
+mean (``Rescorer.scores``, used by ``MapPipeline.pair_scores``). Shapes: batch B, instances N,
 classes K, points Nv, features F.
 """
 
@@ -97,7 +96,7 @@ def pair_parts(
     network_features: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """``pair_features`` in two parts -> (instance part (B, N, S): what every class of an instance
-    shares, class part (B, N, K, P), base scores (B, N, K)); S + P = num_features. ``v2i rescore``
+    shares, class part (B, N, K, P), base scores (B, N, K)); S + P = num_features. The fit
     keeps them apart, so that its fit holds the instance part once per instance, not K times."""
     last, prev = outputs[-1], outputs[-2] if len(outputs) > 1 else outputs[-1]
     logits, points = last["pred_logits"].float(), last["pred_points"].float()

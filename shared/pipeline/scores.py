@@ -2,10 +2,10 @@
 
 A pair's score is its class probability, optionally times the BEV evidence for it: the mean
 probability that the network's own BEV line head (``bev_seg``) gives the class along the
-element, to a power (``decoder.seg_rescore``). The decoder's class head sees one pooled feature
+element, to a power (the profile's ``line_power``). The decoder's class head sees one pooled feature
 per instance and knows little about where exactly its points lie; the line head sees every cell,
 so an element drawn off its line loses rank against one drawn on it. A network with a fitted
-rescorer scores its pairs with that instead (shared/pipeline/rescorer.py, ``V2IHD.pair_scores``).
+rescorer scores its pairs with that instead (shared/pipeline/rescorer.py, ``MapPipeline.pair_scores``).
 """
 
 from __future__ import annotations

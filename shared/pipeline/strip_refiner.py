@@ -1,19 +1,19 @@
 """Ground-strip refinement: move each decoded element's points along their normals to where the
 vehicle's own camera image puts the marking.
 
-The decoder places elements from the fused BEV, whose cells are 0.5 m and whose backbone features
-span 0.8-1.6 m across a marking at the tiny input (docs/RESULTS.md, ``bench_resolution``), while
-one input pixel spans 0.1-0.2 m of ground near the vehicle: the 0.2 m and 0.5 m thresholds ask for
-placement finer than the BEV holds. This small CNN, fitted after training on the network's own
-predictions for samples it was not trained on (``v2i refine``), looks at the front image along
-each element: at each of P points spread along it, T pixels sampled on the ground along the
-element's normal (``strip_points``), and predicts where on that strip the marking lies (a softmax
-over the T offsets, read out as its expectation). A refiner fitted with ``rsu_tile`` also reads
-the same strips from the RSU's ground tile (shared/pipeline/ground_tile.py), the pole's view of the
-road surface, where the link delivers one. Points no camera sees, or whose strip has no clear
-peak, keep the network's placement, unless their class is one of ``fill_unsure``: then they
-follow the sure points next to them. ``passes`` reads the strips again around the moved points.
-Neither setting is a weight. The scores are not changed.
+The decoder places elements from the fused BEV, whose cells (0.5 m in the tiny preset) are
+coarser than what the 0.2 m and 0.5 m thresholds ask, while one input pixel spans 0.1-0.2 m of
+ground near the vehicle. This small CNN, fitted after training on the network's own predictions
+for samples it was not trained on (``v2i fit``, shared/training/fit_strip_refiner.py), looks at
+the front image along each element: at each of P points spread along it, T pixels sampled on the
+ground along the element's normal (``strip_points``), and predicts where on that strip the
+marking lies (a softmax over the T offsets, read out as its expectation). A refiner fitted with
+``rsu_tile`` also reads the same strips from the RSU's ground tile
+(shared/pipeline/ground_tile.py), the pole's view of the road surface, where the link delivers
+one. Points no camera sees, or whose strip has no clear peak, keep the network's placement,
+unless their class is one of ``fill_unsure``: then they follow the sure points next to them.
+``passes`` reads the strips again around the moved points. Neither setting is a weight. The
+scores are not changed.
 Shapes: elements E, points along an element P, offsets along the normal T.
 """
 

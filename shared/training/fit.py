@@ -86,8 +86,9 @@ class PlacementScorerFit(Strict):
 
 
 # The profiles a fitted file runs unless its fit settings say otherwise, chosen from the stage
-# ablation (benchmarks/bench_pipeline.py): the default is the fastest set of stages within reach
-# of the full one's mAP; the full one runs every stage, the map memory included.
+# ablation (benchmarks/bench_pipeline.py): the default places only each frame's best elements
+# and reads the images once for lines, so that a V&I frame keeps 10 FPS on 2 CPU threads; the
+# full one runs every stage on every kept element, the map memory included.
 STANDARD_PROFILES: dict[str, PipelineConfig] = {
     "default": PipelineConfig(
         place_top_k=12,
