@@ -63,7 +63,7 @@ def transform_elements(elements: list[MapElement], target_from_source: Pose) -> 
 
 def drop_closing_vertex(points: np.ndarray) -> np.ndarray:
     """A ring given with its first vertex repeated at the end -> distinct vertices."""
-    if len(points) > 1 and np.allclose(points[0], points[-1]):
+    if len(points) > 1 and closes(points):
         return points[:-1]
     return points
 
@@ -92,6 +92,13 @@ def resample(points: np.ndarray, n: int, closed: bool) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
+def closes(ring: np.ndarray) -> bool:
+    """Whether a ring's last vertex repeats its first (``np.allclose``'s test, written out: this
+    runs for every ring of every frame, and allclose's generality costs several times as much)."""
+    first, last = ring[0, :2], ring[-1, :2]
+    return bool(np.all(np.abs(first - last) <= 1e-8 + 1e-5 * np.abs(last)))
+
+
 def resample_many(points: list[np.ndarray], n: int, closed: list[bool]) -> np.ndarray:
     """E elements' (M, 2) points -> (E, n, 2), each as ``resample`` gives it (to float rounding):
     one array operation for the elements that share a vertex count and neither is a ring given
@@ -100,7 +107,7 @@ def resample_many(points: list[np.ndarray], n: int, closed: list[bool]) -> np.nd
     groups: dict[tuple[int, bool], list[int]] = {}
     for i, (pts, ring) in enumerate(zip(points, closed, strict=True)):
         pts = np.asarray(pts, dtype=np.float64)
-        if len(pts) < 2 or (ring and len(pts) > 1 and np.allclose(pts[0], pts[-1])):
+        if len(pts) < 2 or (ring and closes(pts)):
             out[i] = resample(pts[:, :2], n, ring)
         else:
             groups.setdefault((len(pts), bool(ring)), []).append(i)

@@ -15,6 +15,7 @@ Shapes: RSU cameras Nr, tile cells (Ht, Wt), elements E, points P, offsets T.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 import torch.nn.functional as F
@@ -103,9 +104,16 @@ class TileView:
     grid: BevGrid
     grid_from_ego: Tensor
 
+    @cached_property
+    def planes(self) -> tuple[Tensor, Tensor]:
+        """The tile as grid_sample reads it, (1, 1, Ht, Wt) each: grey 0..1 and seen 0/1. Made once
+        per view: a frame's refiner passes all read the same tile."""
+        image = self.tile.float()[None, None]
+        return image / 255.0, (image > 0).float()
+
     def strips(self, ground: Tensor) -> Tensor:
         """(E, P, T, 2) ego-frame ground points -> (E, 2, P, T) (``sample_tile``)."""
-        return sample_tile(self.tile, self.grid, self.grid_from_ego, ground)
+        return sample_tile(self.planes, self.grid, self.grid_from_ego, ground.float())
 
 
 def batch_tiles(batch: dict, grid: BevGrid) -> list[TileView | None]:
@@ -121,19 +129,21 @@ def batch_tiles(batch: dict, grid: BevGrid) -> list[TileView | None]:
     return out
 
 
-def sample_tile(tile: Tensor, grid: BevGrid, grid_from_ego: Tensor, strips: Tensor) -> Tensor:
-    """tile (Ht, Wt) uint8 over ``grid``, grid_from_ego (4, 4), strips (E, P, T, 2) ego-frame
-    ground points -> (E, 2, P, T): the grey level there (0..1, zero where unseen) and whether an
-    RSU camera sees the point (the tile's cell under it is nonzero)."""
+def sample_tile(
+    planes: tuple[Tensor, Tensor], grid: BevGrid, grid_from_ego: Tensor, strips: Tensor
+) -> Tensor:
+    """planes (grey, seen) over ``grid`` (``TileView.planes``), grid_from_ego (4, 4), strips
+    (E, P, T, 2) ego-frame ground points -> (E, 2, P, T): the grey level there (0..1, zero where
+    unseen) and whether an RSU camera sees the point (the tile's cell under it is nonzero)."""
     e, p, t, _ = strips.shape
-    flat = strips.reshape(-1, 2).float()
+    flat = strips.reshape(-1, 2)
     rot, trans = grid_from_ego[:2, :2].float(), grid_from_ego[:2, 3].float()
     xy = flat @ rot.T + trans  # (E P T, 2) grid frame
     # BevGrid.to_grid_sample in torch: u runs along the columns (left = y max), v along the rows
     u = (grid.left - xy[:, 1]) / (grid.left + grid.right) * 2 - 1
     v = (grid.front - xy[:, 0]) / (grid.front + grid.rear) * 2 - 1
     coords = torch.stack([u, v], dim=-1)[None, None]
-    image = tile.to(strips.device).float()[None, None]
-    seen = F.grid_sample((image > 0).float(), coords, mode="nearest", align_corners=False)[0, 0, 0]
-    grey = F.grid_sample(image / 255.0, coords, mode="bilinear", align_corners=False)[0, 0, 0]
+    grey_plane, seen_plane = (plane.to(strips.device) for plane in planes)
+    seen = F.grid_sample(seen_plane, coords, mode="nearest", align_corners=False)[0, 0, 0]
+    grey = F.grid_sample(grey_plane, coords, mode="bilinear", align_corners=False)[0, 0, 0]
     return torch.stack([grey * seen, seen]).view(2, e, p, t).permute(1, 0, 2, 3).contiguous()

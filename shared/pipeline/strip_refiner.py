@@ -107,15 +107,17 @@ def filled_shifts(shift: Tensor, sure: Tensor) -> Tensor:
 
 def for_inference(refiner: nn.Module) -> nn.Module:
     """A copy of a fitted refiner for inference only: each batch norm folded into the convolution
-    before it (``fuse_conv_bn_eval``: the same numbers to float rounding) and the weights
-    channels-last, which oneDNN runs 1.3-1.7 times faster on these small strips. Its weights no
-    longer load into a fitted one's state dict: it is never saved."""
+    before it (``fuse_conv_bn_eval``: the same numbers to float rounding), its ReLUs in place
+    and the weights channels-last, which oneDNN runs 1.3-1.7 times faster on these small strips.
+    Its weights no longer load into a fitted one's state dict: it is never saved."""
     fast = copy.deepcopy(refiner).eval()
     layers, fused = list(fast.body), []
     while layers:
         layer = layers.pop(0)
         if isinstance(layer, nn.Conv2d) and layers and isinstance(layers[0], nn.BatchNorm2d):
             layer = fuse_conv_bn_eval(layer, layers.pop(0))
+        if isinstance(layer, nn.ReLU):
+            layer = nn.ReLU(inplace=True)
         fused.append(layer)
     fast.body = nn.Sequential(*fused)
     fast.channels_last = True
