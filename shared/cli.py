@@ -15,6 +15,7 @@ from shared.metrics.score import add_score_parser
 from shared.pipeline.config import PROFILE_NAMES
 from shared.services import add_service_parsers
 from shared.training.commands import add_training_parsers
+from shared.wire.commands import add_keys_parser
 
 SHIPPED_VI = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"  # in the source tree
 
@@ -52,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_score_parser(sub)
     add_training_parsers(sub)
     add_service_parsers(sub)
+    add_keys_parser(sub)
     launch = sub.add_parser("launch", help="run a scenario: router, RSUs and vehicles as separate processes")
     launch.add_argument("scenario", type=Path, help="deploy/scenarios/NAME.yaml")
     launch.add_argument("--out", type=Path, help="default runs/launch/<name>")
