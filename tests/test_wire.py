@@ -243,6 +243,16 @@ def test_malformed_envelopes() -> None:
     no_seq = msgpack.packb({k: v for k, v in header.items() if k != "seq"}, use_bin_type=True)
     wrong_shape = msgpack.packb({**header, "shape": [17, 60, 61]}, use_bin_type=True)
     nan_grid = msgpack.packb({**header, "grid": {**header["grid"], "front": float("nan")}}, use_bin_type=True)
+    channels = header["shape"][0]
+    confidence = [
+        msgpack.packb({**header, "codec": {**header["codec"], "confidence_channel": c}}, use_bin_type=True)
+        for c in (channels, -channels - 1)  # out of range for a dense message too
+    ]
+    times = [
+        msgpack.packb({**header, field: value}, use_bin_type=True)
+        for field in ("capture_ts_us", "send_ts_us")
+        for value in (-1, 4_102_444_800_000_001)  # before 1970, after 2100
+    ]
     cases = {
         "not_msgpack": [
             good[:-1],
@@ -258,6 +268,7 @@ def test_malformed_envelopes() -> None:
             envelope(header=no_seq),
             envelope(header=wrong_shape),
             envelope(header=nan_grid),
+            *(envelope(header=h) for h in confidence + times),
             envelope(header=b"\xc1junk"),
             envelope(header=msgpack.packb([1, 2])),
             envelope(header="not bytes"),

@@ -33,7 +33,9 @@ WITH_PAYLOAD = ("bev", "tile")  # the other kinds carry an empty payload
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
 UInt64 = Annotated[int, Field(ge=0, le=2**64 - 1)]
-Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
+MAX_UNIX_US = 4_102_444_800_000_000  # 2100-01-01 in microseconds since the Unix epoch
+# a wall-clock time: microseconds since the Unix epoch, from 1970 up to 2100
+UnixUs = Annotated[int, Field(ge=0, le=MAX_UNIX_US)]
 # One Zenoh key chunk: no '/', no wildcard or reserved characters, no whitespace, not '@...'.
 KEY_CHUNK = r"^[^/*$?#@\s][^/*$?#\s]{0,127}$"
 Chunk = Annotated[str, Field(pattern=KEY_CHUNK)]
@@ -86,8 +88,8 @@ class BevHeader(WireModel):
 
     rsu_id: Chunk
     seq: UInt64 = Field(description="per-RSU counter, +1 per BEV message")
-    capture_ts_us: Int64 = Field(description="camera capture time, microseconds since the Unix epoch")
-    send_ts_us: Int64 = Field(description="publish time, microseconds since the Unix epoch")
+    capture_ts_us: UnixUs = Field(description="camera capture time, microseconds since the Unix epoch")
+    send_ts_us: UnixUs = Field(description="publish time, microseconds since the Unix epoch")
     grid: GridSpec
     world_from_grid: PoseSpec
     codec: CodecSpec
@@ -101,6 +103,11 @@ class BevHeader(WireModel):
         if tuple(self.shape[1:]) != self.grid.to_grid().shape:
             raise ValueError(
                 f"shape {self.shape} does not match the grid's (H, W) {self.grid.to_grid().shape}"
+            )
+        channels = self.shape[0]  # checked for dense messages too: the vehicle reads that channel
+        if not -channels <= self.codec.confidence_channel < channels:
+            raise ValueError(
+                f"confidence_channel {self.codec.confidence_channel} is out of range for {channels} channels"
             )
         return self
 
@@ -123,7 +130,7 @@ class HeartbeatHeader(WireModel):
 
     rsu_id: Chunk
     seq: UInt64
-    ts_us: Int64 = Field(description="microseconds since the Unix epoch")
+    ts_us: UnixUs = Field(description="microseconds since the Unix epoch")
     status: str = Field(max_length=256)
     stats: Annotated[dict[str, int | float], Field(max_length=256)] = Field(default_factory=dict)
 
@@ -134,7 +141,7 @@ class TileHeader(WireModel):
 
     rsu_id: Chunk
     seq: UInt64 = Field(description="the seq of the camera frame the tile was rendered from")
-    capture_ts_us: Int64 = Field(description="when those cameras captured it, µs since the Unix epoch")
+    capture_ts_us: UnixUs = Field(description="when those cameras captured it, µs since the Unix epoch")
     grid: GridSpec = Field(description="the tile's cells: the RSU grid's extent at the tile's resolution")
     world_from_grid: PoseSpec
     encoding: Literal["png"] = "png"
