@@ -33,3 +33,6 @@ class RsuConfig(NodeConfig):
         None, gt=0, le=5, description="tile cells, metres (default: what the checkpoint's refiners read)"
     )
     seed: int = 0
+    key: Path | None = Field(
+        None, description="PEM private key that signs every message (v2i keys generate); None: unsigned"
+    )

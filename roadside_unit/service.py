@@ -45,11 +45,13 @@ from shared.wire import (
     encode_tensor,
     encode_tile,
 )
+from shared.wire.signing import load_signer
 
 
 class Rsu:
     def __init__(self, cfg: RsuConfig) -> None:
         self.cfg = cfg
+        self.signer = load_signer(cfg.key) if cfg.key is not None else None  # before the model loads
         self.ds, self.sequence, self.samples, pipeline, ckpt = load_node(cfg)
         self.network = pipeline.network  # the RSU runs the roadside half only
         require_rsu_half(ckpt, "run on an RSU")
@@ -107,7 +109,7 @@ class Rsu:
             codec=self.cfg.codec,
             rate_hz=round(1.0 / self.period_s, 3) if self.period_s > 0 else 10.0,  # 10: V2X's usual
         )
-        return encode_message("meta", header)
+        return encode_message("meta", header, signer=self.signer)
 
     def encode_frame(
         self, sample: Sample, seq: int, capture_wall_us: int
@@ -166,7 +168,7 @@ class Rsu:
             grid=GridSpec.of(self.tile_grid),
             world_from_grid=self.world_from_grid,
         )
-        data = encode_message("tile", header, payload)
+        data = encode_message("tile", header, payload, signer=self.signer)
         self.stats["tile_ms"].append(round((time.perf_counter() - start) * 1e3, 3))
         self.stats["tile_bytes"].append(len(data))
         return data
@@ -200,7 +202,8 @@ class Rsu:
         holds the link and the transport only, not the worker-to-loop hand-over."""
         send_us = now_us()
         self.stats["handover_ms"].append((send_us - self.encoded_us) / 1e3)
-        data = encode_message("bev", header.model_copy(update={"send_ts_us": send_us}), payload)
+        header = header.model_copy(update={"send_ts_us": send_us})
+        data = encode_message("bev", header, payload, signer=self.signer)
         self.stats["bytes"].append(len(data))
         return data
 
@@ -282,7 +285,7 @@ class Rsu:
         status = HeartbeatHeader(
             rsu_id=self.rsu_id, seq=self.last_seq, ts_us=now_us(), status=self.state, stats=stats
         )
-        beat.put(encode_message("heartbeat", status))
+        beat.put(encode_message("heartbeat", status, signer=self.signer))
         self.beats += 1
 
     @cached_property

@@ -7,6 +7,7 @@ given the same replay start time, and its report collected when it finishes.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -23,6 +24,7 @@ from shared.model.config import Precision
 from shared.pipeline.config import Profile
 from shared.transport.link import LinkName
 from shared.wire import DEFAULT_CODEC, CodecSpec
+from shared.wire.trust import generate_rsu_key
 
 
 class Strict(BaseModel):
@@ -70,6 +72,9 @@ class Scenario(Strict):
         "default", description="the vehicles' stages after the network (v2i vehicle --profile)"
     )
     region: str = "demo"
+    signed: bool = Field(
+        True, description="keys made for this run sign every RSU message; False: an unsigned testbed"
+    )
     port: int = Field(7447, ge=1024, le=65535, description="router port on 127.0.0.1")
     start_delay_s: float = Field(10.0, ge=0, description="time for every process to load its model")
     speed: float = 1.0
@@ -118,8 +123,34 @@ def codec_options(codec: CodecSpec) -> list[object]:
     return out
 
 
-def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
-    """The argv of one scenario RSU; ``common`` holds the options every process shares."""
+def run_keys(sc: Scenario, folder: Path) -> tuple[list[Path], Path]:
+    """A key per scenario RSU for this run, valid for a day in the scenario's region, and the
+    trust store that holds them all: (each RSU's key file, the store)."""
+    shutil.rmtree(folder, ignore_errors=True)  # an earlier run's keys: this run makes its own
+    ds, store = V2IDataset(sc.data), folder / "trust-store.yaml"
+    ids = rsu_ids(ds, [r.sequence for r in sc.rsus])
+    keys = [folder / f"rsu{i}.key.pem" for i in range(len(sc.rsus))]
+    for key, r in zip(keys, sc.rsus, strict=True):
+        generate_rsu_key(ids[r.sequence], key, store, [sc.region], valid_days=1)
+    return keys, store
+
+
+def rsu_ids(ds: V2IDataset, sequences: list[str]) -> dict[str, str]:
+    """Each sequence's RSU id, as its RSU process names itself (its first sample's RSU grid)."""
+    out: dict[str, str] = {}
+    for i in range(len(ds)):
+        sample = ds[i]
+        if sample.sequence in sequences and sample.sequence not in out and sample.rsu_grids:
+            out[sample.sequence] = sample.rsu_grids[0].rsu_id
+    missing = [s for s in sequences if s not in out]
+    if missing:
+        raise ValueError(f"{ds.root}: sequence '{missing[0]}' has no roadside cameras")
+    return out
+
+
+def rsu_command(r: RsuSpec, common: list[object], stats: Path, key: Path | None = None) -> list[str]:
+    """The argv of one scenario RSU; ``common`` holds the options every process shares; ``key``
+    signs its messages (None: unsigned)."""
     return cli(
         "rsu",
         *common,
@@ -135,13 +166,18 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path) -> list[str]:
         *r.compute_options(),
         "--stats",
         stats,
+        *(["--key", key] if key is not None else []),
     )
 
 
-def vehicle_command(v: VehicleSpec, common: list[object], out: Path, profile: str = "default") -> list[str]:
-    """The argv of one scenario vehicle running ``profile``, writing its outputs under ``out``."""
+def vehicle_command(
+    v: VehicleSpec, common: list[object], out: Path, profile: str = "default", trust: Path | None = None
+) -> list[str]:
+    """The argv of one scenario vehicle running ``profile``, writing its outputs under ``out``;
+    it fuses what the keys of the trust store ``trust`` sign (None: anything, unsigned)."""
     flags: list[object] = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
     flags += ["--profile", profile]
+    flags += ["--trust-store", trust] if trust is not None else ["--allow-unsigned"]
     if not v.use_rsu:
         flags.append("--no-rsu")
     return cli("vehicle", *common, "--sequence", v.sequence, *flags, *v.compute_options(), "--out", out)
@@ -180,10 +216,12 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
             "--speed",
             sc.speed,
         ]
-        for i, r in enumerate(sc.rsus):
-            rsus.append(start(f"rsu{i}", rsu_command(r, common, out / f"rsu{i}.json")))
+        keys, trust = run_keys(sc, out / "keys") if sc.signed else ([None] * len(sc.rsus), None)
+        for i, (r, key) in enumerate(zip(sc.rsus, keys, strict=True)):
+            rsus.append(start(f"rsu{i}", rsu_command(r, common, out / f"rsu{i}.json", key)))
         for i, v in enumerate(sc.vehicles):
-            vehicles.append(start(f"vehicle{i}", vehicle_command(v, common, out / f"vehicle{i}", sc.profile)))
+            argv = vehicle_command(v, common, out / f"vehicle{i}", sc.profile, trust)
+            vehicles.append(start(f"vehicle{i}", argv))
         deadline = time.time() + sc.timeout_s + sc.start_delay_s
         for p in [*vehicles, *rsus]:  # vehicles first: the RSUs finish their drive about when they do
             codes.append(p.wait(timeout=max(1.0, deadline - time.time())))
@@ -195,6 +233,7 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
             log.close()
     summary = {
         "scenario": sc.name,
+        "signed": sc.signed,
         "exit_codes": codes,
         "vehicles": [
             read_report(out / f"vehicle{i}" / "report.json", started, out / f"vehicle{i}.log")
@@ -245,7 +284,8 @@ def format_summary(summary: dict) -> str:
         f"{'vehicle':<10}{'frames':>7}{'w/ RSU':>8}{'FPS cmp':>9}{'FPS e2e':>9}{'lat p50':>9}{'lat p99':>9}"
     )
     head += f"{'KB/msg':>8}{'Mbps':>8}{'mAP':>7}"
-    lines = [f"scenario {summary['scenario']}", head, "-" * len(head)]
+    signed = "signed by keys made for this run" if summary.get("signed") else "UNSIGNED (testbed)"
+    lines = [f"scenario {summary['scenario']}: RSU messages {signed}", head, "-" * len(head)]
     for i, r in enumerate(summary["vehicles"]):
         if "error" in r:
             lines.append(f"vehicle{i:<3} {r['error']}")

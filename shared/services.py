@@ -178,6 +178,7 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
         metavar="M",
         help="the tile's cells in metres (default: what the checkpoint's refiners read; none if none)",
     )
+    rsu.add_argument("--key", type=Path, help="PEM private key that signs every message (v2i keys generate)")
     rsu.set_defaults(func=cmd_rsu)
 
     veh = sub.add_parser(
@@ -203,6 +204,10 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
         "--ignore-link-stamps",
         action="store_true",
         help="hand RSU messages on when Zenoh delivers them, not at their emulated-link arrival stamp",
+    )
+    veh.add_argument("--trust-store", type=Path, help="the RSU keys it trusts: it fuses only what they sign")
+    veh.add_argument(
+        "--allow-unsigned", action="store_true", help="a testbed without keys: fuse unsigned messages too"
     )
     veh.add_argument("--out", type=Path, default=Path("vehicle_out"))
     veh.add_argument("--report", type=Path, help="report JSON (default OUT/report.json)")

@@ -246,8 +246,14 @@ def test_services_without_a_router_fail_at_start(
     nowhere = ["--connect", f"tcp/127.0.0.1:{free_port()}", "--speed", "0"]
     common = ["--data", str(small_dataset), "--checkpoint", str(CHECKPOINT), *nowhere]
     for service in ("rsu", "vehicle"):
-        line = one_error_line(capsys, [service, *common])
+        unsigned = ["--allow-unsigned"] if service == "vehicle" else []
+        line = one_error_line(capsys, [service, *common, *unsigned])
         assert f"deploy/zenoh/{service}.json5: cannot open zenoh session: Unable to connect" in line
+    # a vehicle that would fuse RSU messages must say whose: a trust store, or unsigned on purpose
+    line = one_error_line(capsys, ["vehicle", *common])
+    assert line == "error: v2i vehicle: give --trust-store FILE (the RSU keys it trusts) or --allow-unsigned"
+    line = one_error_line(capsys, ["vehicle", *common, "--trust-store", str(small_dataset / "none.yaml")])
+    assert line.startswith(f"error: {small_dataset / 'none.yaml'}: cannot read a trust store (")
 
 
 def test_a_vehicle_only_network_is_not_run_with_the_rsu(
@@ -259,7 +265,9 @@ def test_a_vehicle_only_network_is_not_run_with_the_rsu(
     line = one_error_line(capsys, ["evaluate", *common, "--limit", "1", "--out", str(tmp_path / "e")])
     assert line.startswith(f"error: {vehicle_only}: {untrained}: it cannot be evaluated with the RSU")
     for service in ("rsu", "vehicle"):  # refused before it connects anywhere
-        assert untrained in one_error_line(capsys, [service, *common, "--connect", "tcp/127.0.0.1:1"])
+        unsigned = ["--allow-unsigned"] if service == "vehicle" else []
+        argv = [service, *common, *unsigned, "--connect", "tcp/127.0.0.1:1"]
+        assert untrained in one_error_line(capsys, argv)
 
 
 def test_dataset_commands_name_the_bad_setting_or_path(

@@ -18,12 +18,13 @@ from shared.data.loader import V2IDataset
 from shared.data.replay import now_us
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
-from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, read_report
+from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, read_report, rsu_ids
 from shared.metrics.report import rsu_warning
 from shared.services import vehicle_config
 from shared.transport import region_wildcard
 from shared.transport.session import TransportConfigError, deploy_config, open_session
 from shared.wire import CodecSpec, decode_message
+from shared.wire.trust import generate_rsu_key
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 SEQUENCE = "int000_d000"
@@ -76,6 +77,7 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     said = f"{rsu['published']} of 12 frames published ({rsu['lost_on_link']} lost on the link"
     assert said in (tmp_path / "rsu0.log").read_text()  # the RSU's own last word
     assert vi["rsu_messages"]["used"] >= 8 and v["rsu_messages"]["received"] == 0
+    assert vi["signed"] and vi["rsu_messages"]["rejected"] == {}  # launch signs every message
     # the shipped refiners read the RSU's ground tile: one a second went through the same link,
     # and every frame after the first tile's arrival read it; the vehicle-only run reads none
     assert rsu["tiles_published"] >= 1 and rsu["tiles_scheduled"] == rsu["tiles_published"]
@@ -116,15 +118,20 @@ def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path
         "--sequence",
         SEQUENCE,
     ]
+    # processes started by hand sign as launch's do: a key for the RSU, the vehicle trusting it
+    key, trust = tmp_path / "keys" / "rsu.key.pem", tmp_path / "keys" / "trust-store.yaml"
+    generate_rsu_key(rsu_ids(V2IDataset(unseen), [SEQUENCE])[SEQUENCE], key, trust, ["demo"], valid_days=1)
     procs = [subprocess.Popen(cli("router", "--listen", endpoint), stdout=subprocess.DEVNULL)]
     try:
         time.sleep(1.0)
-        rsu = subprocess.Popen(cli("rsu", *common), stdout=subprocess.DEVNULL)
+        rsu = subprocess.Popen(cli("rsu", *common, "--key", key), stdout=subprocess.DEVNULL)
         vehicle = subprocess.Popen(
             # the full profile, with the map memory: a real process carries earlier maps across the RSU's loss
             cli(
                 "vehicle",
                 *common,
+                "--trust-store",
+                trust,
                 "--sync",
                 "async",
                 "--staleness-ms",

@@ -30,6 +30,7 @@ from shared.wire import (
     encode_tensor,
 )
 from shared.wire.codec import delta_decode, delta_encode, keep_mask
+from shared.wire.signing import Signer, generate_key, signed_bytes, verify
 
 REASONS = {"not_msgpack", "bad_version", "bad_type", "bad_header", "too_large", "bad_payload"}
 GRID = BevGrid(45.0, 45.0, 45.0, 45.0, 1.5)  # (60, 60) cells
@@ -262,7 +263,7 @@ def test_malformed_envelopes() -> None:
             np.random.default_rng(1).bytes(64),
             msgpack.packb([1]),
         ],
-        "bad_version": [envelope(v=2), envelope(v=None), envelope(v="1"), envelope(v=True), envelope(v=1.0)],
+        "bad_version": [envelope(v=1), envelope(v=None), envelope(v="2"), envelope(v=True), envelope(v=2.0)],
         "bad_type": [envelope(type="video"), envelope(type=None), envelope(type=b"bev")],
         "bad_header": [
             envelope(header=no_seq),
@@ -273,7 +274,10 @@ def test_malformed_envelopes() -> None:
             envelope(header=msgpack.packb([1, 2])),
             envelope(header="not bytes"),
             envelope(type="heartbeat"),
-            envelope(auth={"key_id": "k1", "sig": None}),
+            envelope(auth={"key_id": b"k" * 8, "sig": None}),
+            envelope(auth={"key_id": "k" * 8, "sig": b"s" * 64}),  # key id as a string
+            envelope(auth={"key_id": b"k" * 8, "sig": b"s" * 63}),  # signatures are 64 bytes
+            envelope(auth={"key_id": b"k" * 7, "sig": b"s" * 64}),
             envelope(auth=None),
         ],
         "bad_payload": [envelope(payload="text"), envelope(payload=None)],
@@ -431,3 +435,15 @@ def test_fuzz_never_raises_anything_but_wire_error() -> None:
         attempt(data)
         count += 1
     assert count > 300
+
+
+def test_signed_envelope_carries_a_signature_over_what_was_sent() -> None:
+    signer = Signer(generate_key())
+    payload, spec_dict = encode_tensor(smooth_features(), CodecSpec())
+    header = bev_header(spec_dict, smooth_features().shape)
+    msg = decode_message(encode_message("bev", header, payload, signer=signer))
+    assert msg.auth.key_id == signer.key_id and len(msg.auth.sig) == 64
+    assert msg.signed() == signed_bytes(2, "bev", msg.header_bytes, msg.payload)
+    assert verify(signer.private_key.public_key(), msg.signed(), msg.auth.sig)
+    unsigned = decode_message(encode_message("bev", header, payload))
+    assert unsigned.auth == Auth() and unsigned.signed() == msg.signed()

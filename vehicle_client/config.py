@@ -26,6 +26,10 @@ class VehicleConfig(NodeConfig):
     report: Path | None = None
     # the pictures' threshold: about as many elements a frame as the GT has (shared/data/viz.py says why)
     show_score: float = Field(SHOW_SCORE, ge=0, le=1, description="GeoJSON keeps elements above this score")
+    trust_store: Path | None = Field(
+        None, description="the RSU keys it trusts (deploy/trust-store.example.yaml): it fuses what they sign"
+    )
+    allow_unsigned: bool = Field(False, description="fuse unsigned messages too (a testbed without keys)")
     tile_max_age_s: float = Field(
         10.0, gt=0, le=3600, description="RSU ground tiles older than this are not read (markings are static)"
     )

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,7 @@ from shared.transport.bridge import LatestSlot, Received
 from shared.transport.keys import rsu_of_key
 from shared.transport.link_arrival import LinkStamp
 from shared.wire import BevHeader, Decoded, GridSpec, WireError, decode_message, decode_tensor
+from shared.wire.trust import Acceptance
 
 HISTORY = 8  # frames kept per RSU
 # the largest feature a vehicle fuses: the fp16 range, which every trained RSU message keeps to
@@ -66,9 +68,13 @@ class RsuFeed:
     """expected_shape / expected_grid: what this vehicle's model can fuse; others are rejected."""
 
     def __init__(
-        self, slot: LatestSlot[Received], expected_shape: tuple[int, int, int], expected_grid: GridSpec
+        self,
+        slot: LatestSlot[Received],
+        expected_shape: tuple[int, int, int],
+        expected_grid: GridSpec,
+        acceptance: Acceptance | None = None,
     ) -> None:
-        self.slot = slot
+        self.slot, self.acceptance = slot, acceptance
         self.expected_shape, self.expected_grid = list(expected_shape), expected_grid
         self.history: dict[str, deque[RsuFrame]] = {}
         self.rejected: Counter[str] = Counter()
@@ -98,7 +104,7 @@ class RsuFeed:
     def decode(self, item: Received) -> RsuFrame | None:
         start = time.perf_counter()
         try:
-            msg = decoded_from_rsu(item, "bev")
+            msg = decoded_from_rsu(item, "bev", self.acceptance)
             header: BevHeader = msg.header  # type: ignore[assignment]
             if header.shape != self.expected_shape or header.grid != self.expected_grid:
                 raise WireError(
@@ -186,9 +192,10 @@ class RsuFeed:
         return len(self.accepted - self.used) + self.slot.dropped_stale
 
 
-def decoded_from_rsu(item: Received, kind: str) -> Decoded:
-    """A received sample -> its message, which must be of ``kind`` and name the RSU whose key it
-    came on; raises WireError, or ValueError for a key that is not a V2I key."""
+def decoded_from_rsu(item: Received, kind: str, acceptance: Acceptance | None = None) -> Decoded:
+    """A received sample -> its message, which must be of ``kind``, name the RSU whose key it
+    came on and pass ``acceptance`` (its signature; None: no check); raises WireError with the
+    reason, or ValueError for a key that is not a V2I key."""
     msg = decode_message(item.payload)
     if msg.type != kind:
         raise WireError("bad_type", f"expected a {kind} message, got {msg.type}")
@@ -196,7 +203,27 @@ def decoded_from_rsu(item: Received, kind: str) -> Decoded:
     rsu_id = msg.header.rsu_id  # type: ignore[union-attr]
     if key_rsu != rsu_id:
         raise WireError("bad_header", f"rsu_id {rsu_id} published on {item.key}")
+    why = acceptance.reason(msg, item.recv_us) if acceptance is not None else None
+    if why is not None:
+        raise WireError(why, f"{kind} message of {rsu_id} not accepted: {why}")
     return msg
+
+
+def precheck(kind: str, acceptance: Acceptance | None) -> Callable[[Received], str | None]:
+    """The check a received sample passes in the Zenoh callback, before it may replace the newest
+    one in the mailbox: the envelope, the header, the RSU key and ``acceptance`` (its signature,
+    0.1-0.2 ms). Returns the rejection reason, None to let it in."""
+
+    def check(item: Received) -> str | None:
+        try:
+            decoded_from_rsu(item, kind, acceptance)
+        except WireError as exc:
+            return exc.reason
+        except ValueError:
+            return "bad_key"
+        return None
+
+    return check
 
 
 def in_range(header: BevHeader, ego_xy: np.ndarray) -> bool:

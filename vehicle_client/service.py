@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -33,9 +32,10 @@ from shared.transport.keys import region_wildcard, rsu_of_key
 from shared.transport.link_arrival import ArrivalHold
 from shared.transport.session import deploy_config, open_session
 from shared.wire import GridSpec
+from shared.wire.trust import Acceptance, load_trust_store
 from vehicle_client.config import VehicleConfig
 from vehicle_client.outputs import MapWriter
-from vehicle_client.rsu_feed import RsuFeed, RsuFrame
+from vehicle_client.rsu_feed import RsuFeed, RsuFrame, precheck
 from vehicle_client.tile_feed import TileFeed
 
 # how long a vehicle waits at its start for the liveliness tokens of RSUs already up
@@ -45,6 +45,7 @@ LIVELINESS_HISTORY_S = 0.5
 class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
+        self.acceptance = acceptance_of(cfg)  # a bad trust store fails before the model loads
         self.ds, self.sequence, self.samples, self.pipeline, ckpt = load_node(cfg)
         self.network = self.pipeline.network
         if cfg.use_rsu:
@@ -93,11 +94,12 @@ class Vehicle:
         slot: LatestSlot[Received] = LatestSlot(loop)
         ncfg = self.network.cfg
         rsu_grid = ncfg.rsu_bev.to_grid()
-        feed = RsuFeed(slot, (ncfg.bottleneck_channels + 1, *rsu_grid.shape), GridSpec.of(rsu_grid))
+        shape = (ncfg.bottleneck_channels + 1, *rsu_grid.shape)
+        feed = RsuFeed(slot, shape, GridSpec.of(rsu_grid), self.acceptance)
         tile_slot: LatestSlot[Received] = LatestSlot(loop)
         cells = self.pipeline.tile_grid
         if cfg.use_rsu and cells is not None:
-            self.tiles = TileFeed(tile_slot, GridSpec.of(cells), cfg.tile_max_age_s)
+            self.tiles = TileFeed(tile_slot, GridSpec.of(cells), cfg.tile_max_age_s, self.acceptance)
         # a vehicle-only run (the baseline) has nothing to receive: it needs no router
         session = (
             open_session(cfg.zenoh_config or deploy_config("vehicle"), connect=cfg.connect)
@@ -120,9 +122,9 @@ class Vehicle:
                 ) -> zenoh.Subscriber:
                     """Every RSU's ``what`` of the region, one slot entry per RSU."""
                     key = region_wildcard(cfg.region, what)
-                    return subscribe_latest(
-                        session, key, loop, into, key_fn=lambda item: rsu_of_key(item.key)[1], hold=held
-                    )
+                    check = precheck(what, self.acceptance)
+                    rsu = lambda item: rsu_of_key(item.key)[1]  # noqa: E731
+                    return subscribe_latest(session, key, loop, into, key_fn=rsu, hold=held, check=check)
 
                 subscriber = subscribe("bev", slot, hold)
                 if self.tiles is not None:
@@ -209,7 +211,7 @@ class Vehicle:
 
     def report(self, feed: RsuFeed, hold: ArrivalHold | None, duration_s: float) -> dict:
         """Written even when the run is cut short (SIGTERM), over the frames done so far."""
-        rejected = feed.rejected + Counter({"bad_key": feed.slot.rejected} if feed.slot.rejected else {})
+        rejected = feed.rejected + feed.slot.rejected_by
         counts = {
             # every message that reached the vehicle: decoded, overwritten unread, or unkeyable
             "received": feed.received + feed.slot.dropped_stale + feed.slot.rejected,
@@ -220,6 +222,9 @@ class Vehicle:
         accuracy = evaluate(self.preds, self.gts)
         report = build_report(self.frames, counts, feed.bytes, duration_s, accuracy)
         report.update({"sequence": self.sequence, "sync": self.cfg.sync, "use_rsu": self.cfg.use_rsu})
+        report["signed"] = self.cfg.use_rsu and self.cfg.trust_store is not None
+        if self.cfg.use_rsu and self.cfg.trust_store is None:
+            report["warning_unsigned"] = "unsigned testbed run (--allow-unsigned): any message was fused"
         report["warning"] = rsu_warning(report)
         report["frame_errors"] = self.frame_errors  # skipped frames; their GT counts as missed
         # how the map was made: the profile's stages and their settings
@@ -274,6 +279,18 @@ class Vehicle:
             if emulation is not None:
                 frame["link_emulation"] = emulation
         self.frames.append(frame)
+
+
+def acceptance_of(cfg: VehicleConfig) -> Acceptance | None:
+    """What the vehicle fuses: what its trust store's keys sign, or with --allow-unsigned
+    anything well-formed; neither is refused, so that no run is unsigned by accident."""
+    if not cfg.use_rsu:
+        return None
+    if cfg.trust_store is not None:
+        return Acceptance(load_trust_store(cfg.trust_store), cfg.region)
+    if cfg.allow_unsigned:
+        return Acceptance(None, cfg.region)
+    raise ValueError("v2i vehicle: give --trust-store FILE (the RSU keys it trusts) or --allow-unsigned")
 
 
 def run_vehicle(cfg: VehicleConfig) -> dict:

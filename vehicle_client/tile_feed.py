@@ -17,6 +17,7 @@ from shared.geometry import Pose
 from shared.pipeline.ground_tile import TileView
 from shared.transport.bridge import LatestSlot, Received
 from shared.wire import GridSpec, TileHeader, WireError, decode_tile
+from shared.wire.trust import Acceptance
 from vehicle_client.rsu_feed import decoded_from_rsu
 
 
@@ -30,7 +31,14 @@ class HeldTile:
 class TileFeed:
     """expected_grid: the tile cells this vehicle's refiner was fitted on; others are rejected."""
 
-    def __init__(self, slot: LatestSlot[Received], expected_grid: GridSpec, max_age_s: float) -> None:
+    def __init__(
+        self,
+        slot: LatestSlot[Received],
+        expected_grid: GridSpec,
+        max_age_s: float,
+        acceptance: Acceptance | None = None,
+    ) -> None:
+        self.acceptance = acceptance
         self.slot, self.expected_grid, self.max_age_us = slot, expected_grid, int(max_age_s * 1e6)
         self.held: dict[str, HeldTile] = {}
         self.rejected: Counter[str] = Counter()
@@ -61,7 +69,7 @@ class TileFeed:
         self.held[held.header.rsu_id] = held
 
     def decode(self, item: Received) -> HeldTile:
-        msg = decoded_from_rsu(item, "tile")
+        msg = decoded_from_rsu(item, "tile", self.acceptance)
         header: TileHeader = msg.header  # type: ignore[assignment]
         if header.grid != self.expected_grid:
             raise WireError("bad_shape", f"tile on {header.grid} is not the grid the refiner reads")
@@ -85,6 +93,6 @@ class TileFeed:
         return {
             "received": self.received + self.slot.dropped_stale + self.slot.rejected,
             "used": self.used,
-            "rejected": dict(self.rejected + Counter({"bad_key": self.slot.rejected})),
+            "rejected": dict(self.rejected + self.slot.rejected_by),
             "bytes": self.bytes,
         }

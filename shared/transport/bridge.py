@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from collections import Counter
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass, replace
 from typing import Any, Generic, TypeVar
@@ -63,7 +64,8 @@ class LatestSlot(Generic[T]):
         self._event = asyncio.Event()
         self.put_count = 0
         self.dropped_stale = 0
-        self.rejected = 0  # samples a subscriber callback could not key (see subscribe_latest)
+        self.rejected = 0  # samples a subscriber callback refused (see subscribe_latest)
+        self.rejected_by: Counter[str] = Counter()  # the same, by reason
 
     def bind(self, loop: asyncio.AbstractEventLoop) -> None:
         """Wake ``loop`` on new items (done by ``get`` and ``subscribe_latest`` too)."""
@@ -89,10 +91,11 @@ class LatestSlot(Generic[T]):
         except RuntimeError:  # loop closed: nobody is waiting any more
             pass
 
-    def count_rejected(self) -> None:
-        """One more sample a subscriber callback could not key; callable from any thread."""
+    def count_rejected(self, reason: str = "bad_key") -> None:
+        """One more sample a subscriber callback refused; callable from any thread."""
         with self._lock:
             self.rejected += 1
+            self.rejected_by[reason] += 1
 
     def _wake(self) -> None:
         with self._lock:
@@ -138,13 +141,17 @@ def subscribe_latest(
     slot: LatestSlot[Received],
     key_fn: Callable[[Received], Hashable] | None = None,
     hold: ArrivalHold | None = None,
+    check: Callable[[Received], str | None] | None = None,
 ) -> zenoh.Subscriber:
     """Subscribe to ``key_expr``; each sample goes to ``slot`` under ``key_fn(received)``.
 
     The callback (zenoh thread) only stamps the receive time, copies payload and attachment
     to ``bytes`` and stores them: all decoding happens on the loop. Default ``key_fn``: the
     sample's key expression (one slot entry per RSU for ``v2i/<region>/*/bev``). A sample
-    ``key_fn`` rejects (raises) is dropped and counted in ``slot.rejected``. With ``hold``, a
+    ``key_fn`` rejects (raises) is dropped and counted in ``slot.rejected``; so is one for which
+    ``check`` names a reason (counted by it in ``slot.rejected_by``): a check made here, before
+    the sample may replace the newest one, keeps a flood of bad samples from pushing the good
+    ones out of the slot. With ``hold``, a
     sample carrying a link-emulation stamp reaches ``slot`` at its stamped arrival time
     (``recv_us`` is then the hand-over time, ``hold_us`` the wait).
     Undeclare the returned subscriber (or close the session) to stop.
@@ -164,6 +171,10 @@ def subscribe_latest(
             key = key_fn(item) if key_fn is not None else item.key
         except Exception:
             slot.count_rejected()
+            return
+        why = check(item) if check is not None else None
+        if why is not None:
+            slot.count_rejected(why)
             return
         if hold is None:
             slot.put_threadsafe(item, key)

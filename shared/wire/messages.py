@@ -2,13 +2,13 @@
 
 Every message on the wire is one msgpack map:
 
-    {"v": 1, "type": "bev" | "meta" | "heartbeat" | "tile",
+    {"v": 2, "type": "bev" | "meta" | "heartbeat" | "tile",
      "header": bin (the msgpack-encoded header map), "payload": bin,
-     "auth": {"key_id": str | nil, "sig": bin | nil}}
+     "auth": {"key_id": bin 8 | nil, "sig": bin 64 | nil}}
 
 The header travels as its own bytes so that a signature can cover exactly what was sent
-(header bytes + payload) without re-encoding anything. Decoding is for untrusted input:
-it raises WireError and nothing else.
+(``signed_bytes``: version, type, header bytes and payload) without re-encoding anything.
+Decoding is for untrusted input: it raises WireError and nothing else.
 """
 
 from __future__ import annotations
@@ -23,8 +23,9 @@ from shared.geometry import Pose
 from shared.geometry.bev import BevGridModel
 from shared.io import first_error, one_line
 from shared.wire.codec import CodecSpec, WireError
+from shared.wire.signing import KEY_ID_BYTES, SIGNATURE_BYTES, Signer, signed_bytes
 
-VERSION = 1
+VERSION = 2
 MAX_MESSAGE_SIZE = 8 * 1024 * 1024  # bytes, checked before any parsing
 Kind = Literal["bev", "meta", "heartbeat", "tile"]
 KINDS: tuple[str, ...] = ("bev", "meta", "heartbeat", "tile")
@@ -157,13 +158,11 @@ HEADERS: dict[str, type[WireModel]] = {
 
 
 class Auth(WireModel):
-    """Envelope authentication; v1 senders leave both None (unsigned).
+    """Envelope authentication: the signer's 8-byte key id and its 64-byte ECDSA P-256 signature
+    (r || s) of the message's ``signed_bytes`` (shared/wire/signing.py); both None: unsigned."""
 
-    A signature, when present, is Ed25519 over header bytes + payload bytes (docs/PROTOCOL.md).
-    """
-
-    key_id: str | None = Field(None, max_length=256)
-    sig: bytes | None = Field(None, max_length=512)
+    key_id: bytes | None = Field(None, min_length=KEY_ID_BYTES, max_length=KEY_ID_BYTES)
+    sig: bytes | None = Field(None, min_length=SIGNATURE_BYTES, max_length=SIGNATURE_BYTES)
 
     @model_validator(mode="after")
     def _both_or_neither(self) -> Auth:
@@ -179,6 +178,10 @@ class Decoded(NamedTuple):
     auth: Auth
     header_bytes: bytes  # the header exactly as received: what a signature covers
 
+    def signed(self) -> bytes:
+        """The bytes its signature covers (``signed_bytes``)."""
+        return signed_bytes(VERSION, self.type, self.header_bytes, self.payload)
+
 
 def encode_header(header: WireModel) -> bytes:
     """The header's canonical msgpack bytes: a map in schema field order, floats as float64."""
@@ -189,24 +192,22 @@ def encode_message(
     kind: str,
     header_model: WireModel,
     payload: bytes = b"",
-    auth: Auth | None = None,
+    signer: Signer | None = None,
     max_size: int = MAX_MESSAGE_SIZE,
 ) -> bytes:
-    """One envelope. Raises WireError on a kind/header mismatch, bad payload or oversize."""
+    """One envelope, signed by ``signer`` if given (else unsigned). Raises WireError on a
+    kind/header mismatch, bad payload or oversize."""
     if kind not in HEADERS or not isinstance(header_model, HEADERS[kind]):
         raise WireError("bad_type", f"kind '{kind}' does not take a {type(header_model).__name__}")
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise WireError("bad_payload", f"payload must be bytes, got {type(payload).__name__}")
     if kind not in WITH_PAYLOAD and len(payload):
         raise WireError("bad_payload", f"'{kind}' messages carry no payload, got {len(payload)} bytes")
-    auth = auth or Auth()
-    envelope = {
-        "v": VERSION,
-        "type": kind,
-        "header": encode_header(header_model),
-        "payload": bytes(payload),
-        "auth": {"key_id": auth.key_id, "sig": auth.sig},
-    }
+    header, payload = encode_header(header_model), bytes(payload)
+    auth = {"key_id": None, "sig": None}
+    if signer is not None:
+        auth = {"key_id": signer.key_id, "sig": signer.sign(signed_bytes(VERSION, kind, header, payload))}
+    envelope = {"v": VERSION, "type": kind, "header": header, "payload": payload, "auth": auth}
     data = msgpack.packb(envelope, use_bin_type=True)
     if len(data) > max_size:
         raise WireError("too_large", f"message is {len(data)} bytes, limit {max_size}")

@@ -9,8 +9,9 @@ by ``shared.wire.signing.verify``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import yaml
@@ -18,7 +19,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.io import read_yaml_mapping, validation_message, write_text_atomic
-from shared.wire.signing import key_id, load_public_key
+from shared.wire.messages import Decoded
+from shared.wire.signing import generate_key, key_id, load_public_key, private_pem, public_pem, verify
 
 # the reasons ``check`` gives, as the vehicle's report counts them
 UNKNOWN_KEY, WRONG_RSU, NOT_YET_VALID, EXPIRED, WRONG_REGION = (
@@ -130,3 +132,55 @@ def add_key(path: Path, rsu_id: str, entry: KeyEntry) -> None:
         spec.rsus[rsu_id] = RsuEntry(keys=[entry])
     TrustStore.of(spec, str(path))  # refuses a key listed twice before anything is written
     write_text_atomic(path, yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False))
+
+
+UNSIGNED, BAD_SIGNATURE = "unsigned", "bad_signature"
+
+
+@dataclass(frozen=True)
+class Acceptance:
+    """Which messages a receiver in ``region`` takes: signed by a key that ``store`` trusts for
+    the RSU the header names, at the message's time, with a signature that verifies over the
+    bytes as received. ``store`` None: every message (an unsigned testbed run, --allow-unsigned)."""
+
+    store: TrustStore | None
+    region: str
+
+    def reason(self, msg: Decoded, now_us: int) -> str | None:
+        """None when ``msg`` is accepted, else why not (a rejection reason the report counts)."""
+        if self.store is None:
+            return None
+        if msg.auth.key_id is None or msg.auth.sig is None:
+            return UNSIGNED
+        header = msg.header
+        at_us = getattr(header, "capture_ts_us", None) or getattr(header, "ts_us", None) or now_us
+        key, why = self.store.check(msg.auth.key_id, header.rsu_id, self.region, at_us)
+        if key is None:
+            return why
+        return None if verify(key.public_key, msg.signed(), msg.auth.sig) else BAD_SIGNATURE
+
+
+def generate_rsu_key(
+    rsu_id: str, key_file: Path, store: Path, regions: list[str], valid_days: float
+) -> bytes:
+    """A new P-256 key for ``rsu_id``: its public half added to the trust store ``store`` (valid
+    from now for ``valid_days`` in ``regions``), then the private key written to ``key_file``,
+    readable by its owner only. Refuses (ValueError) to replace a key file. Returns the key id."""
+    if key_file.exists():
+        raise ValueError(f"{key_file}: a key is already there (remove it to make a new one)")
+    if valid_days <= 0:
+        raise ValueError(f"the validity period must be > 0 days, got {valid_days}")
+    key = generate_key()
+    now = datetime.now(UTC).replace(microsecond=0)
+    entry = KeyEntry(
+        public_key=public_pem(key.public_key()),
+        not_before=now,
+        not_after=now + timedelta(days=valid_days),
+        regions=regions,
+    )
+    add_key(store, rsu_id, entry)
+    key_file.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(key_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(private_pem(key))
+    return key_id(key.public_key())
