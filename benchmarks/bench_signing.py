@@ -23,10 +23,9 @@ from shared.wire.signing import Signer, generate_key, signed_bytes, verify
 HEADER_BYTES = 422  # a bev header (docs/PROTOCOL.md)
 
 
-def message_sizes() -> dict[str, int]:
-    """Payload bytes per message type, from the codec and tile benchmarks' latest results."""
-    drive = json.loads((RESULTS / "codec-drive.json").read_text())
-    default = next(r for r in drive["rows"] if r["setting"].startswith("default"))
+def message_sizes(default: dict) -> dict[str, int]:
+    """Payload bytes per message type: the default codec's row of codec-drive.json, and the tile
+    benchmark's latest result."""
     tile = json.loads((RESULTS / "tile.json").read_text())
     bev, tile_png = int(default["payload_bytes"]), int(tile["bytes"]["p50"])
     return {"bev": bev, "tile": tile_png, "heartbeat": 0, "meta": 0}
@@ -48,8 +47,10 @@ def main() -> None:
     args = parser.parse_args()
     signer = Signer(generate_key())
     public = signer.private_key.public_key()
+    drive = json.loads((RESULTS / "codec-drive.json").read_text())
+    codec = next(r for r in drive["rows"] if r["setting"].startswith("default"))
     rows = []
-    for kind, size in message_sizes().items():
+    for kind, size in message_sizes(codec).items():
         data = signed_bytes(2, kind, os.urandom(HEADER_BYTES), os.urandom(size))
         sig = signer.sign(data)
         assert verify(public, data, sig)
@@ -57,8 +58,6 @@ def main() -> None:
         verify_ms = median_ms(lambda d=data, s=sig: verify(public, d, s), args.repeats)
         rows.append({"type": kind, "payload_bytes": size, "sign_ms": sign_ms, "verify_ms": verify_ms})
         print(f"{kind:<10} {size / 1e3:7.1f} KB   sign {sign_ms:.3f} ms   verify {verify_ms:.3f} ms")
-    drive = json.loads((RESULTS / "codec-drive.json").read_text())
-    codec = next(r for r in drive["rows"] if r["setting"].startswith("default"))
     bev = rows[0]
     total = codec["encode_ms"] + codec["decode_ms"] + bev["sign_ms"] + bev["verify_ms"]
     print(

@@ -68,13 +68,9 @@ class RsuFeed:
     """expected_shape / expected_grid: what this vehicle's model can fuse; others are rejected."""
 
     def __init__(
-        self,
-        slot: LatestSlot[Received],
-        expected_shape: tuple[int, int, int],
-        expected_grid: GridSpec,
-        acceptance: Acceptance | None = None,
+        self, slot: LatestSlot[Received], expected_shape: tuple[int, int, int], expected_grid: GridSpec
     ) -> None:
-        self.slot, self.acceptance = slot, acceptance
+        self.slot = slot
         self.expected_shape, self.expected_grid = list(expected_shape), expected_grid
         self.history: dict[str, deque[RsuFrame]] = {}
         self.rejected: Counter[str] = Counter()
@@ -104,7 +100,7 @@ class RsuFeed:
     def decode(self, item: Received) -> RsuFrame | None:
         start = time.perf_counter()
         try:
-            msg = decoded_from_rsu(item, "bev", self.acceptance)
+            msg = decoded_from_rsu(item, "bev")  # signatures: checked before the slot (precheck)
             header: BevHeader = msg.header  # type: ignore[assignment]
             if header.shape != self.expected_shape or header.grid != self.expected_grid:
                 raise WireError(

@@ -95,11 +95,11 @@ class Vehicle:
         ncfg = self.network.cfg
         rsu_grid = ncfg.rsu_bev.to_grid()
         shape = (ncfg.bottleneck_channels + 1, *rsu_grid.shape)
-        feed = RsuFeed(slot, shape, GridSpec.of(rsu_grid), self.acceptance)
+        feed = RsuFeed(slot, shape, GridSpec.of(rsu_grid))
         tile_slot: LatestSlot[Received] = LatestSlot(loop)
         cells = self.pipeline.tile_grid
         if cfg.use_rsu and cells is not None:
-            self.tiles = TileFeed(tile_slot, GridSpec.of(cells), cfg.tile_max_age_s, self.acceptance)
+            self.tiles = TileFeed(tile_slot, GridSpec.of(cells), cfg.tile_max_age_s)
         # a vehicle-only run (the baseline) has nothing to receive: it needs no router
         session = (
             open_session(cfg.zenoh_config or deploy_config("vehicle"), connect=cfg.connect)

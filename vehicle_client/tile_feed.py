@@ -17,7 +17,6 @@ from shared.geometry import Pose
 from shared.pipeline.ground_tile import TileView
 from shared.transport.bridge import LatestSlot, Received
 from shared.wire import GridSpec, TileHeader, WireError, decode_tile
-from shared.wire.trust import Acceptance
 from vehicle_client.rsu_feed import decoded_from_rsu
 
 
@@ -31,14 +30,7 @@ class HeldTile:
 class TileFeed:
     """expected_grid: the tile cells this vehicle's refiner was fitted on; others are rejected."""
 
-    def __init__(
-        self,
-        slot: LatestSlot[Received],
-        expected_grid: GridSpec,
-        max_age_s: float,
-        acceptance: Acceptance | None = None,
-    ) -> None:
-        self.acceptance = acceptance
+    def __init__(self, slot: LatestSlot[Received], expected_grid: GridSpec, max_age_s: float) -> None:
         self.slot, self.expected_grid, self.max_age_us = slot, expected_grid, int(max_age_s * 1e6)
         self.held: dict[str, HeldTile] = {}
         self.rejected: Counter[str] = Counter()
@@ -69,7 +61,7 @@ class TileFeed:
         self.held[held.header.rsu_id] = held
 
     def decode(self, item: Received) -> HeldTile:
-        msg = decoded_from_rsu(item, "tile", self.acceptance)
+        msg = decoded_from_rsu(item, "tile")  # signatures: checked before the slot (precheck)
         header: TileHeader = msg.header  # type: ignore[assignment]
         if header.grid != self.expected_grid:
             raise WireError("bad_shape", f"tile on {header.grid} is not the grid the refiner reads")
