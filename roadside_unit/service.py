@@ -19,7 +19,7 @@ import uvloop
 import zenoh
 
 from roadside_unit.config import RsuConfig
-from shared.checkpoint import require_rsu_half
+from shared.checkpoint import require_rsu_half, rsu_half_id
 from shared.data.format import DatasetError
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
@@ -55,6 +55,7 @@ class Rsu:
         self.ds, self.sequence, self.samples, pipeline, ckpt = load_node(cfg)
         self.network = pipeline.network  # the RSU runs the roadside half only
         require_rsu_half(ckpt, "run on an RSU")
+        self.model_id = rsu_half_id(ckpt)  # the meta names it: vehicles fuse only their own model's
         first = self.samples[0]
         if not first.roadside or not first.rsu_grids:
             raise ValueError(f"{cfg.data}: sequence '{self.sequence}' has no roadside cameras")
@@ -105,7 +106,7 @@ class Rsu:
             grid=self.grid,
             world_from_grid=self.world_from_grid,
             cameras=cams,
-            model_id=str(self.cfg.checkpoint.name),
+            model_id=self.model_id,
             codec=self.cfg.codec,
             rate_hz=round(1.0 / self.period_s, 3) if self.period_s > 0 else 10.0,  # 10: V2X's usual
         )

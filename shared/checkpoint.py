@@ -12,6 +12,7 @@ Training checkpoints (``last.pt``) also hold the optimizer, scheduler and positi
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -203,6 +204,24 @@ def load_pipeline(
     except ValueError as exc:
         raise CheckpointError(f"{path}: {exc}") from None
     return pipeline, ckpt
+
+
+# the modules whose weights make an RSU message what it is (V2IHD.encode_rsu)
+RSU_HALF = ("backbone.", "rsu_view.", "rsu_detail.", "compressor.")
+
+
+def rsu_half_id(ckpt: Checkpoint) -> str:
+    """What an RSU's meta names as its ``model_id`` and a vehicle requires of it: a digest of the
+    RSU half's config and weights, so that a vehicle fuses only messages its fusion was trained
+    on. Two files of one training run (e.g. with different fitted heads) share it."""
+    digest = hashlib.sha256()
+    for part in ("rsu_bev", "rsu_input_size", "bottleneck_channels"):
+        digest.update(repr(getattr(ckpt.network, part)).encode())
+    for name in sorted(k for k in ckpt.weights if k.startswith(RSU_HALF)):
+        tensor = ckpt.weights[name].detach().cpu().contiguous()
+        digest.update(name.encode() + str(tuple(tensor.shape)).encode() + str(tensor.dtype).encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return "sha256:" + digest.hexdigest()[:32]
 
 
 def require_rsu_half(ckpt: Checkpoint, use: str) -> None:

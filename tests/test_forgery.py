@@ -1,54 +1,18 @@
-"""Forged RSU messages over real processes: a second Zenoh session on the router republishes
-each real BEV message unsigned, signed by a key no trust store holds, and with its signature
-broken; the vehicle rejects every one by its reason and fuses only the real RSU's."""
+"""Forged RSU messages over real processes: the attacker of benchmarks/attacks.py, a second Zenoh
+session on the router, puts on the real RSU's key random bytes and copies of each real message
+unsigned, signed by its own key, with the signature broken, dated an hour ahead and verbatim
+(a replay); it answers meta queries for the real RSU with a meta of its own, and runs a made-up
+RSU (its own liveliness token, meta and messages). The vehicle rejects every one by its reason
+and fuses only the real RSU's."""
 
 from __future__ import annotations
 
-import hashlib
-import queue
-import threading
 from pathlib import Path
 
-import msgpack
-
-from shared.launch import RsuSpec, Scenario, VehicleSpec, launch
-from shared.transport import region_wildcard
-from shared.wire import decode_message, encode_message
-from shared.wire.signing import Signer, generate_key
-from tests.test_system import CHECKPOINT, SEQUENCE, client_of, frames, free_port, unseen  # noqa: F401
-
-
-def forgeries(real: bytes, attacker: Signer) -> list[bytes]:
-    """Three forgeries of one real message, each a later frame than it: unsigned, signed by the
-    attacker's own key, and the real signature over changed bytes."""
-    msg = decode_message(real)
-    later = msg.header.model_copy(update={"seq": msg.header.seq + 1000})
-    unsigned = encode_message("bev", later, msg.payload)
-    foreign = encode_message("bev", later, msg.payload, signer=attacker)
-    env = msgpack.unpackb(real, raw=False)
-    env["header"] = msgpack.packb({**msgpack.unpackb(env["header"], raw=False), "seq": msg.header.seq + 2000})
-    return [unsigned, foreign, msgpack.packb(env, use_bin_type=True)]
-
-
-def attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
-    """Until ``stop``: every real BEV message heard on the region is answered by its forgeries."""
-    attacker, heard, ours = Signer(generate_key()), queue.Queue(), set()
-    with client_of(endpoint) as session:
-        sub = session.declare_subscriber(
-            region_wildcard("demo", "bev"), lambda s: heard.put((str(s.key_expr), s.payload.to_bytes()))
-        )
-        while not stop.is_set():
-            try:
-                key, data = heard.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            if hashlib.sha256(data).digest() in ours:
-                continue
-            for forged in forgeries(data, attacker):
-                ours.add(hashlib.sha256(forged).digest())
-                session.put(key, forged)
-                sent[0] += 1
-        sub.undeclare()
+from benchmarks.attacks import Attacker
+from shared.data.loader import V2IDataset
+from shared.launch import RsuSpec, Scenario, VehicleSpec, launch, rsu_ids
+from tests.test_system import CHECKPOINT, SEQUENCE, frames, free_port, unseen  # noqa: F401
 
 
 def test_forged_messages_are_rejected_by_reason_and_never_fused(unseen: Path, tmp_path: Path) -> None:  # noqa: F811
@@ -63,20 +27,18 @@ def test_forged_messages_are_rejected_by_reason_and_never_fused(unseen: Path, tm
         rsus=[RsuSpec(sequence=SEQUENCE, link="5g")],
         vehicles=[VehicleSpec(sequence=SEQUENCE, sync="async", staleness_ms=600)],
     )
-    stop, sent = threading.Event(), [0]
-    thread = threading.Thread(target=attack, args=(f"tcp/127.0.0.1:{port}", stop, sent), daemon=True)
-    thread.start()
-    try:
+    real_rsu = rsu_ids(V2IDataset(unseen), [SEQUENCE])[SEQUENCE]
+    with Attacker(f"tcp/127.0.0.1:{port}", real_rsu, str(CHECKPOINT), rate_hz=20) as attacker:
         summary = launch(scenario, tmp_path)
-    finally:
-        stop.set()
-        thread.join(timeout=30)
     assert summary["exit_codes"] == [0, 0], (tmp_path / "vehicle0.log").read_text()[-2000:]
     (vi,) = summary["vehicles"]
-    assert summary["signed"] and vi["signed"] and sent[0] >= 3
+    assert summary["signed"] and vi["signed"] and min(attacker.sent.values()) >= 3, attacker.sent
     rejected = vi["rsu_messages"]["rejected"]
-    assert rejected.get("unsigned", 0) >= 1 and rejected.get("unknown_key", 0) >= 1, rejected
-    assert rejected.get("bad_signature", 0) >= 1, rejected
+    for reason in ("not_msgpack", "unsigned", "unknown_key", "bad_signature", "from_future", "replay"):
+        assert rejected.get(reason, 0) >= 1, (reason, rejected)
+    assert rejected.get("no_meta", 0) >= 1, rejected  # the made-up RSU: its meta never verified
+    assert vi["rsu_meta"]["verified"] == [real_rsu], vi["rsu_meta"]
+    assert vi["rsu_meta"]["rejected"].get("unknown_key", 0) >= 1, vi["rsu_meta"]  # the attacker's metas
     fused = [f["rsu"] for f in frames(tmp_path / "vehicle0" / "frames.jsonl") if f["rsu"] is not None]
     assert fused, "the real RSU's messages still get through"
-    assert all(r["seq"] < 1000 for r in fused), "no forged frame was fused"
+    assert all(r["seq"] < 1000 and r["rsu_id"] == real_rsu for r in fused), "no forged frame was fused"

@@ -33,16 +33,13 @@ def arrive(feed: RsuFeed, data: bytes, key: str = "v2i/demo/rsu-a/bev") -> None:
     feed.ingest(Received(key=key, payload=data, attachment=None, recv_us=0))
 
 
-def test_copies_are_rejected_and_a_restarted_rsu_is_not() -> None:
-    feed = RsuFeed(LatestSlot(), SHAPE, GRID)
+def test_a_restarted_rsu_s_frames_are_kept_beside_the_old_ones() -> None:
+    feed = RsuFeed(LatestSlot(), SHAPE, GRID)  # copies are the gate's to refuse (tests/test_gate.py)
     for seq in range(3):
         arrive(feed, message(seq, 1_000_000 + seq * 100_000))
-    arrive(feed, message(1, 1_100_000))  # the same message again
-    assert feed.rejected == {"duplicate": 1} and len(feed.history["rsu-a"]) == 3
-    # restarted: seq from 0 again, later capture times; its frames are new
-    arrive(feed, message(0, 5_000_000))
-    assert feed.rejected == {"duplicate": 1} and len(feed.history["rsu-a"]) == 4
-    assert feed.received == 5 and len(feed.bytes) == 5
+    arrive(feed, message(0, 5_000_000))  # restarted: seq from 0 again, later capture times
+    assert feed.rejected == {} and len(feed.history["rsu-a"]) == 4
+    assert feed.received == 4 and len(feed.bytes) == 4
 
 
 def test_bad_messages_are_counted_by_reason_and_never_kept() -> None:

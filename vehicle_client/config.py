@@ -29,6 +29,9 @@ class VehicleConfig(NodeConfig):
     trust_store: Path | None = Field(
         None, description="the RSU keys it trusts (deploy/trust-store.example.yaml): it fuses what they sign"
     )
+    # C2C-CC's acceptance window for periodic messages; a message outside it never enters the mailbox
+    future_ms: float = Field(40.0, ge=0, le=60_000, description="refuse RSU messages stamped further ahead")
+    max_age_ms: float = Field(2000.0, gt=0, le=600_000, description="refuse RSU messages older on arrival")
     allow_unsigned: bool = Field(False, description="fuse unsigned messages too (a testbed without keys)")
     tile_max_age_s: float = Field(
         10.0, gt=0, le=3600, description="RSU ground tiles older than this are not read (markings are static)"

@@ -1,10 +1,10 @@
 """RSU messages as the vehicle sees them: received, validated, matched to its own frames.
 
-Zenoh callbacks only hand bytes to a newest-frame-wins slot; everything else happens on the
-loop. Each message is decoded once and kept in a short per-RSU history, so a vehicle that
-runs late still finds the frame matching its capture time. Bad messages, and a second copy of
-one already accepted (the same rsu_id, seq and capture time), are rejected and counted by
-reason; every time is wall-clock microseconds.
+A message reaches the newest-frame-wins slot only past the gate (vehicle_client/gate.py: its
+envelope, time, RSU, replays and signature, checked in the Zenoh callback); the rest happens on
+the loop. Each message's tensor is decoded once and kept in a short per-RSU history, so a
+vehicle that runs late still finds the frame matching its capture time. Messages its model
+cannot fuse are rejected and counted by reason; every time is wall-clock microseconds.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import time
 from collections import Counter, deque
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +20,6 @@ from shared.transport.bridge import LatestSlot, Received
 from shared.transport.keys import rsu_of_key
 from shared.transport.link_arrival import LinkStamp
 from shared.wire import BevHeader, Decoded, GridSpec, WireError, decode_message, decode_tensor
-from shared.wire.trust import Acceptance
 
 HISTORY = 8  # frames kept per RSU
 # the largest feature a vehicle fuses: the fp16 range, which every trained RSU message keeps to
@@ -57,12 +55,6 @@ class RsuFrame:
     def key(self) -> tuple[str, int]:
         return self.header.rsu_id, self.header.seq
 
-    @property
-    def identity(self) -> tuple[str, int, int]:
-        """What makes a message a copy of another: a restarted RSU counts seq from 0 again, but
-        its frames have new capture times."""
-        return self.header.rsu_id, self.header.seq, self.header.capture_ts_us
-
 
 class RsuFeed:
     """expected_shape / expected_grid: what this vehicle's model can fuse; others are rejected."""
@@ -77,7 +69,6 @@ class RsuFeed:
         self.received = 0
         self.bytes: list[int] = []  # every message that reached the vehicle, accepted or not
         self.accepted: set[tuple[str, int]] = set()
-        self.seen: set[tuple[str, int, int]] = set()  # RsuFrame.identity of every accepted message
         self.used: set[tuple[str, int]] = set()
 
     def drain(self) -> None:
@@ -89,18 +80,14 @@ class RsuFeed:
         self.received += 1
         self.bytes.append(len(item.payload))
         frame = self.decode(item)
-        if frame is not None and frame.identity in self.seen:
-            # a second copy of a message would push real frames out of the history
-            self.rejected["duplicate"] += 1
-        elif frame is not None:
-            self.seen.add(frame.identity)
+        if frame is not None:
             self.accepted.add(frame.key)
             self.history.setdefault(frame.header.rsu_id, deque(maxlen=HISTORY)).append(frame)
 
     def decode(self, item: Received) -> RsuFrame | None:
         start = time.perf_counter()
         try:
-            msg = decoded_from_rsu(item, "bev")  # signatures: checked before the slot (precheck)
+            msg = decoded_from_rsu(item, "bev")  # signature, time, replays: checked by the gate
             header: BevHeader = msg.header  # type: ignore[assignment]
             if header.shape != self.expected_shape or header.grid != self.expected_grid:
                 raise WireError(
@@ -188,10 +175,9 @@ class RsuFeed:
         return len(self.accepted - self.used) + self.slot.dropped_stale
 
 
-def decoded_from_rsu(item: Received, kind: str, acceptance: Acceptance | None = None) -> Decoded:
-    """A received sample -> its message, which must be of ``kind``, name the RSU whose key it
-    came on and pass ``acceptance`` (its signature; None: no check); raises WireError with the
-    reason, or ValueError for a key that is not a V2I key."""
+def decoded_from_rsu(item: Received, kind: str) -> Decoded:
+    """A received sample -> its message, which must be of ``kind`` and name the RSU whose key it
+    came on; raises WireError with the reason, or ValueError for a key that is not a V2I key."""
     msg = decode_message(item.payload)
     if msg.type != kind:
         raise WireError("bad_type", f"expected a {kind} message, got {msg.type}")
@@ -199,27 +185,7 @@ def decoded_from_rsu(item: Received, kind: str, acceptance: Acceptance | None = 
     rsu_id = msg.header.rsu_id  # type: ignore[union-attr]
     if key_rsu != rsu_id:
         raise WireError("bad_header", f"rsu_id {rsu_id} published on {item.key}")
-    why = acceptance.reason(msg, item.recv_us) if acceptance is not None else None
-    if why is not None:
-        raise WireError(why, f"{kind} message of {rsu_id} not accepted: {why}")
     return msg
-
-
-def precheck(kind: str, acceptance: Acceptance | None) -> Callable[[Received], str | None]:
-    """The check a received sample passes in the Zenoh callback, before it may replace the newest
-    one in the mailbox: the envelope, the header, the RSU key and ``acceptance`` (its signature,
-    0.1-0.2 ms). Returns the rejection reason, None to let it in."""
-
-    def check(item: Received) -> str | None:
-        try:
-            decoded_from_rsu(item, kind, acceptance)
-        except WireError as exc:
-            return exc.reason
-        except ValueError:
-            return "bad_key"
-        return None
-
-    return check
 
 
 def in_range(header: BevHeader, ego_xy: np.ndarray) -> bool:

@@ -16,7 +16,7 @@ import torch
 import uvloop
 import zenoh
 
-from shared.checkpoint import require_rsu_half
+from shared.checkpoint import require_rsu_half, rsu_half_id
 from shared.data.format import DatasetError
 from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
@@ -34,12 +34,16 @@ from shared.transport.session import deploy_config, open_session
 from shared.wire import GridSpec
 from shared.wire.trust import Acceptance, load_trust_store
 from vehicle_client.config import VehicleConfig
+from vehicle_client.gate import Gate
 from vehicle_client.outputs import MapWriter
-from vehicle_client.rsu_feed import RsuFeed, RsuFrame, precheck
+from vehicle_client.rsu_feed import RsuFeed, RsuFrame
+from vehicle_client.rsu_meta import MetaBook
 from vehicle_client.tile_feed import TileFeed
 
-# how long a vehicle waits at its start for the liveliness tokens of RSUs already up
+# how long a vehicle waits at its start for the liveliness tokens of RSUs already up, and then
+# for their signed meta
 LIVELINESS_HISTORY_S = 0.5
+META_SETTLE_S = 1.0
 
 
 class Vehicle:
@@ -50,6 +54,8 @@ class Vehicle:
         self.network = self.pipeline.network
         if cfg.use_rsu:
             require_rsu_half(ckpt, "fuse RSU messages")
+        self.model_id = rsu_half_id(ckpt)  # what an RSU's meta must name for its messages to be fused
+        self.metas: MetaBook | None = None
         self.frames: list[dict] = []  # per-frame measurements for the report
         self.preds: list[FrameVectors] = []
         self.gts: list[FrameVectors] = []
@@ -106,7 +112,7 @@ class Vehicle:
             if cfg.use_rsu
             else None
         )
-        subscriber, tile_subscriber, alive, writer = None, None, None, None
+        subscriber, tile_subscriber, alive, writer, following = None, None, None, None, None
         # the emulated radio link's receiving end; a vehicle-only run has no link to emulate (the
         # tiles' own, so that the report's link counts stay the BEV messages')
         hold = ArrivalHold() if cfg.link_stamps and cfg.use_rsu else None
@@ -116,14 +122,18 @@ class Vehicle:
             # opened once the session is: a vehicle that cannot connect leaves the last run's map
             writer = MapWriter(cfg.out, cfg.show_score)
             if cfg.use_rsu:
+                assert self.acceptance is not None and session is not None
+                grid = GridSpec.of(rsu_grid)
+                self.metas = MetaBook(session, cfg.region, self.acceptance, self.model_id, grid)
+                gate = Gate(self.acceptance, self.metas.state, cfg.future_ms, cfg.max_age_ms)
 
                 def subscribe(
                     what: str, into: LatestSlot[Received], held: ArrivalHold | None
                 ) -> zenoh.Subscriber:
                     """Every RSU's ``what`` of the region, one slot entry per RSU."""
                     key = region_wildcard(cfg.region, what)
-                    check = precheck(what, self.acceptance)
                     rsu = lambda item: rsu_of_key(item.key)[1]  # noqa: E731
+                    check = gate.check(what)
                     return subscribe_latest(session, key, loop, into, key_fn=rsu, hold=held, check=check)
 
                 subscriber = subscribe("bev", slot, hold)
@@ -134,6 +144,9 @@ class Vehicle:
                 # the tokens of RSUs already up arrive a few ms after the watcher is declared:
                 # without them the first frame would see no RSU and not wait for one
                 await alive.wait_until(bool, LIVELINESS_HISTORY_S)
+                assert self.metas is not None
+                following = asyncio.create_task(self.metas.follow(alive))
+                await self.metas.settle(alive, META_SETTLE_S)
             # started after that wait (without a shared start), so that no frame runs behind it
             clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
             await clock.sleep_until(self.samples[0].timestamp_us)
@@ -146,6 +159,8 @@ class Vehicle:
                     self.gts.append(FrameVectors(sample.token, sample.gt))  # scored as all missed
                     print(f"frame {sample.token} skipped: {str(exc).splitlines()[0]}", flush=True)
         finally:
+            if following is not None:
+                following.cancel()
             for sub in (subscriber, tile_subscriber):
                 if sub is not None:
                     sub.undeclare()
@@ -180,9 +195,9 @@ class Vehicle:
         encoding = loop.run_in_executor(worker, self.encode_front, sample)
         start = now_us()
         rsu, stale = None, False
-        if alive is not None:
+        if alive is not None and self.metas is not None:
             ego_xy = sample.ego_pose.translation[:2]
-            live = {rsu_id for _, rsu_id in alive.alive_rsus()}
+            live = self.metas.fusable({rsu_id for _, rsu_id in alive.alive_rsus()})
             window = cfg.match_window_ms if cfg.sync == "sync" else None
             if window is not None:
                 await feed.wait_for_match(ego_us, window, cfg.deadline_ms / 1e3, ego_xy, live)
@@ -234,6 +249,8 @@ class Vehicle:
             report["link_emulation"].update(hold.counts())
         # the RSU ground tiles the refiners read (None: they read none, or a vehicle-only run)
         report["tiles"] = self.tiles.counts() if self.tiles is not None else None
+        # the RSUs whose signed meta named this model, and the meta replies refused
+        report["rsu_meta"] = {"model_id": self.model_id, **(self.metas.counts() if self.metas else {})}
         write_json_atomic(self.cfg.report or self.cfg.out / "report.json", report, indent=2)
         return report
 

@@ -61,7 +61,7 @@ class TileFeed:
         self.held[held.header.rsu_id] = held
 
     def decode(self, item: Received) -> HeldTile:
-        msg = decoded_from_rsu(item, "tile")  # signatures: checked before the slot (precheck)
+        msg = decoded_from_rsu(item, "tile")  # signature, time, replays: checked by the gate
         header: TileHeader = msg.header  # type: ignore[assignment]
         if header.grid != self.expected_grid:
             raise WireError("bad_shape", f"tile on {header.grid} is not the grid the refiner reads")

@@ -57,7 +57,9 @@ def check_sequences(ds: V2IDataset, wanted: list[str]) -> None:
 
 @dataclass(frozen=True)
 class ReplayClock:
-    """Maps sensor time to wall time for a replay; speed 0 means as fast as possible."""
+    """Maps sensor time to wall time for a replay; speed 0 means as fast as possible, each frame
+    captured when it is read (so its time stamp, like a camera's, is the time it was taken: a
+    receiver checks every message's age against its own clock)."""
 
     start_wall_us: int
     t0_sensor_us: int
@@ -65,7 +67,7 @@ class ReplayClock:
 
     def wall_us(self, sensor_us: int) -> int:
         if self.speed <= 0:
-            return self.start_wall_us
+            return max(self.start_wall_us, now_us())
         return self.start_wall_us + int((sensor_us - self.t0_sensor_us) / self.speed)
 
     async def sleep_until(self, sensor_us: int) -> None:

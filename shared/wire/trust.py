@@ -153,7 +153,9 @@ class Acceptance:
         if msg.auth.key_id is None or msg.auth.sig is None:
             return UNSIGNED
         header = msg.header
-        at_us = getattr(header, "capture_ts_us", None) or getattr(header, "ts_us", None) or now_us
+        # the message's own time (a meta has none: the time it is judged); 0 is a time too
+        times = (getattr(header, name, None) for name in ("capture_ts_us", "ts_us"))
+        at_us = next((t for t in times if t is not None), now_us)
         key, why = self.store.check(msg.auth.key_id, header.rsu_id, self.region, at_us)
         if key is None:
             return why
