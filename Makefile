@@ -44,6 +44,7 @@ bench: $(STAMP) data/tiny/index.json
 	$(BIN)/python -m benchmarks.bench_codec
 	$(BIN)/python -m benchmarks.bench_codec --drive --record codec-drive
 	$(BIN)/python -m benchmarks.bench_signing
+	$(BIN)/python -m benchmarks.bench_fuzz
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_gap --data data/tiny
 	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --profile full

@@ -70,8 +70,9 @@ def read_yaml_mapping(path: Path, what: str) -> dict:
 
 def one_line(text: object, limit: int = 200) -> str:
     """``text`` with every run of whitespace (newlines too) made one space, at most ``limit`` long:
-    what an error line may quote of input it does not control."""
-    return re.sub(r"\s+", " ", str(text)).strip()[:limit]
+    what an error line may quote of input it does not control (cut before the regex runs: a
+    hostile value may be megabytes long)."""
+    return re.sub(r"\s+", " ", str(text)[: 4 * limit]).strip()[:limit]
 
 
 def first_error(exc: ValidationError) -> tuple[str, str, dict]:

@@ -182,14 +182,18 @@ def decompress(data: bytes, compression: str, limit: int) -> bytes:
             return zstandard.ZstdDecompressor().decompress(
                 data, max_output_size=limit, allow_extra_data=False
             )
+        # the output buffer is allocated at max_length: the size the frame declares, if it does
+        bound = lz4.frame.get_frame_info(data)["content_size"] or limit  # 0: the size is not stored
+        if bound > limit:
+            raise WireError("bad_payload", f"lz4 frame declares {bound} bytes, at most {limit} allowed")
         dec = lz4.frame.LZ4FrameDecompressor()
-        out = dec.decompress(data, max_length=limit + 1)
+        out = dec.decompress(data, max_length=bound + 1)
     except WireError:
         raise
     except Exception as exc:  # zstd/lz4 raise assorted types on corrupt frames
         raise WireError("bad_payload", f"corrupt {compression} frame ({exc})") from None
-    if len(out) > limit:
-        raise WireError("bad_payload", f"lz4 frame decompresses past {limit} bytes")
+    if len(out) > bound:
+        raise WireError("bad_payload", f"lz4 frame decompresses past {bound} bytes")
     if not dec.eof:
         raise WireError("bad_payload", "lz4 frame is truncated")
     if dec.unused_data:

@@ -13,6 +13,9 @@ Decoding is for untrusted input: it raises WireError and nothing else.
 
 from __future__ import annotations
 
+import itertools
+import math
+import reprlib
 from typing import Annotated, Literal, NamedTuple
 
 import msgpack
@@ -27,6 +30,12 @@ from shared.wire.signing import KEY_ID_BYTES, SIGNATURE_BYTES, Signer, signed_by
 
 VERSION = 2
 MAX_MESSAGE_SIZE = 8 * 1024 * 1024  # bytes, checked before any parsing
+# An 8 MiB document of tiny nested arrays unpacks into ~8M Python objects (over 1 GB, seconds of
+# CPU in the Zenoh callback), so each msgpack document (envelope, header) is bounded: entries per
+# array or map (the largest field is stats, 256) and arrays plus maps in all (a meta of 64 cameras
+# has about 720); together at most MAX_CONTAINERS * MAX_ITEMS objects get built.
+MAX_ITEMS = 256
+MAX_CONTAINERS = 2048
 Kind = Literal["bev", "meta", "heartbeat", "tile"]
 KINDS: tuple[str, ...] = ("bev", "meta", "heartbeat", "tile")
 WITH_PAYLOAD = ("bev", "tile")  # the other kinds carry an empty payload
@@ -74,6 +83,15 @@ class GridSpec(BevGridModel):
     """A BEV grid (shared.geometry.BevGrid) in a header: the config schema, read as headers are."""
 
     model_config = WireModel.model_config
+
+    @model_validator(mode="after")
+    def _has_a_size(self) -> GridSpec:
+        # finite extents can still sum, or divide by a tiny resolution, to infinity: a tile or meta
+        # header would then decode to a grid whose (H, W) cannot be computed
+        cells = ((self.front + self.rear) / self.resolution, (self.left + self.right) / self.resolution)
+        if not all(math.isfinite(n) for n in cells):
+            raise ValueError("the grid's size in cells is not finite")
+        return self
 
 
 class CameraSpec(WireModel):
@@ -215,8 +233,25 @@ def encode_message(
 
 
 def _unpack(data: bytes, reason: str, what: str) -> dict:
+    containers = itertools.count(1)
+
+    def counted(obj: list | dict) -> list | dict:
+        if next(containers) > MAX_CONTAINERS:
+            raise ValueError(f"more than {MAX_CONTAINERS} arrays and maps")
+        return obj
+
     try:
-        obj = msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True, timestamp=0)
+        obj = msgpack.unpackb(
+            data,
+            raw=False,
+            use_list=True,
+            strict_map_key=True,
+            timestamp=0,
+            max_array_len=MAX_ITEMS,
+            max_map_len=MAX_ITEMS,
+            list_hook=counted,
+            object_hook=counted,
+        )
     except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
         raise WireError(reason, f"{what} is not valid msgpack ({one_line(exc)})") from None
     if not isinstance(obj, dict):
@@ -248,12 +283,12 @@ def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
     version = env.get("v")
     if type(version) is not int or version != VERSION:
         raise WireError(
-            "bad_version", f"version {one_line(repr(version))[:40]} is not supported (want {VERSION})"
+            "bad_version", f"version {one_line(reprlib.repr(version))[:40]} is not supported (want {VERSION})"
         )
     kind = env.get("type")
     if not isinstance(kind, str) or kind not in HEADERS:
         raise WireError(
-            "bad_type", f"message type {one_line(repr(kind))[:40]} is not one of {', '.join(KINDS)}"
+            "bad_type", f"message type {one_line(reprlib.repr(kind))[:40]} is not one of {', '.join(KINDS)}"
         )
     header_bytes = env.get("header")
     if not isinstance(header_bytes, bytes):
