@@ -19,6 +19,12 @@ class RsuConfig(NodeConfig):
     )
     codec: CodecSpec = DEFAULT_CODEC
     link: LinkName = Field("ideal", description="named link profile (see shared.transport.link)")
+    link_loss: float | None = Field(
+        None, ge=0, lt=1, description="per-fragment loss overriding the profile's (a fault to inject)"
+    )
+    blackout: tuple[Annotated[float, Field(ge=0)], Annotated[float, Field(gt=0)]] | None = Field(
+        None, description="(start, duration) in seconds of the drive: the link carries nothing then"
+    )
     stats: Path | None = Field(None, description="write stage timings and counters here at exit")
     heartbeat_s: float = Field(
         1.0, gt=0, le=3600, description="period of the status heartbeat, sent whether or not frames flow"

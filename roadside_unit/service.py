@@ -30,7 +30,7 @@ from shared.node import load_node
 from shared.pipeline.ground_tile import TileRenderer, tile_grid
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key, tile_key
-from shared.transport.link import LinkSender
+from shared.transport.link import LinkSender, get_profile
 from shared.transport.session import deploy_config, open_session
 from shared.wire import (
     BevHeader,
@@ -214,7 +214,10 @@ class Rsu:
         worker = ThreadPoolExecutor(1)
         clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
         meta = self.meta_bytes()  # served as is to every query
-        sender = LinkSender.for_profile(cfg.link, seed=cfg.seed)
+        profile = get_profile(cfg.link)
+        if cfg.link_loss is not None:
+            profile = profile.model_copy(update={"loss": cfg.link_loss})
+        sender = LinkSender.for_profile(profile, seed=cfg.seed)
         session = open_session(cfg.zenoh_config or deploy_config("rsu"), connect=cfg.connect)
         handles: list = []
         beating: asyncio.Task | None = None
@@ -225,10 +228,14 @@ class Rsu:
             handles.append(serve_queryable(session, meta_key(cfg.region, self.rsu_id), lambda _params: meta))
             handles.append(declare_alive(session, alive_key(cfg.region, self.rsu_id)))
             beating = asyncio.create_task(self.heartbeats(beat, sender))
-            for seq, sample in enumerate(self.samples):
+            # seq counts this process's frames from 0: a restarted RSU starts again from 0
+            for seq, sample in enumerate(self.missed_before_start(clock)):
                 capture = sample.roadside[0].view.timestamp_us
                 await clock.sleep_until(capture)
                 self.last_seq = seq
+                if self.blacked_out(capture):
+                    self.counts["lost_on_link"] += 1
+                    continue
                 if sender.backlog_s() > self.period_s:  # rate control at the source: the link is behind
                     self.counts["dropped_backlog"] += 1
                     self.state = "backlog"
@@ -272,6 +279,22 @@ class Rsu:
                 f"backlog, {counts['frame_errors']} unreadable)",
                 flush=True,
             )
+
+    def missed_before_start(self, clock: ReplayClock) -> list[Sample]:
+        """The frames still to come: those captured more than a period before this process was
+        up (one restarted in a running replay) were never seen, as a camera's would not be."""
+        now, period_us = now_us(), self.period_s * 1e6
+        later = [s for s in self.samples if clock.wall_us(s.roadside[0].view.timestamp_us) >= now - period_us]
+        self.counts["missed_before_start"] = len(self.samples) - len(later)
+        return later
+
+    def blacked_out(self, capture_us: int) -> bool:
+        """Whether a frame captured at ``capture_us`` falls in the link's --blackout window."""
+        if self.cfg.blackout is None:
+            return False
+        start_s, duration_s = self.cfg.blackout
+        drive_s = (capture_us - self.samples[0].roadside[0].view.timestamp_us) / 1e6
+        return start_s <= drive_s < start_s + duration_s
 
     async def heartbeats(self, beat: zenoh.Publisher, sender: LinkSender) -> None:
         """Every ``heartbeat_s`` from the session's start, frames or not: the RSU's state (starting;

@@ -51,6 +51,8 @@ class NodeSpec(Strict):
 class RsuSpec(NodeSpec):
     sequence: str
     link: LinkName = "ideal"
+    link_loss: float | None = Field(None, ge=0, lt=1, description="v2i rsu --link-loss")
+    blackout: tuple[float, float] | None = Field(None, description="v2i rsu --blackout START_S DURATION_S")
     codec: CodecSpec = DEFAULT_CODEC
     heartbeat_s: float = Field(1.0, gt=0, le=3600, description="v2i rsu --heartbeat-s")
     tile_every_s: float = Field(1.0, ge=0, le=3600, description="v2i rsu --tile-every-s (0: no ground tiles)")
@@ -167,6 +169,8 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path, key: Path | None 
         "--stats",
         stats,
         *(["--key", key] if key is not None else []),
+        *(["--link-loss", r.link_loss] if r.link_loss is not None else []),
+        *(["--blackout", *r.blackout] if r.blackout is not None else []),
     )
 
 

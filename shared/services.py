@@ -35,6 +35,26 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """The vehicle's report rebuilt from its frames.jsonl (a vehicle killed before writing one)."""
+    from shared.data.format import DatasetError
+    from shared.data.viz import SHOW_SCORE
+    from shared.io import write_json_atomic
+    from shared.metrics.report import format_report
+    from vehicle_client.outputs import rebuild_report
+
+    out = args.out or args.frames.with_name("report.rebuilt.json")
+    map_path = out.with_name("map.rebuilt.geojson")
+    try:
+        report = rebuild_report(args.frames, args.data, map_path, SHOW_SCORE)
+    except (ValueError, OSError, DatasetError) as exc:
+        return fail(str(exc).splitlines()[0])
+    write_json_atomic(out, report, indent=2)
+    print(format_report(report))
+    print(f"report written to {out}, its map to {map_path}")
+    return 0
+
+
 def config_from(schema: type[BaseModel], args: argparse.Namespace, **extra: object) -> BaseModel:
     """The process config from the command line: every option named like a config field."""
     values = {k: getattr(args, k) for k in schema.model_fields if getattr(args, k, None) is not None}
@@ -158,6 +178,14 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     rsu.add_argument("--compression", choices=["none", "zstd", "lz4"], default=codec.compression)
     rsu.add_argument("--level", type=int, default=codec.level, help="compression level (zstd 1-22, lz4 0-16)")
     rsu.add_argument("--link", default="ideal", help=f"link profile: {', '.join(PROFILES)}")
+    rsu.add_argument("--link-loss", type=float, metavar="P", help="per-fragment loss, not the profile's")
+    rsu.add_argument(
+        "--blackout",
+        type=float,
+        nargs=2,
+        metavar=("START_S", "DURATION_S"),
+        help="the link carries nothing for DURATION_S seconds from START_S seconds into the drive",
+    )
     rsu.add_argument("--stats", type=Path, help="write stage timings here at exit")
     rsu.add_argument(
         "--heartbeat-s",
@@ -209,7 +237,21 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     veh.add_argument(
         "--allow-unsigned", action="store_true", help="a testbed without keys: fuse unsigned messages too"
     )
+    veh.add_argument(
+        "--future-ms", type=float, metavar="MS", help="refuse RSU messages stamped more than this ahead (40)"
+    )
+    veh.add_argument(
+        "--max-age-ms", type=float, metavar="MS", help="refuse RSU messages older than this on arrival (2000)"
+    )
     veh.add_argument("--out", type=Path, default=Path("vehicle_out"))
     veh.add_argument("--report", type=Path, help="report JSON (default OUT/report.json)")
     veh.add_argument("--print-json", action="store_true")
     veh.set_defaults(func=cmd_vehicle)
+
+    report = sub.add_parser("report", help="rebuild a vehicle's report from its frames.jsonl (after a crash)")
+    report.add_argument("frames", type=Path, help="the vehicle's OUT/frames.jsonl")
+    report.add_argument("--data", type=Path, required=True, help="the dataset it replayed (the GT)")
+    report.add_argument(
+        "--out", type=Path, help="default: report.rebuilt.json beside FRAMES (and map.rebuilt.geojson)"
+    )
+    report.set_defaults(func=cmd_report)

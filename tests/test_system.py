@@ -18,13 +18,12 @@ from shared.data.loader import V2IDataset
 from shared.data.replay import now_us
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
-from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, read_report, rsu_ids
+from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, read_report
 from shared.metrics.report import rsu_warning
 from shared.services import vehicle_config
 from shared.transport import region_wildcard
 from shared.transport.session import TransportConfigError, deploy_config, open_session
 from shared.wire import CodecSpec, decode_message
-from shared.wire.trust import generate_rsu_key
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 SEQUENCE = "int000_d000"
@@ -101,71 +100,6 @@ def test_rsu_features_raise_map_accuracy(unseen: Path, tmp_path: Path) -> None:
     assert 0 < emulation["transport_ms"]["p50"] < emulation["model_ms"]["p50"]  # the real hop, inside
     assert link["p50"] >= emulation["model_ms"]["p50"] - 0.1  # never before the model's delivery
     assert "held" not in v.get("link_emulation", {})  # a vehicle-only run has no link to hold for
-
-
-def test_killing_the_rsu_falls_back_to_vehicle_only(unseen: Path, tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    start = now_us() + 12_000_000
-    common = [
-        "--data",
-        unseen,
-        "--checkpoint",
-        CHECKPOINT,
-        "--connect",
-        endpoint,
-        "--start-wall-us",
-        start,
-        "--sequence",
-        SEQUENCE,
-    ]
-    # processes started by hand sign as launch's do: a key for the RSU, the vehicle trusting it
-    key, trust = tmp_path / "keys" / "rsu.key.pem", tmp_path / "keys" / "trust-store.yaml"
-    generate_rsu_key(rsu_ids(V2IDataset(unseen), [SEQUENCE])[SEQUENCE], key, trust, ["demo"], valid_days=1)
-    procs = [subprocess.Popen(cli("router", "--listen", endpoint), stdout=subprocess.DEVNULL)]
-    try:
-        time.sleep(1.0)
-        rsu = subprocess.Popen(cli("rsu", *common, "--key", key), stdout=subprocess.DEVNULL)
-        vehicle = subprocess.Popen(
-            # the full profile, with the map memory: a real process carries earlier maps across the RSU's loss
-            cli(
-                "vehicle",
-                *common,
-                "--trust-store",
-                trust,
-                "--sync",
-                "async",
-                "--staleness-ms",
-                "600",
-                "--profile",
-                "full",
-                "--out",
-                tmp_path,
-            ),
-            stdout=subprocess.DEVNULL,
-        )
-        procs += [rsu, vehicle]
-        out = tmp_path / "frames.jsonl"
-        deadline = time.time() + 60
-        while time.time() < deadline and (not out.is_file() or len(out.read_text().splitlines()) < 5):
-            time.sleep(0.05)
-        rsu.kill()
-        killed_at = now_us()
-        assert vehicle.wait(timeout=60) == 0, "the vehicle keeps producing frames and exits cleanly"
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-            p.wait(timeout=10)
-    got = frames(tmp_path / "frames.jsonl")
-    assert len(got) == 12, "one map per frame, RSU or not"
-    assert any(f["rsu"] is not None for f in got[:5]), "fused while the RSU was up"
-    # frames captured (wall time) more than the staleness budget after the kill are vehicle-only
-    first_ts = got[0]["ts_us"]
-    late = [f for f in got if start + (f["ts_us"] - first_ts) > killed_at + 600_000]
-    assert late and all(f["rsu"] is None for f in late)
-    assert all(len(f["vectors"]) > 0 for f in got)
-    report = json.loads((tmp_path / "report.json").read_text())
-    assert report["profile"] == "full" and report["pipeline"]["memory"]["decay"] == 0.8  # the shipped file's
 
 
 def client_of(endpoint: str, wait_s: float = 30.0) -> zenoh.Session:

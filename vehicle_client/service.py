@@ -220,7 +220,7 @@ class Vehicle:
                 "age_ms": round((ego_us - rsu.header.capture_ts_us) / 1e3, 1),
             }
         )
-        writer.write(sample.token, sample.timestamp_us, sample.ego_pose, items, info)
+        writer.write(sample.token, sample.timestamp_us, sample.ego_pose, items, info, self.frames[-1])
         self.preds.append(FrameVectors(sample.token, [e for e, _ in items], np.array([s for _, s in items])))
         self.gts.append(FrameVectors(sample.token, sample.gt))
 

@@ -94,8 +94,7 @@ def format_report(report: dict) -> str:
         lines.append(f"   {name:<14} p50 {s['p50']:8.2f}   p99 {s['p99']:8.2f}")
     lines += [
         f"bandwidth  {bw['bytes_per_message']:.0f} B/message   {bw['mbps']:.3f} Mbps",
-        f"RSU messages  received {msgs['received']}  used {msgs['used']}  stale {msgs['stale']}  "
-        f"rejected {sum(msgs['rejected'].values())} {msgs['rejected'] or ''}",
+        message_line(msgs),
         f"feature age ms  p50 {report['feature_age_ms']['p50']:.1f}   "
         f"p99 {report['feature_age_ms']['p99']:.1f}",
         *link_emulation_lines(report.get("link_emulation")),
@@ -105,6 +104,15 @@ def format_report(report: dict) -> str:
     if report.get("warning"):
         lines.append(f"warning: {report['warning']}")
     return "\n".join(lines)
+
+
+def message_line(msgs: dict) -> str:
+    if "received" not in msgs:  # a report rebuilt from frames.jsonl: the counts died with the process
+        return f"RSU messages  used {msgs['used']}  (received, stale and rejected: not in frames.jsonl)"
+    return (
+        f"RSU messages  received {msgs['received']}  used {msgs['used']}  stale {msgs['stale']}  "
+        f"rejected {sum(msgs['rejected'].values())} {msgs['rejected'] or ''}"
+    )
 
 
 def tile_lines(tiles: dict | None) -> list[str]:
