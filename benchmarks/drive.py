@@ -8,8 +8,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from shared.checkpoint import load_pipeline
+from shared.data.loader import V2IDataset
+from shared.data.replay import sequence_samples
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
+from shared.model.inputs import rsu_inputs
 
 SEQUENCE = "int000_d000"  # the first train sequence: every frame of it is new to the shipped files
 
@@ -21,4 +28,20 @@ def make_drive(out: Path, frames: int = 16) -> Path:
         "demo", seed=303, frames_per_sequence=frames, train_samples=3 * frames, val_samples=frames
     )
     generate(cfg, out, progress=False)
+    return out
+
+
+def rsu_tensors(data: Path, checkpoint: Path) -> list[np.ndarray]:
+    """The RSU messages of ``SEQUENCE`` as the RSU's network makes them, (C' + 1, Hr, Wr) float32
+    each, before the codec."""
+    ds = V2IDataset(data)
+    network = load_pipeline(checkpoint)[0].network
+    out = []
+    for sample in sequence_samples(ds, SEQUENCE):
+        views = [r.view for r in sample.roadside]
+        images = [ds.load_image(v) for v in views]
+        x = rsu_inputs(views, images, sample.rsu_grids[0].world_from_grid, network.cfg)
+        names = ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask")
+        with torch.no_grad():
+            out.append(network.encode_rsu(*(x[k][None] for k in names))[0].numpy().astype(np.float32))
     return out
