@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint bench bench-gpu checkpoints checkpoints-smoke clean
+.PHONY: setup demo test test-all lint bench bench-trust bench-gpu checkpoints checkpoints-smoke clean
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -45,12 +45,20 @@ bench: $(STAMP) data/tiny/index.json
 	$(BIN)/python -m benchmarks.bench_codec --drive --record codec-drive
 	$(BIN)/python -m benchmarks.bench_signing
 	$(BIN)/python -m benchmarks.bench_fuzz
+	$(BIN)/python -m benchmarks.bench_trust
 	$(BIN)/python -m benchmarks.bench_system
 	$(BIN)/python -m benchmarks.bench_gap --data data/tiny
 	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --profile full
 	$(BIN)/python -m benchmarks.bench_tile
 	$(BIN)/python -m benchmarks.bench_coverage
 	$(BIN)/python -m benchmarks.bench_attention --device cpu --repeats 3
+
+# Trust and faults alone (about 15 minutes): the fuzz run, the signed message path, and the attacks
+# and faults over real processes (benchmarks/results/fuzz.json, signing.json, trust.json).
+bench-trust: $(STAMP)
+	$(BIN)/python -m benchmarks.bench_fuzz
+	$(BIN)/python -m benchmarks.bench_signing
+	$(BIN)/python -m benchmarks.bench_trust
 
 # The benchmarks' validation set: the tiny preset, seed 0 (8 intersections no training set holds).
 data/tiny/index.json: $(STAMP)
