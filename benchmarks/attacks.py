@@ -92,10 +92,15 @@ def fake_meta(rsu_id: str, attacker: Signer, checkpoint: str) -> bytes:
 
 class Attacker:
     """Run it with ``with Attacker(endpoint, real_rsu, checkpoint, rate_hz):`` around the drive;
-    ``sent`` counts its puts by attack."""
+    ``sent`` counts its puts by attack. ``target``: the region it puts in (and declares its
+    made-up RSU in); another region than the vehicle's makes the same traffic and work on this
+    machine (the attacker's, the router's) reach no vehicle: the control of a flood benchmark."""
 
-    def __init__(self, endpoint: str, real_rsu: str, checkpoint: str, rate_hz: float) -> None:
+    def __init__(
+        self, endpoint: str, real_rsu: str, checkpoint: str, rate_hz: float, target: str = "demo"
+    ) -> None:
         self.endpoint, self.real_rsu, self.checkpoint, self.rate_hz = endpoint, real_rsu, checkpoint, rate_hz
+        self.target = target
         self.signer = Signer(generate_key())
         self.sent: dict[str, int] = {}
         self._stop = threading.Event()
@@ -137,7 +142,7 @@ class Attacker:
 
     def _flood(self, session: object, heard: queue.Queue[bytes]) -> None:
         kinds, newest, turn = attacks(self.signer), None, 0
-        real_key, fake_key = bev_key("demo", self.real_rsu), bev_key("demo", FAKE)
+        real_key, fake_key = bev_key(self.target, self.real_rsu), bev_key(self.target, FAKE)
         pool: list[tuple[str, bytes]] = []
         ours: set[bytes] = set()
         next_put = time.monotonic()

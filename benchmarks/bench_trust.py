@@ -3,6 +3,9 @@
 - Attacks under flood: a drive with the attacker of benchmarks/attacks.py putting 100 messages a
   second on the real RSU's key and 100 of a made-up RSU, side by side with clean drives (rounds
   alternate): the vehicle's FPS, its rejections by reason, and whether its map is the clean one.
+  In a clean drive the attacker puts the same flood in another region, so that the work it and
+  the router do on these 2 shared cores is in both, and the ratio is what the vehicle pays for
+  receiving and refusing it.
 - Faults (benchmarks/faults.py): an RSU and the router killed and restarted, the vehicle killed
   (its report rebuilt), a 5 s blackout and 0/10/30/50% fragment loss, each beside a
   vehicle-only run of the same drive.
@@ -39,7 +42,8 @@ LOSSES = (0.0, 0.1, 0.3, 0.5)
 
 
 def drive_once(data: Path, folder: Path, flood: bool) -> dict:
-    """One signed sync drive (router, RSU, vehicle), flooded or not: its FPS, rejections, maps."""
+    """One signed sync drive (router, RSU, vehicle), flooded or with the flood elsewhere: its FPS,
+    rejections, maps."""
     port = free_port()
     scenario = Scenario(
         name="flood" if flood else "clean",
@@ -51,13 +55,9 @@ def drive_once(data: Path, folder: Path, flood: bool) -> dict:
         rsus=[RsuSpec(sequence=SEQUENCE)],
         vehicles=[VehicleSpec(sequence=SEQUENCE, sync="sync", deadline_ms=400)],
     )
-    sent: dict[str, int] = {}
-    if flood:
-        real = rsu_ids(V2IDataset(data), [SEQUENCE])[SEQUENCE]
-        with Attacker(f"tcp/127.0.0.1:{port}", real, str(CHECKPOINT), FLOOD_HZ) as attacker:
-            summary = launch(scenario, folder)
-        sent = attacker.sent
-    else:
+    real = rsu_ids(V2IDataset(data), [SEQUENCE])[SEQUENCE]
+    target = "demo" if flood else "elsewhere"
+    with Attacker(f"tcp/127.0.0.1:{port}", real, str(CHECKPOINT), FLOOD_HZ, target) as attacker:
         summary = launch(scenario, folder)
     report = summary["vehicles"][0]
     lines = [json.loads(line) for line in (folder / "vehicle0" / "frames.jsonl").read_text().splitlines()]
@@ -69,7 +69,7 @@ def drive_once(data: Path, folder: Path, flood: bool) -> dict:
         "maps": [f["vectors"] for f in lines],
         "rejected": report["rsu_messages"]["rejected"],
         "meta_rejected": report["rsu_meta"]["rejected"],
-        "sent": sent,
+        "sent": attacker.sent,
     }
 
 
@@ -104,7 +104,8 @@ def flood_rounds(tmp: Path, rounds: int) -> dict:
         "sent": flooded[-1]["sent"],
         "rejected": flooded[-1]["rejected"],
         "meta_rejected": flooded[-1]["meta_rejected"],
-        "clean_rejected": clean["rejected"],
+        "control_rejected": clean["rejected"],
+        "control_sent": clean["sent"],
     }
 
 
@@ -113,8 +114,12 @@ def faults(tmp: Path) -> dict:
     out: dict = {}
     for name, run in (("rsu_restart", rsu_restart), ("router_restart", router_restart)):
         (tmp / name).mkdir()
-        out[name] = run(data, sequence, tmp / name)
-        print(f"{name}: {out[name]}")
+        got = run(data, sequence, tmp / name)
+        report = got.pop("report", None)
+        if report is not None:
+            got["mAP"] = round(report["accuracy"]["mAP"], 2)
+        out[name] = got
+        print(f"{name}: {got}")
     (tmp / "vehicle_kill").mkdir()
     kill = vehicle_kill(data, sequence, tmp / "vehicle_kill")
     out["vehicle_kill"] = {

@@ -34,9 +34,11 @@ def test_forged_messages_are_rejected_by_reason_and_never_fused(unseen: Path, tm
     (vi,) = summary["vehicles"]
     assert summary["signed"] and vi["signed"] and min(attacker.sent.values()) >= 3, attacker.sent
     rejected = vi["rsu_messages"]["rejected"]
-    for reason in ("not_msgpack", "unsigned", "unknown_key", "bad_signature", "from_future", "replay"):
+    # the copy dated an hour ahead is unsigned: refused as such before its time is read
+    for reason in ("not_msgpack", "unsigned", "unknown_key", "bad_signature", "replay"):
         assert rejected.get(reason, 0) >= 1, (reason, rejected)
-    assert rejected.get("no_meta", 0) >= 1, rejected  # the made-up RSU: its meta never verified
+    # the made-up RSU's messages and metas are signed by a key no trust store holds (unknown_key);
+    # an RSU with a trusted key but no verified meta would be refused as no_meta (tests/test_gate.py)
     assert vi["rsu_meta"]["verified"] == [real_rsu], vi["rsu_meta"]
     assert vi["rsu_meta"]["rejected"].get("unknown_key", 0) >= 1, vi["rsu_meta"]  # the attacker's metas
     fused = [f["rsu"] for f in frames(tmp_path / "vehicle0" / "frames.jsonl") if f["rsu"] is not None]

@@ -98,9 +98,12 @@ def test_of_two_copies_checked_at_once_one_gets_in() -> None:
     real, both_verifying = Acceptance(store_of(rsu), "demo"), threading.Barrier(2)
 
     class AtOnce:
-        def reason(self, msg: object, now_us: int) -> str | None:
+        def signer(self, env: object) -> tuple:
+            return real.signer(env)  # type: ignore[arg-type]
+
+        def permits(self, key: object, msg: object, now_us: int) -> str | None:
             both_verifying.wait(timeout=5)
-            return real.reason(msg, now_us)  # type: ignore[arg-type]
+            return real.permits(key, msg, now_us)  # type: ignore[arg-type]
 
     gate = Gate(AtOnce(), {"rsu-a": OK}.get)  # type: ignore[arg-type]
     data = signed(0, NOW, rsu)
@@ -116,11 +119,18 @@ def test_a_rejected_message_is_not_remembered_so_the_real_one_still_gets_in() ->
     assert gate.reason(arrival(signed(7, NOW, rsu)), "bev") is None
 
 
-def test_the_envelope_is_checked_first() -> None:
-    gate = gate_for(Signer(generate_key()))
+def test_the_signature_is_verified_before_the_header_is_read() -> None:
+    rsu = Signer(generate_key())
+    gate = gate_for(rsu)
     assert gate.reason(arrival(b"\xc1"), "bev") == "not_msgpack"
-    assert gate.reason(Received("v2i/demo/rsu-b/bev", message(0, NOW), None, NOW), "bev") == "bad_header"
-    assert gate.reason(arrival(message(0, NOW)), "tile") == "bad_type"
+    # a header that would not validate: never parsed, as nothing signed it
+    env = msgpack.unpackb(message(0, NOW), raw=False)
+    env["header"] = msgpack.packb({"rsu_id": "rsu-a", "seq": -1})
+    assert gate.reason(arrival(msgpack.packb(env, use_bin_type=True)), "bev") == "unsigned"
+    # signed, then read: published on another RSU's key, or of another kind
+    data = signed(0, NOW, rsu)
+    assert gate.reason(Received("v2i/demo/rsu-b/bev", data, None, NOW), "bev") == "bad_header"
+    assert gate.reason(arrival(data), "tile") == "bad_type"
 
 
 def meta(

@@ -273,14 +273,14 @@ def test_malformed_envelopes() -> None:
             envelope(header=b"\xc1junk"),
             envelope(header=msgpack.packb([1, 2])),
             envelope(header="not bytes"),
-            envelope(type="heartbeat"),
             envelope(auth={"key_id": b"k" * 8, "sig": None}),
             envelope(auth={"key_id": "k" * 8, "sig": b"s" * 64}),  # key id as a string
             envelope(auth={"key_id": b"k" * 8, "sig": b"s" * 63}),  # signatures are 64 bytes
             envelope(auth={"key_id": b"k" * 7, "sig": b"s" * 64}),
             envelope(auth=None),
         ],
-        "bad_payload": [envelope(payload="text"), envelope(payload=None)],
+        # the envelope is checked before the header is read: a bev header and payload as a heartbeat
+        "bad_payload": [envelope(payload="text"), envelope(payload=None), envelope(type="heartbeat")],
         "too_large": [b"\x00" * (8 * 1024 * 1024 + 1)],
     }
     for reason, inputs in cases.items():

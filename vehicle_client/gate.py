@@ -1,25 +1,27 @@
 """The vehicle's gate: what an RSU message must pass before it may enter the mailbox.
 
-Checked in the Zenoh callback, cheapest first, so that a flood of bad messages is turned away
-before it can push the real RSU's newest message out of the newest-wins mailbox
+Checked in the Zenoh callback, so that a flood of bad messages is turned away before it can
+push the real RSU's newest message out of the newest-wins mailbox
 (shared/transport/bridge.py ``LatestSlot``). A message must:
 
-1. decode as an envelope with a valid header of the expected kind, naming the RSU whose key it
-   came on (``decoded_from_rsu``);
-2. be stamped within the acceptance window of the vehicle's clock at arrival: at most
+1. open as an envelope (size, msgpack, version, type; the header still unread) and carry a
+   signature that a trusted key made over the bytes as received (shared/wire/trust.py
+   ``Acceptance.signer``): nothing the sender wrote is parsed further before it is authentic;
+2. have a valid header of the expected kind, naming the RSU whose key it came on;
+3. be stamped within the acceptance window of the vehicle's clock at arrival: at most
    ``future_ms`` ahead (a clock a little fast; one far ahead would make the vehicle think the RSU
    was already past its frames) and at most ``max_age_ms`` old (C2C-CC's 40 ms and 2 s);
-3. come from an RSU whose signed ``meta`` the vehicle has verified, for the model it runs
+4. come from an RSU whose signed ``meta`` the vehicle has verified, for the model it runs
    (vehicle_client/rsu_meta.py): a liveliness token alone proves nothing;
-4. not be a replay: the same (kind, RSU, seq, capture time) as one accepted within the window
+5. not be a replay: the same (kind, RSU, seq, capture time) as one accepted within the window
    (a restarted RSU counts seq from 0 again, but with new capture times). The same signed bytes
    always carry the same identity, so this also refuses a copy with the signature's other valid
    form (r, n - s), which a cache of signatures would let through;
-5. be signed by a key the trust store holds for that RSU, region and time, with a signature that
-   verifies over the bytes as received (shared/wire/trust.py ``Acceptance``).
+6. be signed by a key the trust store holds for that RSU, region and time (``permits``).
 
-Each failure is a named reason the report counts. The whole check costs about 0.2 ms for a
-38 KB message, most of it the ECDSA verification (benchmarks/bench_signing.py).
+Each failure is a named reason the report counts. The whole check costs about 0.3 ms for a
+38 KB message, most of it the ECDSA verification (benchmarks/bench_signing.py); random bytes,
+unsigned messages and unknown keys are turned away before it.
 """
 
 from __future__ import annotations
@@ -29,9 +31,9 @@ from collections import OrderedDict
 from collections.abc import Callable
 
 from shared.transport.bridge import Received
-from shared.wire import Decoded, WireError
+from shared.wire import Decoded, WireError, open_envelope, read_header
 from shared.wire.trust import Acceptance
-from vehicle_client.rsu_feed import decoded_from_rsu
+from vehicle_client.rsu_feed import checked_from_rsu
 
 # the reasons the gate adds to the envelope's and the signature's
 FROM_FUTURE, TOO_OLD, REPLAY = "from_future", "too_old", "replay"
@@ -99,7 +101,11 @@ class Gate:
     def reason(self, item: Received, kind: str) -> str | None:
         """Why ``item`` may not enter the mailbox, or None to let it in (and remember it)."""
         try:
-            msg = decoded_from_rsu(item, kind)
+            env = open_envelope(item.payload)
+            key, why = self.acceptance.signer(env)
+            if why is not None:
+                return why
+            msg = checked_from_rsu(read_header(env), item.key, kind)
         except WireError as exc:
             return exc.reason
         except ValueError:
@@ -114,7 +120,7 @@ class Gate:
         identity = (kind, header.rsu_id, header.seq, stamp_us(msg))  # type: ignore[union-attr]
         if self.replays.seen(identity):
             return REPLAY
-        why = self.acceptance.reason(msg, item.recv_us)
+        why = self.acceptance.permits(key, msg, item.recv_us)
         if why is not None:
             return why
         # checked again as it is remembered: a copy checked at the same time may have got in first

@@ -178,13 +178,18 @@ class RsuFeed:
 def decoded_from_rsu(item: Received, kind: str) -> Decoded:
     """A received sample -> its message, which must be of ``kind`` and name the RSU whose key it
     came on; raises WireError with the reason, or ValueError for a key that is not a V2I key."""
-    msg = decode_message(item.payload)
+    return checked_from_rsu(decode_message(item.payload), item.key, kind)
+
+
+def checked_from_rsu(msg: Decoded, key: str, kind: str) -> Decoded:
+    """``msg``, if it is of ``kind`` and names the RSU of ``key`` (the key it came on); raises
+    WireError with the reason, or ValueError for a key that is not a V2I key."""
     if msg.type != kind:
         raise WireError("bad_type", f"expected a {kind} message, got {msg.type}")
-    _, key_rsu, _ = rsu_of_key(item.key)
+    _, key_rsu, _ = rsu_of_key(key)
     rsu_id = msg.header.rsu_id  # type: ignore[union-attr]
     if key_rsu != rsu_id:
-        raise WireError("bad_header", f"rsu_id {rsu_id} published on {item.key}")
+        raise WireError("bad_header", f"rsu_id {rsu_id} published on {key}")
     return msg
 
 

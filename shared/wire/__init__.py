@@ -17,6 +17,7 @@ from shared.wire.messages import (
     BevHeader,
     CameraSpec,
     Decoded,
+    Envelope,
     GridSpec,
     HeartbeatHeader,
     MetaHeader,
@@ -25,6 +26,8 @@ from shared.wire.messages import (
     decode_message,
     encode_header,
     encode_message,
+    open_envelope,
+    read_header,
 )
 from shared.wire.tile import decode_tile, encode_tile
 
@@ -39,6 +42,7 @@ __all__ = [
     "CodecSpec",
     "DEFAULT_CODEC",
     "Decoded",
+    "Envelope",
     "GridSpec",
     "HeartbeatHeader",
     "MetaHeader",
@@ -52,4 +56,6 @@ __all__ = [
     "encode_message",
     "encode_tensor",
     "encode_tile",
+    "open_envelope",
+    "read_header",
 ]

@@ -189,6 +189,19 @@ class Auth(WireModel):
         return self
 
 
+class Envelope(NamedTuple):
+    """A message opened as far as its signature needs: the header still as bytes, unread."""
+
+    type: str
+    header_bytes: bytes
+    payload: bytes
+    auth: Auth
+
+    def signed(self) -> bytes:
+        """The bytes its signature covers (``signed_bytes``)."""
+        return signed_bytes(VERSION, self.type, self.header_bytes, self.payload)
+
+
 class Decoded(NamedTuple):
     type: str
     header: Header
@@ -275,6 +288,12 @@ def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
     The BEV payload is returned still encoded: decode it with
     ``decode_tensor(d.payload, d.header.codec, d.header.shape)``.
     """
+    return read_header(open_envelope(data, max_size))
+
+
+def open_envelope(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Envelope:
+    """Untrusted bytes -> the Envelope, its header unread: what a receiver verifies the signature
+    of before it parses anything else (``read_header``). Raises only WireError."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise WireError("not_msgpack", f"message must be bytes, got {type(data).__name__}")
     if len(data) > max_size:
@@ -293,13 +312,21 @@ def decode_message(data: bytes, max_size: int = MAX_MESSAGE_SIZE) -> Decoded:
     header_bytes = env.get("header")
     if not isinstance(header_bytes, bytes):
         raise WireError("bad_header", f"'header' must be msgpack bin, got {type(header_bytes).__name__}")
-    header = _validate(
-        HEADERS[kind], _unpack(header_bytes, "bad_header", "header"), "bad_header", f"{kind} header"
-    )
     auth = _validate(Auth, env.get("auth"), "bad_header", "auth")
     payload = env.get("payload")
     if not isinstance(payload, bytes):
         raise WireError("bad_payload", f"'payload' must be msgpack bin, got {type(payload).__name__}")
     if kind not in WITH_PAYLOAD and payload:
         raise WireError("bad_payload", f"'{kind}' messages carry no payload, got {len(payload)} bytes")
-    return Decoded(kind, header, payload, auth, header_bytes)  # type: ignore[arg-type]
+    return Envelope(kind, header_bytes, payload, auth)  # type: ignore[arg-type]
+
+
+def read_header(env: Envelope) -> Decoded:
+    """An opened envelope -> Decoded, its header parsed and validated; raises only WireError."""
+    header = _validate(
+        HEADERS[env.type],
+        _unpack(env.header_bytes, "bad_header", "header"),
+        "bad_header",
+        f"{env.type} header",
+    )
+    return Decoded(env.type, header, env.payload, env.auth, env.header_bytes)  # type: ignore[arg-type]

@@ -19,7 +19,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.io import read_yaml_mapping, validation_message, write_text_atomic
-from shared.wire.messages import Decoded
+from shared.wire.messages import Decoded, Envelope
 from shared.wire.signing import generate_key, key_id, load_public_key, private_pem, public_pem, verify
 
 # the reasons ``check`` gives, as the vehicle's report counts them
@@ -139,27 +139,43 @@ UNSIGNED, BAD_SIGNATURE = "unsigned", "bad_signature"
 
 @dataclass(frozen=True)
 class Acceptance:
-    """Which messages a receiver in ``region`` takes: signed by a key that ``store`` trusts for
-    the RSU the header names, at the message's time, with a signature that verifies over the
-    bytes as received. ``store`` None: every message (an unsigned testbed run, --allow-unsigned)."""
+    """Which messages a receiver in ``region`` takes: signed by a key that ``store`` trusts, with a
+    signature that verifies over the bytes as received (``signer``, before the header is read),
+    for the RSU the header names, at the message's time (``permits``). ``store`` None: every
+    message (an unsigned testbed run, --allow-unsigned)."""
 
     store: TrustStore | None
     region: str
 
+    def signer(self, env: Envelope | Decoded) -> tuple[TrustedKey | None, str | None]:
+        """(the trusted key whose signature ``env`` carries, None), or (None, why not): unsigned,
+        unknown_key, bad_signature. Reads nothing of the header. (None, None) without a store."""
+        if self.store is None:
+            return None, None
+        if env.auth.key_id is None or env.auth.sig is None:
+            return None, UNSIGNED
+        key = self.store.keys.get(env.auth.key_id)
+        if key is None:
+            return None, UNKNOWN_KEY
+        if not verify(key.public_key, env.signed(), env.auth.sig):
+            return None, BAD_SIGNATURE
+        return key, None
+
+    def permits(self, key: TrustedKey | None, msg: Decoded, now_us: int) -> str | None:
+        """None when ``key`` (``signer``'s) may sign ``msg``: for the RSU its header names, at its
+        time (a meta has none: ``now_us``), in this region; else wrong_rsu, key_not_yet_valid,
+        key_expired or region_not_allowed."""
+        if self.store is None or key is None:
+            return None
+        header = msg.header
+        times = (getattr(header, name, None) for name in ("capture_ts_us", "ts_us"))
+        at_us = next((t for t in times if t is not None), now_us)  # 0 is a time too
+        return self.store.check(msg.auth.key_id, header.rsu_id, self.region, at_us)[1]  # type: ignore[arg-type]
+
     def reason(self, msg: Decoded, now_us: int) -> str | None:
         """None when ``msg`` is accepted, else why not (a rejection reason the report counts)."""
-        if self.store is None:
-            return None
-        if msg.auth.key_id is None or msg.auth.sig is None:
-            return UNSIGNED
-        header = msg.header
-        # the message's own time (a meta has none: the time it is judged); 0 is a time too
-        times = (getattr(header, name, None) for name in ("capture_ts_us", "ts_us"))
-        at_us = next((t for t in times if t is not None), now_us)
-        key, why = self.store.check(msg.auth.key_id, header.rsu_id, self.region, at_us)
-        if key is None:
-            return why
-        return None if verify(key.public_key, msg.signed(), msg.auth.sig) else BAD_SIGNATURE
+        key, why = self.signer(msg)
+        return why if why is not None else self.permits(key, msg, now_us)
 
 
 def generate_rsu_key(
