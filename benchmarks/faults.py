@@ -29,7 +29,6 @@ from shared.wire.trust import generate_rsu_key
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 FRAMES = 40  # the ego is in the RSU's grid from frame 4 on
 SPEED = 0.4
-PERIOD_US = 500_000  # between frames, wall clock
 STALENESS_MS = 600  # the RSU's previous frame (0.5 s old) is fused while the current one is on its way
 START_IN_S = 15  # RSU and vehicle load their models by then
 
@@ -82,7 +81,10 @@ class Deployment:
         raise RuntimeError(f"the router on {self.endpoint} never listened")
 
     def rsu(self) -> subprocess.Popen:
-        return self.spawn("rsu", *self.common, "--key", self.key)
+        """Its stats (shared by ``--stats``) go to FOLDER/rsu<n>.json."""
+        return self.spawn(
+            "rsu", *self.common, "--key", self.key, "--stats", self.folder / f"rsu{len(self.procs)}.json"
+        )
 
     def vehicle(self, profile: str = "default") -> subprocess.Popen:
         flags = ["--trust-store", self.trust, "--sync", "async", "--staleness-ms", STALENESS_MS]
@@ -110,9 +112,10 @@ class Deployment:
 def rsu_restart(data: Path, sequence: str, folder: Path, profile: str = "default") -> dict:
     """The RSU SIGKILLed after 8 frames and started again at once with the same command (its seq
     from 0), the vehicle running ``profile``: frames, vehicle_exit, report (the vehicle's),
-    fused_before / fused_after (the kill), refused_s (from the
-    restarted RSU's first message to the first frame fusing it), fallback_frames (frames from
-    the staleness budget after the kill to that message; fallback_fused of them fused anything)."""
+    fused_before / fused_after (the kill), refused_s (from the restarted RSU's first message
+    leaving it to the capture of the first frame that fuses the restarted RSU), fallback_frames
+    (frames from the staleness budget after the kill to that message; fallback_fused of them
+    fused anything)."""
     d = Deployment(data, sequence, folder)
     try:
         d.router()
@@ -121,10 +124,13 @@ def rsu_restart(data: Path, sequence: str, folder: Path, profile: str = "default
         d.wait_frames(8)
         d.procs[1].send_signal(signal.SIGKILL)
         killed_us = now_us()
-        d.rsu()
+        restarted = d.rsu()
         code = vehicle.wait(timeout=120)
+        restarted.wait(timeout=30)
     finally:
         d.stop()
+    stats = d.folder / f"rsu{d.procs.index(restarted)}.json"
+    first_message_us = json.loads(stats.read_text())["first_sent_us"] if stats.is_file() else None
     got = d.frames()
     fused_at = {id(f): d.captured_us(f, got[0]) - int(f["rsu"]["age_ms"] * 1e3) for f in got if f["rsu"]}
     after = [f for f in got if f["rsu"] and fused_at[id(f)] > killed_us]
@@ -136,9 +142,7 @@ def rsu_restart(data: Path, sequence: str, folder: Path, profile: str = "default
         "fused_after": len(after),
         "refused_s": None,
     }
-    if after:
-        # the restarted RSU's first message: the first fused one, less the frames sent before it
-        first_message_us = fused_at[id(after[0])] - after[0]["rsu"]["seq"] * PERIOD_US
+    if after and first_message_us is not None:
         result["refused_s"] = round((d.captured_us(after[0], got[0]) - first_message_us) / 1e6, 3)
         result["first_fused_seq"] = after[0]["rsu"]["seq"]
         gap = [f for f in got if killed_us + STALENESS_MS * 1e3 < d.captured_us(f, got[0]) < first_message_us]

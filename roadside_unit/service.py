@@ -80,6 +80,7 @@ class Rsu:
         self.counts = {"scheduled": 0, "lost_on_link": 0, "dropped_backlog": 0, "frame_errors": 0}
         self.state, self.last_seq = "starting", 0  # what the heartbeat says: see heartbeats()
         self.beats = 0
+        self.first_sent_us: int | None = None
         # the ground tile: its cells (None: no tiles), its renderer, when the last one was captured
         tile_m = cfg.tile_m or ckpt.heads.tile_m
         rsu_grid = self.network.cfg.rsu_bev.to_grid()
@@ -202,6 +203,8 @@ class Rsu:
         """The envelope, stamped now: the link stage the vehicle measures (recv - send) then
         holds the link and the transport only, not the worker-to-loop hand-over."""
         send_us = now_us()
+        if self.first_sent_us is None:
+            self.first_sent_us = send_us
         self.stats["handover_ms"].append((send_us - self.encoded_us) / 1e3)
         header = header.model_copy(update={"send_ts_us": send_us})
         data = encode_message("bev", header, payload, signer=self.signer)
@@ -339,6 +342,7 @@ class Rsu:
             "sequence": self.sequence,
             "frames": len(self.samples),
             "heartbeats": self.beats,
+            "first_sent_us": self.first_sent_us,  # when its first BEV message left (wall clock)
             **counts,
         }
         for key in (
