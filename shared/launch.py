@@ -22,6 +22,7 @@ from shared.data.replay import check_sequences, now_us
 from shared.io import read_yaml_mapping, write_json_atomic
 from shared.model.config import Precision
 from shared.pipeline.config import Profile
+from shared.transport.certs import make_deployment
 from shared.transport.link import LinkName
 from shared.wire import DEFAULT_CODEC, CodecSpec
 from shared.wire.trust import generate_rsu_key
@@ -76,6 +77,11 @@ class Scenario(Strict):
     region: str = "demo"
     signed: bool = Field(
         True, description="keys made for this run sign every RSU message; False: an unsigned testbed"
+    )
+    tls: bool = Field(
+        False,
+        description="certificates made for this run: every link over mutual TLS, the router's access "
+        "control lets only the RSUs publish (deploy/zenoh/tls/)",
     )
     port: int = Field(7447, ge=1024, le=65535, description="router port on 127.0.0.1")
     start_delay_s: float = Field(10.0, ge=0, description="time for every process to load its model")
@@ -137,6 +143,15 @@ def run_keys(sc: Scenario, folder: Path) -> tuple[list[Path], Path]:
     return keys, store
 
 
+def run_certificates(sc: Scenario, folder: Path) -> dict[str, Path]:
+    """A test CA, certificates valid for a day and the TLS configs for this run's router, RSUs
+    (rsu0, rsu1, ...) and vehicles (veh0, ...): the config files by identity (router, rsu-rsu0,
+    vehicle-veh0, ...). A scenario without RSUs still names one: the router's rules need one."""
+    shutil.rmtree(folder, ignore_errors=True)  # an earlier run's: this run makes its own
+    rsus = [f"rsu{i}" for i in range(max(1, len(sc.rsus)))]
+    return make_deployment(folder, rsus, [f"veh{i}" for i in range(len(sc.vehicles))], days=1, port=sc.port)
+
+
 def rsu_ids(ds: V2IDataset, sequences: list[str]) -> dict[str, str]:
     """Each sequence's RSU id, as its RSU process names itself (its first sample's RSU grid)."""
     out: dict[str, str] = {}
@@ -150,9 +165,11 @@ def rsu_ids(ds: V2IDataset, sequences: list[str]) -> dict[str, str]:
     return out
 
 
-def rsu_command(r: RsuSpec, common: list[object], stats: Path, key: Path | None = None) -> list[str]:
+def rsu_command(
+    r: RsuSpec, common: list[object], stats: Path, key: Path | None = None, zenoh_config: Path | None = None
+) -> list[str]:
     """The argv of one scenario RSU; ``common`` holds the options every process shares; ``key``
-    signs its messages (None: unsigned)."""
+    signs its messages (None: unsigned); ``zenoh_config``: its session's (None: deploy/zenoh's)."""
     return cli(
         "rsu",
         *common,
@@ -171,15 +188,23 @@ def rsu_command(r: RsuSpec, common: list[object], stats: Path, key: Path | None 
         *(["--key", key] if key is not None else []),
         *(["--link-loss", r.link_loss] if r.link_loss is not None else []),
         *(["--blackout", *r.blackout] if r.blackout is not None else []),
+        *(["--zenoh-config", zenoh_config] if zenoh_config is not None else []),
     )
 
 
 def vehicle_command(
-    v: VehicleSpec, common: list[object], out: Path, profile: str = "default", trust: Path | None = None
+    v: VehicleSpec,
+    common: list[object],
+    out: Path,
+    profile: str = "default",
+    trust: Path | None = None,
+    zenoh_config: Path | None = None,
 ) -> list[str]:
     """The argv of one scenario vehicle running ``profile``, writing its outputs under ``out``;
-    it fuses what the keys of the trust store ``trust`` sign (None: anything, unsigned)."""
+    it fuses what the keys of the trust store ``trust`` sign (None: anything, unsigned);
+    ``zenoh_config``: its session's (None: deploy/zenoh's)."""
     flags: list[object] = ["--sync", v.sync, "--deadline-ms", v.deadline_ms, "--staleness-ms", v.staleness_ms]
+    flags += ["--zenoh-config", zenoh_config] if zenoh_config is not None else []
     flags += ["--profile", profile]
     flags += ["--trust-store", trust] if trust is not None else ["--allow-unsigned"]
     if not v.use_rsu:
@@ -191,7 +216,8 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     """Run the scenario; returns the summary (also written to out/summary.json)."""
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()  # reports older than this are an earlier run's
-    endpoint = f"tcp/127.0.0.1:{sc.port}"
+    endpoint = f"{'tls' if sc.tls else 'tcp'}/127.0.0.1:{sc.port}"
+    configs = run_certificates(sc, out / "tls") if sc.tls else {}
     logs: list = []
 
     def start(name: str, argv: list[str]) -> subprocess.Popen:
@@ -199,7 +225,8 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         logs.append(log)
         return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
 
-    router = start("router", cli("router", "--listen", endpoint))
+    router_config = ["--config", configs["router"]] if sc.tls else []
+    router = start("router", cli("router", *router_config, "--listen", endpoint))
     rsus: list[subprocess.Popen] = []
     vehicles: list[subprocess.Popen] = []
     codes: list = []
@@ -222,9 +249,11 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         ]
         keys, trust = run_keys(sc, out / "keys") if sc.signed else ([None] * len(sc.rsus), None)
         for i, (r, key) in enumerate(zip(sc.rsus, keys, strict=True)):
-            rsus.append(start(f"rsu{i}", rsu_command(r, common, out / f"rsu{i}.json", key)))
+            argv = rsu_command(r, common, out / f"rsu{i}.json", key, configs.get(f"rsu-rsu{i}"))
+            rsus.append(start(f"rsu{i}", argv))
         for i, v in enumerate(sc.vehicles):
-            argv = vehicle_command(v, common, out / f"vehicle{i}", sc.profile, trust)
+            zenoh_config = configs.get(f"vehicle-veh{i}")
+            argv = vehicle_command(v, common, out / f"vehicle{i}", sc.profile, trust, zenoh_config)
             vehicles.append(start(f"vehicle{i}", argv))
         deadline = time.time() + sc.timeout_s + sc.start_delay_s
         for p in [*vehicles, *rsus]:  # vehicles first: the RSUs finish their drive about when they do
@@ -238,6 +267,7 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     summary = {
         "scenario": sc.name,
         "signed": sc.signed,
+        "tls": sc.tls,
         "exit_codes": codes,
         "vehicles": [
             read_report(out / f"vehicle{i}" / "report.json", started, out / f"vehicle{i}.log")

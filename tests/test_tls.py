@@ -1,7 +1,7 @@
 """The locked-down transport (deploy/zenoh/tls): a real `v2i router` subprocess that accepts only
 TLS with client certificates of the deployment's CA and applies its access control by certificate
-name. An RSU and a vehicle process drive over it; a client without a certificate, or with one of
-another CA, cannot open a session; a vehicle identity cannot pose as an RSU."""
+name. `v2i launch` drives an RSU and a vehicle over it; a client without a certificate, or with
+one of another CA, cannot open a session; a vehicle identity cannot pose as an RSU."""
 
 from __future__ import annotations
 
@@ -18,12 +18,9 @@ import pytest
 import zenoh
 from cryptography import x509
 
-from shared.data.loader import V2IDataset
-from shared.data.replay import now_us
-from shared.launch import cli, rsu_ids
+from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch
 from shared.transport.certs import make_deployment
 from shared.transport.session import TransportConfigError, deploy_config, open_session
-from shared.wire.trust import generate_rsu_key
 from tests.test_system import CHECKPOINT, SEQUENCE, frames, free_port, unseen  # noqa: F401
 
 
@@ -77,39 +74,29 @@ def test_generated_keys_are_private_and_the_router_certificate_names_loopback(pk
     assert '["rsu:rsu0"]' in router_config and '["vehicle:veh0", "vehicle:veh1"]' in router_config
 
 
-def test_rsu_to_vehicle_drive_over_mtls_fuses_rsu_frames(
-    unseen: Path,  # noqa: F811
-    pki: Path,
-    router: str,
-    tmp_path: Path,
-) -> None:
-    key, trust = tmp_path / "keys" / "rsu.key.pem", tmp_path / "keys" / "trust-store.yaml"
-    generate_rsu_key(rsu_ids(V2IDataset(unseen), [SEQUENCE])[SEQUENCE], key, trust, ["demo"], valid_days=1)
-    start = now_us() + 12_000_000  # both models loaded (a few seconds each on 2 cores) before frame 0
-    common = ["--data", unseen, "--checkpoint", CHECKPOINT, "--sequence", SEQUENCE, "--connect", router]
-    common += ["--start-wall-us", start]
-    rsu_args = ["--zenoh-config", pki / "rsu-rsu0.json5", "--key", key, "--stats", tmp_path / "rsu.json"]
-    vehicle_args = ["--zenoh-config", pki / "vehicle-veh0.json5", "--trust-store", trust]
-    vehicle_args += ["--deadline-ms", 2000, "--out", tmp_path / "vehicle"]
-    log = tmp_path / "rsu.log"
-    with log.open("w") as rsu_log:
-        rsu = subprocess.Popen(cli("rsu", *common, *rsu_args), stdout=rsu_log, stderr=subprocess.STDOUT)
-        try:
-            vehicle = subprocess.run(
-                cli("vehicle", *common, *vehicle_args), capture_output=True, text=True, timeout=90
-            )
-            rsu.wait(timeout=30)  # its drive ends about when the vehicle's does
-        finally:
-            if rsu.poll() is None:
-                rsu.kill()
-                rsu.wait(timeout=10)
-    assert vehicle.returncode == 0, vehicle.stdout[-2000:] + vehicle.stderr[-2000:]
-    assert rsu.returncode == 0, log.read_text()[-2000:]
-    assert json.loads((tmp_path / "rsu.json").read_text())["published"] == 12
-    got = frames(tmp_path / "vehicle" / "frames.jsonl")
+def test_a_launch_over_mtls_drives_and_fuses_rsu_frames(unseen: Path, tmp_path: Path) -> None:  # noqa: F811
+    """`v2i launch` with `tls: true`: this run's certificates, a TLS-only router with its access
+    control, an RSU and a vehicle on their own identities."""
+    scenario = Scenario(
+        name="tls",
+        data=unseen,
+        checkpoint=CHECKPOINT,
+        port=free_port(),
+        tls=True,
+        start_delay_s=15,
+        timeout_s=120,
+        rsus=[RsuSpec(sequence=SEQUENCE)],
+        vehicles=[VehicleSpec(sequence=SEQUENCE, deadline_ms=2000)],
+    )
+    summary = launch(scenario, tmp_path)
+    assert summary["exit_codes"] == [0, 0], (tmp_path / "vehicle0.log").read_text()[-2000:]
+    assert summary["tls"] and "tls/127.0.0.1" in (tmp_path / "router.log").read_text()
+    assert (tmp_path / "tls" / "rsu-rsu0.json5").is_file()
+    assert summary["rsus"][0]["published"] == 12
+    got = frames(tmp_path / "vehicle0" / "frames.jsonl")
     fused = [f for f in got if f["rsu"] is not None]
     assert len(got) == 12 and len(fused) >= 8, f"{len(fused)} of {len(got)} frames fused"
-    report = json.loads((tmp_path / "vehicle" / "report.json").read_text())
+    report = summary["vehicles"][0]
     assert report["rsu_messages"]["used"] >= 8 and report["rsu_messages"]["rejected"] == {}
     assert report["tiles"]["used"] >= 1  # the ground tiles come through the router too
 
