@@ -164,3 +164,18 @@ def test_a_meta_is_verified_for_its_rsu_region_model_and_grid() -> None:
     assert book.judge(meta(rsu), "rsu-a") == WRONG_MODEL
     assert book.rejected == {WRONG_MODEL: 2, "unknown_key": 1, "unsigned": 1, "bad_header": 2}
     assert book.fusable({"rsu-a", "rsu-b"}) == set()  # judging alone admits nothing: follow() does
+
+
+def test_a_departed_rsu_keeps_its_meta_for_its_last_messages_and_is_verified_again_on_return() -> None:
+    acceptance = Acceptance(store_of(Signer(generate_key())), "demo")
+    book = MetaBook(None, "demo", acceptance, "sha256:ab", GRID)  # type: ignore[arg-type]
+    book.states = {"rsu-a": OK, "rsu-b": OK}
+    book.forget_the_gone({"rsu-b"}, now=100.0)  # rsu-a's token left
+    assert book.state("rsu-a") == OK and book.fusable({"rsu-b"}) == {"rsu-b"}  # in flight, not fused
+    book.forget_the_gone({"rsu-b"}, now=101.9)
+    assert book.state("rsu-a") == OK
+    book.forget_the_gone({"rsu-b"}, now=102.1)  # past the grace: gone
+    assert book.state("rsu-a") is None
+    book.forget_the_gone(set(), now=200.0)  # rsu-b left ...
+    book.forget_the_gone({"rsu-b"}, now=200.5)  # ... and came back (restarted): verified afresh
+    assert book.state("rsu-b") is None

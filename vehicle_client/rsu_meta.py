@@ -6,8 +6,9 @@ that RSU until one reply verifies (the trust store's key for that RSU, region an
 names the model this vehicle was trained with (``model_id``: the RSU half's weights, see
 shared/checkpoint.py ``rsu_half_id``) in the vehicle's region, on the grid its fusion expects.
 Every reply is checked, not just the first, so a fake queryable answering first cannot lock the
-real RSU out. When the token leaves (the RSU stopped or died), its meta is forgotten: a restarted
-RSU is verified again, whatever model it came back with.
+real RSU out. When the token leaves (the RSU stopped or died), its meta is forgotten (after a
+grace for its last messages in flight, which are not fused): a restarted RSU is verified
+again, whatever model it came back with.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from vehicle_client.gate import WRONG_MODEL
 OK = "ok"
 QUERY_TIMEOUT_S = 1.0
 RETRY_S = 0.5  # an RSU whose meta did not verify is asked again this often (it may be starting)
+LEFT_GRACE_S = 2.0  # the acceptance window's age: no message of a departed RSU is younger
 
 
 class MetaBook:
@@ -41,6 +43,8 @@ class MetaBook:
         self.states: dict[str, str] = {}
         self.metas: dict[str, MetaHeader] = {}
         self.rejected: Counter[str] = Counter()  # meta replies refused, by reason
+        self.left: dict[str, float] = {}  # rsu_id -> when its token left (time.monotonic)
+        self.ever_verified: set[str] = set()  # for the report: RSUs leave (their metas go) at its end
 
     def state(self, rsu_id: str) -> str | None:
         return self.states.get(rsu_id)
@@ -68,6 +72,7 @@ class MetaBook:
             self.rejected[WRONG_MODEL] += 1
             return WRONG_MODEL
         self.metas[rsu_id] = header
+        self.ever_verified.add(rsu_id)
         return OK
 
     def ask(self, rsu_id: str) -> str | None:
@@ -91,10 +96,8 @@ class MetaBook:
         loop = asyncio.get_running_loop()
         while True:
             alive.changed.clear()  # before reading: a change while we ask is not missed
-            live = self.live(alive)
-            for gone in set(self.states) - live:
-                del self.states[gone]
-                self.metas.pop(gone, None)
+            live, now = self.live(alive), time.monotonic()
+            self.forget_the_gone(live, now)
             for rsu_id in live - self.fusable(live):
                 outcome = await loop.run_in_executor(None, self.ask, rsu_id)
                 if outcome is not None and rsu_id in self.live(alive):
@@ -105,6 +108,18 @@ class MetaBook:
             except TimeoutError:
                 pass
 
+    def forget_the_gone(self, live: set[str], now: float) -> None:
+        """An RSU whose token left keeps its meta for ``LEFT_GRACE_S``: the messages it sent last
+        may still be on their way (they are not fused: it is not live). One that comes back, or
+        stays away longer, is verified afresh."""
+        for gone in set(self.states) - live - set(self.left):
+            self.left[gone] = now
+        for rsu_id, since in list(self.left.items()):
+            if rsu_id in live or now - since > LEFT_GRACE_S:
+                del self.left[rsu_id]
+                self.states.pop(rsu_id, None)
+                self.metas.pop(rsu_id, None)
+
     async def settle(self, alive: LivelinessWatcher, timeout_s: float) -> None:
         """Wait until every live RSU's meta has an outcome (the first frame then knows what to fuse)."""
         loop = asyncio.get_running_loop()
@@ -113,4 +128,4 @@ class MetaBook:
             await asyncio.sleep(0.01)
 
     def counts(self) -> dict:
-        return {"verified": sorted(self.metas), "rejected": dict(self.rejected)}
+        return {"verified": sorted(self.ever_verified), "rejected": dict(self.rejected)}

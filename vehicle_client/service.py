@@ -136,17 +136,17 @@ class Vehicle:
                     check = gate.check(what)
                     return subscribe_latest(session, key, loop, into, key_fn=rsu, hold=held, check=check)
 
+                # the RSUs already up, and their metas verified, before the first message may
+                # arrive: one that came before its RSU's meta would be refused (no_meta)
+                alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
+                # their tokens arrive a few ms after the watcher is declared: without them the
+                # first frame would see no RSU and not wait for one
+                await alive.wait_until(bool, LIVELINESS_HISTORY_S)
+                following = asyncio.create_task(self.metas.follow(alive))
+                await self.metas.settle(alive, META_SETTLE_S)
                 subscriber = subscribe("bev", slot, hold)
                 if self.tiles is not None:
                     tile_subscriber = subscribe("tile", tile_slot, tile_hold)
-                alive = LivelinessWatcher(session, region_wildcard(cfg.region, "alive"), loop)
-            if alive is not None:
-                # the tokens of RSUs already up arrive a few ms after the watcher is declared:
-                # without them the first frame would see no RSU and not wait for one
-                await alive.wait_until(bool, LIVELINESS_HISTORY_S)
-                assert self.metas is not None
-                following = asyncio.create_task(self.metas.follow(alive))
-                await self.metas.settle(alive, META_SETTLE_S)
             # started after that wait (without a shared start), so that no frame runs behind it
             clock = ReplayClock(cfg.start_wall_us or now_us(), self.samples[0].timestamp_us, cfg.speed)
             await clock.sleep_until(self.samples[0].timestamp_us)
