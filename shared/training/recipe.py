@@ -64,6 +64,7 @@ class StageSpec(Strict):
     data: str
     config: str
     epochs: int = Field(ge=1)
+    steps: int | None = Field(None, ge=1, description="its whole schedule in steps, if under its epochs")
     lr: float | None = Field(None, gt=0)
 
 
@@ -71,9 +72,11 @@ class NetworkRecipe(Strict):
     mode: TrainMode
     stages: list[StageSpec] = Field(min_length=1)
     average: list[str] = Field(default_factory=list, description="stages whose weights are averaged")
-    fit_data: list[str] = Field(min_length=1)
+    fit_data: list[str] = Field(
+        default_factory=list, description="the heads' fitting data (none: the network is used unfitted)"
+    )
     fit: FitConfig | None = Field(None, description="how its heads are fitted (default: the recipe's fit)")
-    ship: Path
+    ship: Path | None = Field(None, description="where the result is copied (none: it stays under --out)")
 
     @model_validator(mode="after")
     def _names(self) -> NetworkRecipe:
@@ -176,15 +179,17 @@ def network_steps(
         data, run_dir = out / "data" / stage.data, root / f"stage-{stage.name}"
         samples = SMOKE_DATASET["train_samples"] if smoke else recipe_samples(recipe, stage.data)
         total = SMOKE_STEPS if smoke else samples // cfg.train.batch_size * stage.epochs
+        budget = SMOKE_STEPS if smoke else stage.steps
+        total = min(total, budget) if budget is not None else total
 
-        def run(cfg=cfg, data=data, run_dir=run_dir, init=previous) -> None:
+        def run(cfg=cfg, data=data, run_dir=run_dir, init=previous, budget=budget) -> None:
             resume = (run_dir / "last.pt").is_file()
             train(
                 cfg,
                 data,
                 run_dir,
                 resume=resume,
-                max_steps=SMOKE_STEPS if smoke else None,
+                max_steps=budget,
                 progress=False,
                 command=command,
                 init=None if resume else init,
@@ -205,6 +210,8 @@ def network_steps(
             Step(f"average {name} stages {', '.join(net.average)}", soup, SECONDS_PER["average"], average)
         )
         previous = soup
+    if not net.fit_data:  # an unfitted network (the benchmark tables' rows): the last stage is its result
+        return steps
     fit_cfg = net.fit or recipe.fit
     if smoke:
         fit_cfg = FitConfig(**merge(fit_cfg.model_dump(), SMOKE_FIT))
@@ -223,6 +230,8 @@ def network_steps(
         cost = frames / every * modes * SECONDS_PER["fit frame"]
         steps.append(Step(f"fit {name} {head.replace('_', ' ')}", target, cost, run))
         previous = target
+    if net.ship is None:
+        return steps
     shipped = out / "shipped" / net.ship.name if smoke else net.ship
     source = previous
 
@@ -231,6 +240,16 @@ def network_steps(
 
     steps.append(Step(f"ship {name} -> {shipped}", shipped, 0.0, lambda: ship(source, shipped), copied))
     return steps
+
+
+def result_of(net: NetworkRecipe, name: str, out: Path) -> Path:
+    """The file a recipe network ends as under ``out``: its last fit, its average or its last stage."""
+    root = out / name
+    if net.fit_data:
+        return root / f"fit-{HEADS[-1]}.pt"
+    if net.average:
+        return root / "average.pt"
+    return root / f"stage-{net.stages[-1].name}" / "model.pt"
 
 
 def recipe_samples(recipe: Recipe, dataset: str) -> int:
