@@ -13,7 +13,7 @@ import torch
 
 from shared.checkpoint import load_pipeline
 from shared.data.loader import V2IDataset
-from shared.data.replay import sequence_samples
+from shared.data.replay import default_sequence, sequence_samples
 from shared.data.synthetic.config import load_config
 from shared.data.synthetic.generate import generate
 from shared.model.inputs import rsu_inputs
@@ -29,6 +29,15 @@ def make_drive(out: Path, frames: int = 16) -> Path:
     )
     generate(cfg, out, progress=False)
     return out
+
+
+def make_pass(out: Path, frames: int, stride: int) -> tuple[Path, str]:
+    """A drive through an unseen intersection (the demo preset, seed 303) from 45 m before its
+    centre, ``frames`` frames of every ``stride``-th 10 Hz capture: (dataset, its drive)."""
+    settings = {"frames_per_sequence": frames, "frame_stride": stride}
+    settings.update(train_samples=1, val_samples=frames)
+    generate(load_config("demo", seed=303, ego_start_m=(45.0, 45.0), **settings), out, progress=False)
+    return out, default_sequence(V2IDataset(out))
 
 
 def rsu_tensors(data: Path, checkpoint: Path) -> list[np.ndarray]:

@@ -19,10 +19,9 @@ import subprocess
 import time
 from pathlib import Path
 
+from benchmarks.drive import make_pass
 from shared.data.loader import V2IDataset
-from shared.data.replay import default_sequence, now_us
-from shared.data.synthetic.config import load_config
-from shared.data.synthetic.generate import generate
+from shared.data.replay import now_us
 from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, rsu_ids
 from shared.wire.trust import generate_rsu_key
 
@@ -34,10 +33,8 @@ START_IN_S = 15  # RSU and vehicle load their models by then
 
 
 def make_drive(out: Path) -> tuple[Path, str]:
-    """Unseen intersections (seed 303), one drive through one of them: (dataset, its drive)."""
-    settings = {"frames_per_sequence": FRAMES, "train_samples": 1, "val_samples": FRAMES, "frame_stride": 2}
-    generate(load_config("demo", seed=303, ego_start_m=(45.0, 45.0), **settings), out, progress=False)
-    return out, default_sequence(V2IDataset(out))
+    """Unseen intersections (seed 303), one drive through one of them at 5 Hz: (dataset, its drive)."""
+    return make_pass(out, FRAMES, stride=2)
 
 
 def free_port() -> int:

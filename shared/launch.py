@@ -7,6 +7,7 @@ given the same replay start time, and its report collected when it finishes.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -14,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.data.format import DatasetError
 from shared.data.loader import V2IDataset
@@ -38,6 +39,9 @@ class NodeSpec(Strict):
 
     threads: int | None = Field(None, ge=1, description="torch threads of this process")
     precision: Precision | None = Field(None, description="bf16: the convolution stacks under bf16 autocast")
+    cpus: list[int] | None = Field(
+        None, min_length=1, description="the CPU cores the process is pinned to (None: any)"
+    )
 
     def compute_options(self) -> list[object]:
         """The ``v2i rsu`` / ``v2i vehicle`` options for what this entry sets."""
@@ -87,8 +91,22 @@ class Scenario(Strict):
     start_delay_s: float = Field(10.0, ge=0, description="time for every process to load its model")
     speed: float = 1.0
     timeout_s: float = 300.0
+    router_cpus: list[int] | None = Field(None, min_length=1, description="the router's cores (None: any)")
     rsus: list[RsuSpec] = Field(default_factory=list)
     vehicles: list[VehicleSpec] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _cores_exist(self) -> Scenario:
+        """A pinned process's cores are cores this process may run on (checked before any starts)."""
+        usable = os.sched_getaffinity(0)
+        pinned = [("router_cpus", self.router_cpus)]
+        pinned += [(f"rsus[{i}].cpus", r.cpus) for i, r in enumerate(self.rsus)]
+        pinned += [(f"vehicles[{i}].cpus", v.cpus) for i, v in enumerate(self.vehicles)]
+        for field, cpus in pinned:
+            missing = sorted(set(cpus or ()) - usable)
+            if missing:
+                raise ValueError(f"{field}: core {missing[0]} is not one of this machine's {sorted(usable)}")
+        return self
 
 
 def load_scenario(path: Path, **overrides: object) -> Scenario:
@@ -220,13 +238,14 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     configs = run_certificates(sc, out / "tls") if sc.tls else {}
     logs: list = []
 
-    def start(name: str, argv: list[str]) -> subprocess.Popen:
+    def start(name: str, argv: list[str], cpus: list[int] | None = None) -> subprocess.Popen:
         log = (out / f"{name}.log").open("w")
         logs.append(log)
-        return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
+        pin = None if cpus is None else lambda: os.sched_setaffinity(0, cpus)
+        return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin)
 
     router_config = ["--config", configs["router"]] if sc.tls else []
-    router = start("router", cli("router", *router_config, "--listen", endpoint))
+    router = start("router", cli("router", *router_config, "--listen", endpoint), sc.router_cpus)
     rsus: list[subprocess.Popen] = []
     vehicles: list[subprocess.Popen] = []
     codes: list = []
@@ -250,11 +269,11 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
         keys, trust = run_keys(sc, out / "keys") if sc.signed else ([None] * len(sc.rsus), None)
         for i, (r, key) in enumerate(zip(sc.rsus, keys, strict=True)):
             argv = rsu_command(r, common, out / f"rsu{i}.json", key, configs.get(f"rsu-rsu{i}"))
-            rsus.append(start(f"rsu{i}", argv))
+            rsus.append(start(f"rsu{i}", argv, r.cpus))
         for i, v in enumerate(sc.vehicles):
             zenoh_config = configs.get(f"vehicle-veh{i}")
             argv = vehicle_command(v, common, out / f"vehicle{i}", sc.profile, trust, zenoh_config)
-            vehicles.append(start(f"vehicle{i}", argv))
+            vehicles.append(start(f"vehicle{i}", argv, v.cpus))
         deadline = time.time() + sc.timeout_s + sc.start_delay_s
         for p in [*vehicles, *rsus]:  # vehicles first: the RSUs finish their drive about when they do
             codes.append(p.wait(timeout=max(1.0, deadline - time.time())))

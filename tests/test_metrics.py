@@ -365,3 +365,16 @@ def test_atomic_writes_leave_files_as_readable_as_a_plain_write(tmp_path: Path) 
 def test_vector_json_writes_ground_plane_points() -> None:
     element = MapElement(MapClass.DIVIDER, np.array([[0.0, 0.0, 0.3], [1.0, 1.0, 0.3]]))
     assert vector_json(element) == {"cls": "divider", "pts": [[0.0, 0.0], [1.0, 1.0]]}
+
+
+def test_a_frame_queued_behind_the_one_before_counts_as_behind_not_as_its_own_time() -> None:
+    from shared.metrics.report import build_report, frame_times
+
+    assert frame_times(1_000_000, 900_000, 1_150_000) == (150.0, 0.0)  # on time: camera to map
+    assert frame_times(1_000_000, 1_400_000, 1_550_000) == (150.0, 400.0)  # waited 400 ms for the vehicle
+    frames = [
+        {"compute_ms": 100.0, "frame_ms": 150.0, "behind_ms": b, "e2e_ms": 150.0 + b, "used_rsu": False}
+        for b in (0.0, 400.0)
+    ]
+    report = build_report(frames, {"received": 0, "used": 0, "stale": 0, "rejected": {}}, [], 1.0, {})
+    assert report["fps"]["end_to_end"] == round(2 / 0.3, 2) and report["behind_ms"]["p99"] > 390

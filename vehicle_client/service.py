@@ -22,7 +22,7 @@ from shared.data.replay import ReplayClock, cancel_on_sigterm, now_us
 from shared.data.sample import Sample
 from shared.io import write_json_atomic
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
-from shared.metrics.report import build_report, format_report, rsu_warning
+from shared.metrics.report import build_report, format_report, frame_times, rsu_warning
 from shared.model.inputs import front_inputs
 from shared.node import load_node
 from shared.pipeline.ground_tile import TileView
@@ -61,6 +61,7 @@ class Vehicle:
         self.gts: list[FrameVectors] = []
         self.frame_errors = 0  # frames skipped: their camera image is missing or unreadable
         self.tiles: TileFeed | None = None  # the RSU ground tiles, if the refiner reads them (run)
+        self.last_done_us = 0  # when the previous frame's map was done (wall clock)
 
     def encode_front(self, sample: Sample) -> tuple[torch.Tensor, dict, float]:
         """Front camera -> ego BEV (1, C, He, We), the camera's inputs (``front_inputs``, which the
@@ -267,11 +268,14 @@ class Vehicle:
     ) -> None:
         """Per-frame measurements; every time is wall-clock microseconds. The own camera's
         encoding (ego_bev) runs during the wait, so the stages overlap there."""
+        frame_ms, behind_ms = frame_times(ego_us, self.last_done_us, done)
+        self.last_done_us = done
         frame = {
             "token": sample.token,
             "compute_ms": encode_ms + decode_ms,
             "wait_ms": waited_ms,
-            "frame_ms": (done - ego_us) / 1e3,
+            "frame_ms": frame_ms,
+            "behind_ms": behind_ms,
             "used_rsu": rsu is not None,
             "stale": stale,
             "e2e_ms": (done - ego_us) / 1e3,

@@ -2,7 +2,10 @@
 
 fps.compute counts only the vehicle's own work (front camera -> BEV -> fusion -> map);
 fps.end_to_end is communication-aware: frames / the time they took including waiting for
-and decoding RSU messages (the rate a back-to-back replay would reach).
+and decoding RSU messages (the rate a back-to-back replay would reach). A frame's time starts
+when its camera fired or, if the vehicle was still busy with the frame before, when it was
+free: behind_ms says how long the camera images waited, so that a replay faster than the
+vehicle shows as such instead of as a slow link.
 """
 
 from __future__ import annotations
@@ -21,6 +24,14 @@ def percentiles(values: list[float]) -> dict[str, float]:
         "p99": round(float(np.percentile(arr, 99)), 3),
         "mean": round(float(arr.mean()), 3),
     }
+
+
+def frame_times(camera_us: int, free_us: int, done_us: int) -> tuple[float, float]:
+    """(frame_ms, behind_ms) of a frame whose camera fired at ``camera_us``, on a vehicle free
+    of the frame before at ``free_us``, done at ``done_us``: the frame starts at the later of the
+    two, so that a queue of camera images counts as behind, not as the frame's own time."""
+    begin = max(camera_us, free_us)
+    return (done_us - begin) / 1e3, (begin - camera_us) / 1e3
 
 
 def build_report(
@@ -50,6 +61,7 @@ def build_report(
         },
         "rsu_messages": rsu_messages,
         "feature_age_ms": percentiles([f["feature_age_ms"] for f in frames if "feature_age_ms" in f]),
+        "behind_ms": percentiles([f["behind_ms"] for f in frames if "behind_ms" in f]),
         # the link stage of the fused messages taken apart: what the radio model asked for, the
         # real Zenoh hop, and the hold between them (shared/transport/link_arrival.py)
         "link_emulation": {
