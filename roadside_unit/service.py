@@ -31,7 +31,7 @@ from shared.pipeline.ground_tile import TileRenderer, tile_grid
 from shared.transport.bridge import declare_alive, serve_queryable
 from shared.transport.keys import alive_key, bev_key, heartbeat_key, meta_key, tile_key
 from shared.transport.link import LinkSender, get_profile
-from shared.transport.session import deploy_config, open_session
+from shared.transport.session import block_qos, deploy_config, open_session
 from shared.wire import (
     BevHeader,
     CameraSpec,
@@ -358,16 +358,6 @@ class Rsu:
         ):
             summary[key] = percentiles(list(self.stats[key]))
         write_json_atomic(self.cfg.stats, summary, indent=2)
-
-
-def block_qos() -> dict:
-    """Large frames: BLOCK congestion control (DROP loses whole frames under any pressure);
-    express: sent at once, never held back to be batched with the next message."""
-    return {
-        "congestion_control": zenoh.CongestionControl.BLOCK,
-        "priority": zenoh.Priority.DATA_HIGH,
-        "express": True,
-    }
 
 
 def run_rsu(cfg: RsuConfig) -> None:

@@ -23,7 +23,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     from shared.transport.session import TransportConfigError, open_session
 
     try:
-        session = open_session(args.config, mode="router", listen=args.listen)
+        session = open_session(args.config, mode="router", listen=args.listen, connect=args.connect)
     except TransportConfigError as exc:
         return fail(str(exc))
     stop = threading.Event()
@@ -162,6 +162,9 @@ def add_service_parsers(sub: argparse._SubParsersAction) -> None:
     router = sub.add_parser("router", help="run a Zenoh router (a zenoh-python session in router mode)")
     router.add_argument("--config", type=Path, help="json5 config (default deploy/zenoh/router.json5 values)")
     router.add_argument("--listen", nargs="+", help="endpoints, e.g. tcp/127.0.0.1:7447")
+    router.add_argument(
+        "--connect", nargs="+", help="other routers to mesh with, e.g. tcp/127.0.0.1:7448 (default: none)"
+    )
     router.set_defaults(func=cmd_router)
 
     rsu = sub.add_parser("rsu", help="roadside unit: replay RSU cameras, encode BEV, publish")

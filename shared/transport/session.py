@@ -87,3 +87,13 @@ def open_session(
         return zenoh.open(config)
     except zenoh.ZError as exc:
         raise TransportConfigError(f"{where}: cannot open zenoh session: {one_line(exc)}") from None
+
+
+def block_qos() -> dict:
+    """Large frames: BLOCK congestion control (DROP loses whole frames under any pressure);
+    express: sent at once, never held back to be batched with the next message."""
+    return {
+        "congestion_control": zenoh.CongestionControl.BLOCK,
+        "priority": zenoh.Priority.DATA_HIGH,
+        "express": True,
+    }
