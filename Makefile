@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint bench bench-trust bench-gpu checkpoints checkpoints-smoke clean
+.PHONY: setup demo test test-all lint bench bench-report bench-trust bench-gpu checkpoints checkpoints-smoke clean
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -34,24 +34,15 @@ checkpoints: $(STAMP)
 checkpoints-smoke: $(STAMP)
 	$(BIN)/v2i recipe recipes/tiny.yaml --smoke --out runs/recipe-smoke/tiny
 
-# Every benchmark, on the CPU; each prints its numbers and records them in benchmarks/results/
-# (about an hour on 2 cores).
+# Every benchmark, on the CPU, then docs/BENCHMARKS.md and its plots (benchmarks/run.py; each step
+# records its numbers in benchmarks/results/ and its time in bench_run.json; about 3 hours on 2
+# cores, the paper tables' training included). `python -m benchmarks.run --only STEP ...` reruns some.
 bench: $(STAMP) data/tiny/index.json
-	$(BIN)/python -m benchmarks.bench_generator
-	$(BIN)/python -m benchmarks.bench_pipeline
-	$(BIN)/python -m benchmarks.bench_fps --device cpu --precisions fp32 bf16
-	$(BIN)/python -m benchmarks.bench_fusion_cost
-	$(BIN)/python -m benchmarks.bench_codec
-	$(BIN)/python -m benchmarks.bench_codec --drive --record codec-drive
-	$(BIN)/python -m benchmarks.bench_signing
-	$(BIN)/python -m benchmarks.bench_fuzz
-	$(BIN)/python -m benchmarks.bench_trust
-	$(BIN)/python -m benchmarks.bench_system
-	$(BIN)/python -m benchmarks.bench_gap --data data/tiny
-	$(BIN)/python -m benchmarks.bench_gap --data data/tiny --profile full
-	$(BIN)/python -m benchmarks.bench_tile
-	$(BIN)/python -m benchmarks.bench_coverage
-	$(BIN)/python -m benchmarks.bench_attention --device cpu --repeats 3
+	$(BIN)/python -m benchmarks.run
+
+# docs/BENCHMARKS.md from the recorded results alone (seconds).
+bench-report: $(STAMP)
+	$(BIN)/python -m benchmarks.report
 
 # Trust and faults alone (about 15 minutes): the fuzz run, the signed message path, and the attacks
 # and faults over real processes (benchmarks/results/fuzz.json, signing.json, trust.json).
