@@ -22,7 +22,7 @@ from pathlib import Path
 from benchmarks.drive import make_pass
 from shared.data.loader import V2IDataset
 from shared.data.replay import now_us
-from shared.launch import RsuSpec, Scenario, VehicleSpec, cli, launch, rsu_ids
+from shared.launch import ROUTER_START_S, RsuSpec, Scenario, VehicleSpec, cli, launch, rsu_ids, wait_listening
 from shared.wire.trust import generate_rsu_key
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
@@ -68,14 +68,9 @@ class Deployment:
     def router(self) -> subprocess.Popen:
         """Started and listening (it accepts a connection)."""
         proc = self.spawn("router", "--listen", self.endpoint)
-        deadline = time.time() + 30
-        while time.time() < deadline:
-            try:
-                socket.create_connection(("127.0.0.1", self.port), timeout=0.2).close()
-                return proc
-            except OSError:
-                time.sleep(0.02)
-        raise RuntimeError(f"the router on {self.endpoint} never listened")
+        if not wait_listening(self.port, proc, ROUTER_START_S):
+            raise RuntimeError(f"the router on {self.endpoint} never listened")
+        return proc
 
     def rsu(self) -> subprocess.Popen:
         """Its stats (shared by ``--stats``) go to FOLDER/rsu<n>.json."""

@@ -25,9 +25,22 @@ PAPER_TABLE2 = [  # V2I-HD rows of the paper's Table 2 (RTX 3090, 110 epochs of 
     ("V&I", "R50", 41.4, 45.5, 47.8, 44.9, 9.6),
 ]
 MODALITY = {"v": "V", "vi": "V&I"}
+UNTRAINED_MAP = 5.0  # below this best mAP, no tables row has learned the map yet
 ATTENTION_COMMAND = "python -m benchmarks.bench_attention --device cpu --repeats 3"
 PAPER_TABLE3 = [("vanilla", "R18", 28.1, 11621, 15.3), ("decoupled", "R18", 38.9, 8930, 18.8)]
 PAPER_TABLE4 = [("IPM", 17.2, 15.4, 35.7), ("LSS", 19.6, 12.8, 39.2), ("GKT", 20.8, 15.2, 36.8)]
+
+
+def untrained(rows: list[dict]) -> list[str]:
+    """A warning where no row has learned the map yet: its mAPs would rank noise."""
+    best = max(x["mAP"] for x in rows)
+    if best >= UNTRAINED_MAP:
+        return []
+    return [
+        f"**No row has learned the map at this budget** (the best mAP is {best}): the mAP columns rank "
+        "noise, not the variants. On a GPU, `preset: paper-r18` and a larger `steps` in "
+        "recipes/paper-tables.yaml train the same rows to where they compare."
+    ]
 
 
 def paper_tables(r: Report) -> None:
@@ -54,7 +67,9 @@ def paper_tables(r: Report) -> None:
             f"({rows[0]['frames']} frames, 8 intersections no row trained on) by the network's top 50 pairs "
             f"(class probability; no fitted stages). FPS: the vehicle's frame at batch 1 on "
             f"{d['threads']} CPU threads (V&I with an RSU message). At this budget the rows are at the very "
-            "start of training; they rank the variants' first steps, not the accuracy the paper reports.",
+            "start of training: they measure the variants' cost (FPS, parameters, memory), not the "
+            "accuracy the paper reports.",
+            *untrained(d["rows"]),
             table(head, ours),
             "The paper's V2I-HD rows (RTX 3090, 110 epochs, 1920 x 1080 images, 50 x 20 queries, 6 layers):",
             table(head, paper),

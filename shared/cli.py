@@ -33,7 +33,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
-    summary = launch(scenario, args.out or Path("runs") / "launch" / scenario.name)
+    try:
+        summary = launch(scenario, args.out or Path("runs") / "launch" / scenario.name)
+    except RuntimeError as exc:  # the router never listened
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(format_summary(summary))
     return 0 if all(c == 0 for c in summary["exit_codes"]) else 1
 

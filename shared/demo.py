@@ -60,7 +60,7 @@ def run_demo(out: Path, checkpoint: Path, seed: int, port: int) -> int:
     frames = len(ds)
     print(
         f"\n(one drive of {frames} frames, the default profile: its mAP moves by several points with a "
-        "single element; the held-out benchmark is in docs/RESULTS.md)"
+        "single element; the held-out benchmark is in docs/BENCHMARKS.md)"
     )
     pictures(ds, out / "run" / "vehicle0" / "frames.jsonl", out)
     print(f"\ndemo finished in {time.perf_counter() - start:.0f} s; pictures and reports in {out}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -27,6 +28,8 @@ from shared.transport.certs import make_deployment
 from shared.transport.link import LinkName
 from shared.wire import DEFAULT_CODEC, CodecSpec
 from shared.wire.trust import generate_rsu_key
+
+ROUTER_START_S = 30.0  # how long a router may take to listen (it imports the whole CLI)
 
 
 class Strict(BaseModel):
@@ -250,7 +253,10 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     vehicles: list[subprocess.Popen] = []
     codes: list = []
     try:
-        time.sleep(1.5)
+        # the others connect once; a router slow to start (a busy core) must not leave them without
+        if not wait_listening(sc.port, router, ROUTER_START_S):
+            raise RuntimeError(f"the router on {endpoint} did not listen within {ROUTER_START_S:.0f} s "
+                               f"(its log: {out / 'router.log'})")
         start_us = now_us() + int(sc.start_delay_s * 1e6)
         common = [
             "--data",
@@ -298,6 +304,19 @@ def launch(sc: Scenario, out: Path, quiet: bool = False) -> dict:
     }
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary
+
+
+def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
+    """Whether a process listening on 127.0.0.1:``port`` accepts a connection within ``timeout_s``
+    (False at once if ``proc`` exits first)."""
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            return True
+        except OSError:
+            time.sleep(0.02)
+    return False
 
 
 def read_report(path: Path, since_s: float, log: Path | None = None) -> dict:

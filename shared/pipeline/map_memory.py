@@ -45,7 +45,8 @@ class MapMemoryConfig(BaseModel):
     min_score: float = Field(
         0.05, ge=0, lt=1, description="a frame remembers its predictions scoring at least this"
     )
-    # confirm and fuse were chosen on data/tune20's val split (docs/RESULTS.md), not the report sets
+    # confirm and fuse were chosen on data/tune20's val split (git show 92358b4:docs/RESULTS.md), not the
+    # report sets
     confirm: float = Field(
         1.0,
         ge=0,
