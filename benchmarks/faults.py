@@ -28,7 +28,9 @@ from shared.wire.trust import generate_rsu_key
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-vi.pt"
 FRAMES = 40  # the ego is in the RSU's grid from frame 4 on
 SPEED = 0.4
-STALENESS_MS = 600  # the RSU's previous frame (0.5 s old) is fused while the current one is on its way
+# the RSU's previous frame (0.5 s old on the wall clock) is fused while the current one is on its
+# way: 600 ms of wall time, 240 of the drive's at 0.4x
+STALENESS_MS = 240
 START_IN_S = 15  # RSU and vehicle load their models by then
 
 
@@ -137,7 +139,8 @@ def rsu_restart(data: Path, sequence: str, folder: Path, profile: str = "default
     if after and first_message_us is not None:
         result["refused_s"] = round((d.captured_us(after[0], got[0]) - first_message_us) / 1e6, 3)
         result["first_fused_seq"] = after[0]["rsu"]["seq"]
-        gap = [f for f in got if killed_us + STALENESS_MS * 1e3 < d.captured_us(f, got[0]) < first_message_us]
+        budget_us = STALENESS_MS / SPEED * 1e3  # on the wall clock
+        gap = [f for f in got if killed_us + budget_us < d.captured_us(f, got[0]) < first_message_us]
         result["fallback_frames"] = len(gap)
         result["fallback_fused"] = sum(1 for f in gap if f["rsu"])
     return result

@@ -371,23 +371,28 @@ def gpu_section(r: Report) -> None:
     )
 
 
-def run_time(r: Report) -> str:
-    d = r.load("bench_run")
-    if d is None:
-        return "The full run's time is recorded by `make bench` (benchmarks/results/bench_run.json)."
+def run_time(r: Report, step_names: list[str]) -> str:
+    """What the full run takes: each step's last timed run, and the steps not timed yet."""
+    d = r.load("bench_run") or {"steps": {}}
     steps = d["steps"]
     total = sum(s["seconds"] for s in steps.values())
     rows = [[name, f"{s['seconds'] / 60:.1f}", s["commit"], s["date"]] for name, s in steps.items()]
-    return "\n\n".join(
-        [
-            f"`make bench` runs every benchmark below and then writes this page: {total / 3600:.1f} h on the "
-            "machine named in each section (the sum of each step's last run):",
-            table(["step", "minutes", "commit", "date"], rows),
-        ]
-    )
+    untimed = [n for n in step_names if n not in steps]
+    lines = [
+        f"`make bench` runs {len(step_names)} steps and then writes this page. The steps timed so far "
+        f"took {total / 60:.0f} min on the machine named in their sections (each step's last run):",
+        table(["step", "minutes", "commit", "date"], rows),
+    ]
+    if untimed:
+        lines.append(
+            f"Not timed yet (their results predate the timed runner): {', '.join(untimed)}; together "
+            "about an hour on 2 cores when last run, so the full run is about "
+            f"{total / 3600 + 1:.1f} h."
+        )
+    return "\n\n".join(lines)
 
 
-def write(results: Path, out: Path) -> Path:
+def write(results: Path, out: Path, step_names: list[str]) -> Path:
     r = Report(results, out)
     paper_tables(r)
     comm_section(r)
@@ -403,7 +408,7 @@ def write(results: Path, out: Path) -> Path:
         "`benchmarks/results/NAME.json`, then benchmarks/report.py writes this page and the plots in "
         "`docs/benchmarks/` from those files; `make bench-report` only rewrites the page). Each section "
         "names its command, the commit it was measured at (a clean tree) and the machine.",
-        run_time(r),
+        run_time(r, step_names),
     ]
     out.write_text("\n\n".join([*head, *r.parts]) + "\n")
     return out
@@ -416,7 +421,9 @@ def main() -> None:
         "--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md"
     )
     args = parser.parse_args()
-    print(f"wrote {write(args.results, args.out)}")
+    from benchmarks.run import STEPS  # the runner imports this module: its steps only now
+
+    print(f"wrote {write(args.results, args.out, [name for name, _ in STEPS])}")
 
 
 if __name__ == "__main__":

@@ -76,7 +76,7 @@ def main() -> None:
             print(f"{name:<14} python -m {' '.join(argv)}")
         return
     run(args.only or names)
-    print(f"wrote {write(RESULTS, RESULTS.parents[1] / 'docs' / 'BENCHMARKS.md')}")
+    print(f"wrote {write(RESULTS, RESULTS.parents[1] / 'docs' / 'BENCHMARKS.md', names)}")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from benchmarks.common import RESULTS
 from benchmarks.report import write
+from benchmarks.run import STEPS
 
 MACHINE = {"cpu": "Test CPU", "cores": 2, "gpu": None, "python": "3.11"}
 
@@ -110,7 +111,7 @@ def fake_results(folder: Path) -> None:
 
 def test_every_section_and_plot_is_written(tmp_path: Path) -> None:
     fake_results(tmp_path / "results")
-    out = write(tmp_path / "results", tmp_path / "docs" / "BENCHMARKS.md")
+    out = write(tmp_path / "results", tmp_path / "docs" / "BENCHMARKS.md", [n for n, _ in STEPS])
     text = out.read_text()
     for title in (
         "Table 2",
@@ -123,7 +124,7 @@ def test_every_section_and_plot_is_written(tmp_path: Path) -> None:
         "GPU",
     ):
         assert f"# {title}" in text, title
-    assert "Not measured yet" not in text
+    assert "Not measured yet" not in text and "Not timed yet" in text
     # the paper's figures beside ours, and the goal judged from the rows
     assert "38.9" in text and "11621 MB" in text and "**3.0**" in text.replace("**4.0**", "")
     assert "NOT met (lowest 0.9 on lte)" in text
@@ -137,7 +138,7 @@ def test_every_section_and_plot_is_written(tmp_path: Path) -> None:
 
 def test_a_missing_result_names_its_command(tmp_path: Path) -> None:
     (tmp_path / "results").mkdir()
-    text = write(tmp_path / "results", tmp_path / "BENCHMARKS.md").read_text()
+    text = write(tmp_path / "results", tmp_path / "BENCHMARKS.md", ["comm-fps"]).read_text()
     assert (
         "Not measured yet: `python -m benchmarks.bench_comm_fps` writes `benchmarks/results/comm_fps.json`"
         in text

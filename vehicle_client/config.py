@@ -14,10 +14,12 @@ from shared.node import NodeConfig
 class VehicleConfig(NodeConfig):
     sync: Literal["sync", "async"] = "sync"
     match_window_ms: float = Field(
-        60.0, gt=0, description="sync: |RSU capture - ego capture| that counts as a match"
+        60.0, gt=0, description="sync: |RSU capture - ego capture| that counts as a match (drive time)"
     )
     deadline_ms: float = Field(300.0, ge=0, description="sync: how long a frame waits for its RSU frame")
-    staleness_ms: float = Field(600.0, gt=0, description="RSU features older than this are not fused")
+    staleness_ms: float = Field(
+        600.0, gt=0, description="RSU features older than this are not fused (drive time)"
+    )
     use_rsu: bool = Field(True, description="False: vehicle-only (subscribe to nothing)")
     link_stamps: bool = Field(
         True, description="hold RSU messages until their emulated-link arrival stamp (one host only)"

@@ -199,10 +199,13 @@ class Vehicle:
         if alive is not None and self.metas is not None:
             ego_xy = sample.ego_pose.translation[:2]
             live = self.metas.fusable({rsu_id for _, rsu_id in alive.alive_rsus()})
-            window = cfg.match_window_ms if cfg.sync == "sync" else None
+            # the match window and the staleness budget are spans of the drive's own time: a
+            # replay at speed s stamps captures 1/s as far apart on the wall clock
+            stretch = 1.0 / cfg.speed if cfg.speed > 0 else 1.0
+            window = cfg.match_window_ms * stretch if cfg.sync == "sync" else None
             if window is not None:
                 await feed.wait_for_match(ego_us, window, cfg.deadline_ms / 1e3, ego_xy, live)
-            rsu, stale = feed.best(ego_us, cfg.staleness_ms, window, ego_xy, live)
+            rsu, stale = feed.best(ego_us, cfg.staleness_ms * stretch, window, ego_xy, live)
         waited_ms = (now_us() - start) / 1e3
         ego, front, encode_ms = await encoding
         tile = None
