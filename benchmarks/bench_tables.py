@@ -73,7 +73,7 @@ def score_row(name: str, checkpoint: Path, mode: str, data: Path, limit: int | N
         metrics = run_evaluation(
             checkpoint, data, mode, Path(tmp), pictures=0, limit=limit, progress=False, profile=profile
         )
-    pipeline, _ = load_pipeline(checkpoint, profile, device)
+    pipeline, ckpt = load_pipeline(checkpoint, profile, device)
     timing = bench(name, pipeline, torch.device(device), iters=20)
     network = pipeline.network
     cfg = network.cfg
@@ -91,6 +91,8 @@ def score_row(name: str, checkpoint: Path, mode: str, data: Path, limit: int | N
         "fps": timing["vehicle_vi" if mode == "vi" else "vehicle_only"]["fps"],
         "rsu_fps": timing["rsu_2cams"]["fps"],
         "params_m": round(sum(p.numel() for p in network.parameters()) / 1e6, 2),
+        # how long the recipe took to train it (its own record; a resumed run's last part only)
+        "train_s": ckpt.meta.get("seconds_this_run"),
     }
 
 

@@ -374,7 +374,12 @@ def gpu_section(r: Report) -> None:
 def run_time(r: Report, step_names: list[str]) -> str:
     """What the full run takes: each step's last timed run, and the steps not timed yet."""
     d = r.load("bench_run") or {"steps": {}}
-    steps = d["steps"]
+    steps = dict(d["steps"])
+    tables = r.load("tables")
+    trained = [x.get("train_s") for x in tables["rows"]] if tables else []
+    if "tables-train" not in steps and trained and None not in trained:
+        # the recipe's training, as its checkpoints record it (dataset generation not included)
+        steps["tables-train"] = {"seconds": sum(trained), "commit": tables["commit"], "date": tables["date"]}
     total = sum(s["seconds"] for s in steps.values())
     rows = [[name, f"{s['seconds'] / 60:.1f}", s["commit"], s["date"]] for name, s in steps.items()]
     untimed = [n for n in step_names if n not in steps]
