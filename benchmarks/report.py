@@ -260,14 +260,28 @@ def scale_section(r: Report) -> None:
                 x["vehicles"],
                 x["delivered_per_s"],
                 f"{x['latency_ms']['p50']} / {x['latency_ms']['p99']}",
-                x["loss"],
+                f"{100 * x['loss']:.1f}%",
                 " / ".join(f"{c:.1f}" for c in x["router_cpu_pct"]),
                 ", ".join(f"{b / 1e3:.0f}" for b in x["rsu_uplink_bytes_per_s"]),
                 x.get("delivered_across_mesh"),
             ]
             for x in [*d["rows"], *d["mesh"]["rows"]]
         ]
-        growth = ", ".join(f"{k.replace('_', ' ')}: x{v}" for k, v in d.get("uplink_growth", {}).items())
+        growth = ", ".join(
+            f"{k.split('_')[0]} RSU(s), {k.split('_')[2]} to {k.split('_')[4]} vehicles: x{v}"
+            for k, v in d.get("uplink_growth", {}).items()
+        )
+        lossy = [x for x in [*d["rows"], *d["mesh"]["rows"]] if x["loss"] > 0.01]
+        worst = max(lossy, key=lambda x: x["loss"], default=None)
+        limit = (
+            f"Where messages were lost ({len(lossy)} cells; at most {100 * worst['loss']:.0f}%, with "
+            f"{worst['rsus']} RSUs and {worst['vehicles']} vehicles), the vehicle processes, all on the "
+            "same 2 cores as the RSUs, could not verify and decode every message in time, while the "
+            f"router used {max(worst['router_cpu_pct']):.0f}% of a core: the limit there is this "
+            "machine's cores, not the router."
+            if worst
+            else "No cell lost a message."
+        )
         return [
             f"Replay mode: each RSU publishes a recording of the real RSU's messages "
             f"({d['message_bytes'] / 1e3:.1f} KB each), restamped and freshly signed, at "
@@ -277,7 +291,10 @@ def scale_section(r: Report) -> None:
             "callback. Mesh rows: two routers, one region each, half the vehicles on each router, "
             "every vehicle following region A for the first half of the cell and region B for the "
             "second, so half of them receive over the mesh in each half (router CPU per router).",
-            f"Each RSU's uplink with the most vehicles over the fewest: {growth} (1.0: it does not grow).",
+            f"Each RSU's uplink with the most vehicles over the fewest: {growth} (1.0: it does not grow). "
+            "In the mesh, a region's RSUs send only while some vehicle follows their region (Zenoh drops a "
+            "sample at the publisher when no subscriber matches), hence about half the uplink there.",
+            limit,
             table(head, rows),
             r.figure(plots.scale, d, name="scale"),
             *city_section(d),
@@ -380,8 +397,12 @@ def run_time(r: Report, step_names: list[str]) -> str:
     if "tables-train" not in steps and trained and None not in trained:
         # the recipe's training, as its checkpoints record it (dataset generation not included)
         steps["tables-train"] = {"seconds": sum(trained), "commit": tables["commit"], "date": tables["date"]}
+        steps["tables-train"]["note"] = "the checkpoints' own training times"
     total = sum(s["seconds"] for s in steps.values())
-    rows = [[name, f"{s['seconds'] / 60:.1f}", s["commit"], s["date"]] for name, s in steps.items()]
+    rows = [
+        [f"{name} ({s['note']})" if "note" in s else name, f"{s['seconds'] / 60:.1f}", s["commit"], s["date"]]
+        for name, s in steps.items()
+    ]
     untimed = [n for n in step_names if n not in steps]
     lines = [
         f"`make bench` runs {len(step_names)} steps and then writes this page. The steps timed so far "

@@ -104,7 +104,7 @@ def fake_results(folder: Path) -> None:
         "message_bytes": 38000,
         "rows": [scale_row(1, s, v) for s in (1, 4) for v in (1, 4, 16)],
         "mesh": {"regions": ["a", "b"], "rows": [scale_row(2, 4, 16)]},
-        "uplink_growth": {"1_rsus": 1.0},
+        "uplink_growth": {"1_rsus_1_to_16_vehicles": 1.0},
     }
     (folder / "scale.json").write_text(json.dumps(stamp("scale", scale)))
 
