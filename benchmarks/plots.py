@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")  # files only: no display on a benchmark machine
 import matplotlib.pyplot as plt  # noqa: E402
@@ -158,9 +159,13 @@ def attention(att: dict, path: Path) -> Path:
         q = [c["queries"] for c in mine]
         left.plot(q, [c["median_ms"] for c in mine], marker="o", label=kind)
         right.plot(q, [c["peak_mb"] for c in mine], marker="o", label=kind)
+    queries = sorted({c["queries"] for c in cells})
     for ax, label in ((left, "ms (forward + backward)"), (right, "peak MB")):
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(queries, [str(q) for q in queries])
+        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.minorticks_off()
         ax.set_xlabel("queries (instances x points)")
         ax.set_ylabel(label)
         ax.legend(fontsize=8)

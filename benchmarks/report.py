@@ -31,6 +31,14 @@ PAPER_TABLE3 = [("vanilla", "R18", 28.1, 11621, 15.3), ("decoupled", "R18", 38.9
 PAPER_TABLE4 = [("IPM", 17.2, 15.4, 35.7), ("LSS", 19.6, 12.8, 39.2), ("GKT", 20.8, 15.2, 36.8)]
 
 
+def rounded(ms: float | None) -> float | None:
+    return None if ms is None else round(ms, 1)
+
+
+def cores(ids: list[int]) -> str:
+    return ", ".join(str(i) for i in ids)
+
+
 def untrained(rows: list[dict]) -> list[str]:
     """A warning where no row has learned the map yet: its mAPs would rank noise."""
     best = max(x["mAP"] for x in rows)
@@ -153,8 +161,8 @@ def comm_section(r: Report) -> None:
                     x["fps_end_to_end"],
                     x["ratio"],
                     f"{x['latency_ms']['p50']:.0f} / {x['latency_ms']['p99']:.0f}",
-                    st.get("link", {}).get("p50"),
-                    st.get("wait", {}).get("p50"),
+                    rounded(st.get("link", {}).get("p50")),
+                    rounded(st.get("wait", {}).get("p50")),
                     round(x["bytes_per_message"] / 1e3, 1),
                     x["used"],
                     x["stale"],
@@ -192,8 +200,9 @@ def comm_section(r: Report) -> None:
         stage_names = sorted({k for x in d["rows"] for k in x["stages_ms"]})
         return [
             "A router, one RSU and one V&I vehicle, real processes over Zenoh on loopback; the RSU (with "
-            f"the router) pinned to core {d['pinning']['rsu_and_router']}, the vehicle to core "
-            f"{d['pinning']['vehicle']}, one torch thread each. A {d['frames']}-frame {d['drive_hz']} Hz "
+            f"the router) pinned to core {cores(d['pinning']['rsu_and_router'])}, the vehicle to core "
+            f"{cores(d['pinning']['vehicle'])}, one torch thread each. A {d['frames']}-frame "
+            f"{d['drive_hz']} Hz "
             f"pass through an unseen intersection replayed at {d['speed']}x (a frame every "
             f"{d['frame_interval_ms']} ms, so that one core keeps up with the camera); each radio link "
             "emulated per 1398-byte fragment. "
