@@ -308,3 +308,9 @@ def test_outputs_that_cannot_be_written_are_refused_first(
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--data", "d", "--out", "o", "--resume", "--overwrite"])
     assert "not allowed with argument --resume" in capsys.readouterr().err
+
+
+def test_report_of_a_missing_frames_file_names_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "vehicle" / "frames.jsonl"
+    line = one_error_line(capsys, ["report", str(missing), "--data", str(tmp_path)])
+    assert line == f"error: {missing}: file is missing"

@@ -12,7 +12,7 @@ import numpy as np
 
 from shared.data.loader import V2IDataset
 from shared.geometry import Pose
-from shared.io import write_json_atomic
+from shared.io import read_text, write_json_atomic
 from shared.map_elements import MapElement
 from shared.metrics.chamfer_ap import FrameVectors, evaluate
 from shared.metrics.report import build_report
@@ -75,7 +75,7 @@ class MapWriter:
 def read_frame_lines(path: Path) -> tuple[list[dict], int]:
     """The frames of a frames.jsonl, and how many lines at its end were cut short (0 or 1: a
     process killed while writing); ValueError naming the line for a bad line elsewhere."""
-    lines = path.read_text().splitlines()
+    lines = read_text(path, ValueError).splitlines()
     frames, cut = [], 0
     for number, text in enumerate(lines, 1):
         try:

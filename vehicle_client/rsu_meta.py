@@ -19,6 +19,7 @@ from collections import Counter
 
 import zenoh
 
+from shared.data.replay import now_us
 from shared.transport.bridge import LivelinessWatcher
 from shared.transport.keys import meta_key
 from shared.wire import GridSpec, MetaHeader, WireError, decode_message
@@ -62,7 +63,7 @@ class MetaBook:
             header: MetaHeader = msg.header  # type: ignore[assignment]
             if header.rsu_id != rsu_id or header.region != self.region:
                 raise WireError("bad_header", f"meta of {header.rsu_id} in {header.region} on {rsu_id}'s key")
-            why = self.acceptance.reason(msg, int(time.time() * 1e6))
+            why = self.acceptance.reason(msg, now_us())
             if why is not None:
                 raise WireError(why, f"meta of {rsu_id} not accepted: {why}")
         except WireError as exc:
