@@ -18,23 +18,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import tempfile
 from pathlib import Path
 
 from benchmarks.common import record
 from benchmarks.drive import make_pass
+from benchmarks.faults import free_port
 from shared.launch import RsuSpec, Scenario, VehicleSpec, launch
 from shared.transport.link import PROFILES
 
 GOAL = 0.95
 RSU_CORES, VEHICLE_CORES = [0], [1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def row(profile: str, mode: str, report: dict) -> dict:
