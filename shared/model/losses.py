@@ -142,9 +142,11 @@ class SetCriterion(nn.Module):
             "loss_dir": self.dir_weight * loss_dir,
         }
 
-    def forward(self, outputs: dict, targets: list[dict]) -> dict[str, Tensor]:
-        """Weighted losses of the last layer, of aux layer i (suffix ``_{i}``) and their sum ``loss``."""
-        num_gt = num_gt_instances(targets, outputs["pred_logits"].device)
+    def forward(self, outputs: dict, targets: list[dict], num_gt: float | None = None) -> dict[str, Tensor]:
+        """Weighted losses of the last layer, of aux layer i (suffix ``_{i}``) and their sum ``loss``;
+        num_gt: what the sums are divided by (None: ``num_gt_instances`` of ``targets``)."""
+        if num_gt is None:
+            num_gt = num_gt_instances(targets, outputs["pred_logits"].device)
         losses = self.layer_losses(outputs["pred_logits"], outputs["pred_points"], targets, num_gt)
         for i, aux in enumerate(outputs.get("aux_outputs", [])):
             aux_losses = self.layer_losses(aux["pred_logits"], aux["pred_points"], targets, num_gt)

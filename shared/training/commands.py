@@ -64,10 +64,11 @@ def run_folder_problem(out: Path, resume: bool, overwrite: bool) -> str | None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from shared.training.distributed import world_of_environment
     from shared.training.train import train  # torch-heavy; keep `v2i --help` fast
 
     overrides: dict = {"train": {}}
-    for key in ("mode", "epochs", "batch_size", "lr", "seed", "precision"):
+    for key in ("mode", "epochs", "batch_size", "micro_batch", "lr", "seed", "precision", "workers"):
         if getattr(args, key) is not None:
             overrides["train"][key] = getattr(args, key)
     try:  # the flags alone first, so that an error in one names the flag, not the preset or file
@@ -105,7 +106,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         )
     except (DatasetError, CheckpointError, ValueError, FileNotFoundError) as exc:
         return fail(str(exc))
-    print(f"wrote {path} (resumable state in {args.out / 'last.pt'})")
+    if world_of_environment().main:  # under torchrun: once, by the process that wrote it
+        print(f"wrote {path} (resumable state in {args.out / 'last.pt'})")
     return 0
 
 
@@ -246,7 +248,11 @@ def add_training_parsers(subparsers: argparse._SubParsersAction) -> None:
         "--mode", choices=["v", "vi", "vi-dropout"], help="vehicle-only, V&I, V&I with RSU drop/delay"
     )
     tr.add_argument("--epochs", type=int)
-    tr.add_argument("--batch-size", type=int)
+    tr.add_argument("--batch-size", type=int, help="the global batch: samples per step over all processes")
+    tr.add_argument(
+        "--micro-batch", type=int, help="samples per forward pass per process (gradients accumulate)"
+    )
+    tr.add_argument("--workers", type=int, help="data-loading processes per training process")
     tr.add_argument("--lr", type=float)
     tr.add_argument("--seed", type=int)
     tr.add_argument(

@@ -37,8 +37,22 @@ class LossConfig(Strict):
 class TrainConfig(Strict):
     mode: TrainMode = "vi-dropout"
     epochs: int = Field(24, ge=1)
-    batch_size: int = Field(4, ge=1)
-    lr: float = 2e-4
+    batch_size: int = Field(
+        4, ge=1, description="the global batch: samples per optimizer step, over every process"
+    )
+    micro_batch: int | None = Field(
+        None,
+        ge=1,
+        description="samples per forward pass on one process; smaller than its share of batch_size, "
+        "the gradients of several passes add up (None: the whole share at once)",
+    )
+    lr: float = Field(2e-4, gt=0, description="the learning rate at the global batch lr_batch")
+    lr_batch: int = Field(4, ge=1, description="the global batch that lr is set for")
+    lr_scaling: Literal["sqrt", "linear", "none"] = Field(
+        "sqrt",
+        description="how lr follows batch_size away from lr_batch: x sqrt(batch_size / lr_batch) "
+        "(Adam's square-root rule), x batch_size / lr_batch (linear, SGD's) or not at all",
+    )
     backbone_lr_mult: float = 0.1
     weight_decay: float = 1e-4
     milestones: tuple[float, float] = (0.7, 0.9)
@@ -52,7 +66,7 @@ class TrainConfig(Strict):
     )
     rsu_sparse_threshold: float = Field(0.5, gt=0, lt=1, description="confidence the sparsified cells pass")
     seed: int = 0
-    workers: int = 0
+    workers: int = Field(0, ge=0, description="data-loading processes per training process")
     precision: Precision = Field(
         "fp32",
         description="bf16: backbone, ground-detail CNN and BEV encoder under bf16 autocast (fast with "

@@ -36,11 +36,18 @@ def rsu_lines_loss(out: dict, targets: list[dict], pos_weight: float) -> Tensor:
     return F.binary_cross_entropy_with_logits(out["rsu_lines"], mask, pos_weight=weight)
 
 
-def total_loss(loss: LossConfig, criterion: SetCriterion, outputs: list[dict], targets: list[dict]) -> dict:
-    """Every decoder layer's set losses (``SetCriterion``) plus the auxiliary dense ones that
-    ``loss`` weighs above 0 and the outputs carry; ``loss`` is their sum."""
+def total_loss(
+    loss: LossConfig,
+    criterion: SetCriterion,
+    outputs: list[dict],
+    targets: list[dict],
+    num_gt: float | None = None,
+) -> dict:
+    """Every decoder layer's set losses (``SetCriterion``, divided by ``num_gt``: by default the
+    batch's GT count) plus the auxiliary dense ones that ``loss`` weighs above 0 and the outputs
+    carry; ``loss`` is their sum."""
     last = outputs[-1]
-    losses = criterion({**last, "aux_outputs": outputs[:-1]}, targets)
+    losses = criterion({**last, "aux_outputs": outputs[:-1]}, targets, num_gt)
     if loss.seg > 0:
         losses["loss_seg"] = loss.seg * bev_seg_loss(last["bev_seg"], targets, loss.seg_pos_weight)
         losses["loss"] = losses["loss"] + losses["loss_seg"]

@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from shared.data.loader import V2IDataset
@@ -123,3 +123,15 @@ def forward_batch(
         # from the message before the link, so that the cells a sparse link drops are taught too
         outputs[-1]["rsu_lines"] = model.rsu_lines(part)  # (Bp, K, Hr, Wr)
     return outputs
+
+
+class BatchForward(nn.Module):
+    """``forward_batch`` as a module's forward, so that DistributedDataParallel can wrap a whole
+    training forward (both halves, the link between them): batch -> per-layer outputs."""
+
+    def __init__(self, model: V2IHD, link: Callable[[Tensor], Tensor] | None = None) -> None:
+        super().__init__()
+        self.model, self.link = model, link
+
+    def forward(self, batch: dict) -> list[dict[str, Tensor]]:
+        return forward_batch(self.model, batch, self.link)

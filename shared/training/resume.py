@@ -6,6 +6,10 @@ from pathlib import Path
 
 from shared.training.config import RunConfig
 
+# settings a resumed run may change: they split the same global batches another way (micro-batch
+# sizes, loader processes), so the samples, the losses and the schedule stay those of the run
+SAME_RUN_ANY_WAY = ("micro_batch", "workers")
+
 
 def run_config_of(state: dict) -> dict:
     """A training checkpoint's run settings, as ``RunConfig.model_dump`` lays them out."""
@@ -15,7 +19,11 @@ def run_config_of(state: dict) -> dict:
 def resumed_total(state: dict, cfg: RunConfig, last: Path, total: int, max_steps: int | None) -> int:
     """The schedule length a resumed run continues: its own. ValueError (one line) when the
     settings given now differ from the run's, which would make it another run."""
-    run_cfg, now = run_config_of(state), cfg.model_dump(mode="json")
+    # through the config model: a run written before a setting existed has its default
+    run_cfg = RunConfig(**run_config_of(state)).model_dump(mode="json")
+    now = cfg.model_dump(mode="json")
+    for same in SAME_RUN_ANY_WAY:  # how the run is spread over processes and loaders, not what it is
+        run_cfg["train"].pop(same), now["train"].pop(same)
     if run_cfg != now:
         key, then_value, now_value = first_difference(run_cfg, now)
         raise ValueError(
