@@ -1,9 +1,10 @@
 """Tests for shared.data.dair_v2x on the hand-made fixture tests/fixtures/dair_v2x.
 
 The fixture (one intersection "yizhuang10", map maps/hdmap10.json, 64x48 images):
-- vehicle LiDAR (the ego frame) at world (100, 50 + 5 i, 2), heading +90 deg (ego x = world +y, ego y =
-  world -x), built as novatel_to_world (identity rotation, t = (100, 51 + 5 i, 1.5)) @ lidar_to_novatel
-  (Rz(+90), t = (0, -1, 0.5)); front camera level, 1 m ahead of the LiDAR and 0.5 m below it
+- vehicle LiDAR at world (100, 50 + 5 i, 2), heading +90 deg (ego x = world +y, ego y = world -x), built as
+  novatel_to_world (identity rotation, t = (100, 51 + 5 i, 1.5)) @ lidar_to_novatel (Rz(+90), t = (0, -1,
+  0.5)); the map is 2-D, so the ego frame is the LiDAR frame LIDAR_HEIGHT_M = 2 m lower, on the road
+  (world z = 0, which the reader keeps); front camera level, 1 m ahead of the LiDAR and 0.5 m below it
   (1.5 m above the ground), K = [[32, 0, 32], [0, 32, 24], [0, 0, 1]];
 - virtual LiDAR at world (110, 70, 6), heading -90 deg; roadside camera on it, pitched 45 deg down,
   K = [[40, 0, 32], [0, 40, 24], [0, 0, 1]]; pair 0 has system_error_offset (0.5, -0.25), pair 1 "";
@@ -86,12 +87,14 @@ def test_pairs_metadata_and_image_sizes(samples: list[Sample]) -> None:
 
 def test_ego_pose_is_world_from_lidar_through_the_novatel(samples: list[Sample]) -> None:
     for i, s in enumerate(samples):
-        np.testing.assert_allclose(s.ego_pose.translation, [100.0, 50.0 + 5 * i, 2.0], atol=1e-12)
+        # the LiDAR at world z = 2, moved down its 2 m to the road
+        np.testing.assert_allclose(s.ego_pose.translation, [100.0, 50.0 + 5 * i, 0.0], atol=1e-12)
         np.testing.assert_allclose(s.ego_pose.rotation @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
         np.testing.assert_allclose(s.ego_pose.rotation @ [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], atol=1e-12)
         assert s.ego_pose.yaw == pytest.approx(np.pi / 2)
-        # camera_from_ego is lidar_to_camera: the camera centre is 1 m ahead of the LiDAR, 0.5 m below
-        np.testing.assert_allclose(s.camera_from_ego.inverse().translation, [1.0, 0.0, -0.5], atol=1e-12)
+        # camera_from_ego is lidar_to_camera from 2 m lower: the camera centre is 1 m ahead of the LiDAR,
+        # 0.5 m below it, 1.5 m above the road
+        np.testing.assert_allclose(s.camera_from_ego.inverse().translation, [1.0, 0.0, 1.5], atol=1e-12)
 
 
 @pytest.mark.parametrize(("i", "x0"), [(0, 0.0), (1, 5.0)])
@@ -120,8 +123,8 @@ def test_gt_is_clipped_to_the_bev_range() -> None:
 
 
 def test_front_camera_projects_ground_points_where_the_calibration_says(samples: list[Sample]) -> None:
-    """Ego (10, 0, -2) is 9 m ahead of and 1.5 m below the camera: u = 32, v = 24 + 32 * 1.5 / 9;
-    ego (10, 2, -2) is 2 m left as well: u = 32 - 32 * 2 / 9."""
+    """Ego (10, 0, 0) is 9 m ahead of and 1.5 m below the camera: u = 32, v = 24 + 32 * 1.5 / 9;
+    ego (10, 2, 0) is 2 m left as well: u = 32 - 32 * 2 / 9."""
     for i, s in enumerate(samples):
         ground = np.array([[100.0, 60.0 + 5 * i, 0.0], [98.0, 60.0 + 5 * i, 0.0]])
         uv, visible = s.front.camera.project(ground)

@@ -1,10 +1,21 @@
 """Reader turning DAIR-V2X cooperative / V2X-Seq-SPD pairs into Samples, its converter, and ``import-dair``.
 
-The file schemas live in shared.data.dair_v2x_files. The ego frame is the vehicle LiDAR:
-ego_pose = world_from_lidar = world_from_novatel (novatel_to_world) @ novatel_from_lidar (lidar_to_novatel,
-under "transform"); camera_from_ego = camera_from_lidar (lidar_to_camera); roadside camera_from_world =
-camera_from_virtuallidar @ inverse(world_from_virtuallidar), whose translation gets (delta_x, delta_y, 0)
-added: the pair's system_error_offset, else the virtuallidar_to_world file's relative_error.
+The file schemas live in shared.data.dair_v2x_files. world_from_lidar = world_from_novatel (novatel_to_world)
+@ novatel_from_lidar (lidar_to_novatel, under "transform"); camera_from_lidar is lidar_to_camera; roadside
+camera_from_world = camera_from_virtuallidar @ inverse(world_from_virtuallidar), whose translation gets
+(delta_x, delta_y, 0) added: the pair's system_error_offset, else the virtuallidar_to_world file's
+relative_error.
+
+Ground: the network lifts BEV cells from z = 0 of the ego frame and of the RSU grid, where the dataset format
+puts the road (docs/DATASET.md). A DAIR LiDAR is about 2 m above the road and the DAIR world z is an altitude
+(about 18 m on the published intersections), so the reader moves both frames onto the road:
+- ego frame: the vehicle LiDAR frame moved down its own z axis (the vehicle stands on the road) to the road:
+  to the map's elevation under the LiDAR where the HD map gives z (exact, slopes included), else by
+  LIDAR_HEIGHT_M = 2.0 m. The calibration cannot say: lidar_to_novatel only ties the LiDAR to the GNSS unit,
+  whose height above the road no file gives; 2.0 m is where DAIR-V2X-V's own 3-D labels put the bottom of
+  nearby cars (z = -1.9 to -2.0 in the LiDAR frame). The published V2X-Seq maps are 2-D: the 2.0 m applies.
+- world frame: moved down by each intersection's road elevation (the median of its frames' ego origins), so
+  its road is at z = 0 and its RSU grid lies on it. x and y are DAIR's.
 GT: the intersection's HD map elements projected vertically onto the ego plane, clipped to the BEV.
 RSU grid: one per infrastructure side (rsu_id = intersection_loc), RSU_GRID (50 m each way, 0.5 m cells)
 on the ground under the corrected virtual LiDAR of the first pair using it, x along its heading.
@@ -18,6 +29,7 @@ import posixpath
 import re
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +61,58 @@ from shared.map_elements import MapElement, clip_elements
 
 RSU_GRID = BevGrid(front=50.0, rear=50.0, left=50.0, right=50.0, resolution=0.5)
 FRONT_CAMERA, ROADSIDE_CAMERA = "front", "roadside"
+LIDAR_HEIGHT_M = 2.0  # the vehicle LiDAR above the road where the map gives no z (see the module docstring)
+MAP_GROUND_RADIUS_M = 20.0  # a 3-D map line farther than this from the vehicle says nothing of its road
+LIDAR_HEIGHTS_M = (0.3, 5.0)  # a map road outside this below the LiDAR: map and poses disagree in z
+
+
+def map_ground_z(
+    elements: list[MapElement], xy: np.ndarray, radius: float = MAP_GROUND_RADIUS_M
+) -> float | None:
+    """The elevation of the map's 3-D lines at their point nearest (horizontally) to world ``xy``,
+    interpolated along the segment; None if no 3-D line passes within ``radius``."""
+    lines = [np.vstack([e.points, e.points[:1]]) if e.closed else e.points for e in elements]
+    segments = [np.stack([p[:-1], p[1:]], axis=1) for p in lines if p.shape[1] == 3 and len(p) > 1]
+    if not segments:
+        return None
+    a, b = np.moveaxis(np.concatenate(segments), 1, 0)  # (S, 3) each
+    ab = b[:, :2] - a[:, :2]
+    s = np.clip(((xy[:2] - a[:, :2]) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
+    nearest = a + s[:, None] * (b - a)
+    dist = np.linalg.norm(nearest[:, :2] - xy[:2], axis=1)
+    i = int(np.argmin(dist))
+    return float(nearest[i, 2]) if dist[i] <= radius else None
+
+
+def lidar_height(world_from_lidar: Pose, world_map: list[MapElement], where: str) -> float:
+    """How far the ego origin lies below the LiDAR along its z axis: down to the map's road (world z)
+    right under it where the map gives z, else LIDAR_HEIGHT_M. ``where`` names the map and frame."""
+    t = world_from_lidar.translation
+    road_z = map_ground_z(world_map, t)
+    if road_z is None:
+        return LIDAR_HEIGHT_M
+    height = float((t[2] - road_z) / world_from_lidar.rotation[2, 2])
+    low, high = LIDAR_HEIGHTS_M
+    if not low <= height <= high:
+        raise DatasetError(
+            f"{where}: the map's road (z = {road_z:.2f}) is {height:.2f} m below the LiDAR, not {low} to "
+            f"{high} m: the map and the poses disagree in z"
+        )
+    return height
+
+
+def lowered(sample: Sample, z: float) -> Sample:
+    """``sample`` in its world frame moved up by ``z`` (the intersection's road at world z = 0)."""
+    up = Pose(np.eye(3), [0.0, 0.0, z])
+    ego_pose = up.inverse() @ sample.ego_pose
+    # the front camera as the loader rebuilds it, so that a converted dataset reads back the same
+    front = replace(sample.front.camera, camera_from_world=sample.camera_from_ego @ ego_pose.inverse())
+    roadside = [
+        replace(r, view=replace(r.view, camera=replace(c, camera_from_world=c.camera_from_world @ up)))
+        for r in sample.roadside
+        for c in [r.view.camera]
+    ]
+    return replace(sample, ego_pose=ego_pose, front=replace(sample.front, camera=front), roadside=roadside)
 
 
 def world_to_ego_plane(points_xy: np.ndarray, world_from_ego: Pose) -> np.ndarray:
@@ -121,24 +185,31 @@ def _read(root: Path, bev: BevGrid, map_dir: Path | None, split: str) -> tuple[l
     vehicles = _Side(root, "vehicle-side", VehicleFrame)
     infras = _Side(root, "infrastructure-side", InfraFrame)
     world_maps: dict[str, list[MapElement]] = {}
+    map_paths: dict[str, Path] = {}
     grids: dict[str, RsuGrid] = {}
     samples: list[Sample] = []
     for i, pair in enumerate(pairs):
         veh: VehicleFrame = vehicles.lookup(pair, "vehicle", i, coop)
         inf: InfraFrame = infras.lookup(pair, "infrastructure", i, coop)
-        novatel_from_lidar = vehicles.calib(veh, "calib_lidar_to_novatel_path", LidarToNovatelCalib).transform
-        world_from_novatel = vehicles.calib(veh, "calib_novatel_to_world_path", RigidCalib).pose()
-        ego_pose = world_from_novatel @ novatel_from_lidar.pose()
-        front, camera_from_ego = vehicles.view(veh, FRONT_CAMERA, "calib_lidar_to_camera_path", ego_pose)
-        to_world = infras.calib(inf, "calib_virtuallidar_to_world_path", VirtualLidarToWorldCalib)
-        offset = pair.system_error_offset or to_world.relative_error or Offset()
-        world_from_vl = Pose(to_world.pose().rotation, to_world.pose().translation + offset.xyz())
-        roadside, _ = infras.view(inf, ROADSIDE_CAMERA, "calib_virtuallidar_to_camera_path", world_from_vl)
         loc = inf.intersection_loc or veh.intersection_loc
         if not loc:
             raise DatasetError(f"{infras.info}: frame '{inf.key}' field 'intersection_loc' is empty")
         if loc not in world_maps:
-            world_maps[loc] = hdmap_elements(read_model(find_hdmap(map_dir, loc), HdMapFile))
+            map_paths[loc] = find_hdmap(map_dir, loc)
+            world_maps[loc] = hdmap_elements(read_model(map_paths[loc], HdMapFile))
+        novatel_from_lidar = vehicles.calib(veh, "calib_lidar_to_novatel_path", LidarToNovatelCalib).transform
+        world_from_novatel = vehicles.calib(veh, "calib_novatel_to_world_path", RigidCalib).pose()
+        world_from_lidar = world_from_novatel @ novatel_from_lidar.pose()
+        front, camera_from_lidar = vehicles.view(
+            veh, FRONT_CAMERA, "calib_lidar_to_camera_path", world_from_lidar
+        )
+        where = f"{map_paths[loc]}: vehicle frame '{veh.key}'"
+        lidar_from_ego = Pose(np.eye(3), [0.0, 0.0, -lidar_height(world_from_lidar, world_maps[loc], where)])
+        ego_pose, camera_from_ego = world_from_lidar @ lidar_from_ego, camera_from_lidar @ lidar_from_ego
+        to_world = infras.calib(inf, "calib_virtuallidar_to_world_path", VirtualLidarToWorldCalib)
+        offset = pair.system_error_offset or to_world.relative_error or Offset()
+        world_from_vl = Pose(to_world.pose().rotation, to_world.pose().translation + offset.xyz())
+        roadside, _ = infras.view(inf, ROADSIDE_CAMERA, "calib_virtuallidar_to_camera_path", world_from_vl)
         t = world_from_vl.translation
         grid = grids.setdefault(loc, RsuGrid(loc, RSU_GRID, Pose.planar(t[0], t[1], world_from_vl.yaw)))
         ego_elements = [MapElement(e.cls, world_to_ego_plane(e.points, ego_pose)) for e in world_maps[loc]]
@@ -161,7 +232,11 @@ def _read(root: Path, bev: BevGrid, map_dir: Path | None, split: str) -> tuple[l
     tokens = [s.token for s in samples]
     if len(set(tokens)) != len(tokens):
         raise DatasetError(f"{coop}: frame pair '{max(tokens, key=tokens.count)}' is listed more than once")
-    return samples, world_maps
+    road = {
+        loc: float(np.median([s.ego_pose.translation[2] for s in samples if s.intersection == loc]))
+        for loc in world_maps
+    }
+    return [lowered(s, road[s.intersection]) for s in samples], world_maps
 
 
 def read_dair_v2x(

@@ -3,7 +3,8 @@
 Files: cooperative/data_info.json (pairs: vehicle_frame / infrastructure_frame, else the root-relative
 vehicle_image_path / infrastructure_image_path; system_error_offset); vehicle-side/, infrastructure-side/
 data_info.json (frames: image_path, image_timestamp, calib_*_path, relative to the side's folder); the calib
-files; maps/hdmap{N}.json (LANE / STOPLINE / CROSSWALK in world coordinates, points as "(x, y)" strings).
+files; maps/hdmap{N}.json (LANE / STOPLINE / CROSSWALK in world coordinates, points as "(x, y)" strings;
+"(x, y, z)" keeps the elevation, which the reader then takes as the road's).
 A DAIR ``x_to_y`` file holds p_y = R p_x + t, i.e. the pose y_from_x. A *_to_camera "rotation" need not be
 orthonormal (DAIR-V2X-I's are not): K [M | t] is RQ-decomposed into K' [R | t']. cam_D is ignored (pinhole).
 HD map -> world-frame elements: lane left/right_boundary (else its centerline; is_intersection lanes skipped)
@@ -146,20 +147,24 @@ class CooperativePair(Loose):
     system_error_offset: Offset | Literal[""] | None = None
 
 
-def _to_xy(points: Any) -> Any:
-    """HD map points: "(x, y)" strings as published; [x, y(, z)] lists are accepted too."""
+def _to_points(points: Any) -> Any:
+    """HD map points: "(x, y)" strings as published, "(x, y, z)" or [x, y(, z)] lists; a line keeps z
+    only where all its points have it (a z on some points alone says nothing about the others)."""
     if not isinstance(points, list):
         return points
     out = []
     for p in points:
         nums = _NUMBER.findall(p) if isinstance(p, str) else None
         if nums is not None and len(nums) < 2:
-            raise ValueError(f"point {p!r} is not '(x, y)'")
-        out.append([float(n) for n in nums[:2]] if nums is not None else p[:2] if isinstance(p, list) else p)
-    return out
+            raise ValueError(f"point {p!r} is not '(x, y)' or '(x, y, z)'")
+        out.append([float(n) for n in nums[:3]] if nums is not None else p[:3] if isinstance(p, list) else p)
+    sizes = {len(p) for p in out if isinstance(p, list)}
+    return [p[:2] if isinstance(p, list) else p for p in out] if len(sizes) > 1 else out
 
 
-Polyline = Annotated[list[Annotated[list[Num], Field(min_length=2, max_length=2)]], BeforeValidator(_to_xy)]
+Polyline = Annotated[
+    list[Annotated[list[Num], Field(min_length=2, max_length=3)]], BeforeValidator(_to_points)
+]
 
 
 class HdLane(Loose):
@@ -181,7 +186,8 @@ class HdMapFile(Loose):
 
 
 def hdmap_elements(hdmap: HdMapFile) -> list[MapElement]:
-    """World-frame map elements (x, y), in file order: dividers, stop lines, crossings."""
+    """World-frame map elements (x, y), or (x, y, z) where the map gives z, in file order: dividers,
+    stop lines, crossings."""
     out: list[MapElement] = []
     for lane in hdmap.LANE.values():
         if str(lane.is_intersection).lower() not in ("true", "1"):
