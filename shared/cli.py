@@ -10,6 +10,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from shared.data.commands import add_dataset_parser
+from shared.export.commands import add_export_parser
 from shared.io import validation_message
 from shared.metrics.score import add_score_parser
 from shared.pipeline.config import PROFILE_NAMES
@@ -58,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_training_parsers(sub)
     add_service_parsers(sub)
     add_keys_parser(sub)
+    add_export_parser(sub)
     launch = sub.add_parser("launch", help="run a scenario: router, RSUs and vehicles as separate processes")
     launch.add_argument("scenario", type=Path, help="deploy/scenarios/NAME.yaml")
     launch.add_argument("--out", type=Path, help="default runs/launch/<name>")

@@ -45,6 +45,9 @@ class NodeSpec(Strict):
     cpus: list[int] | None = Field(
         None, min_length=1, description="the CPU cores the process is pinned to (None: any)"
     )
+    onnx: Path | None = Field(
+        None, description="run this export folder (v2i export) on onnxruntime instead of PyTorch"
+    )
 
     def compute_options(self) -> list[object]:
         """The ``v2i rsu`` / ``v2i vehicle`` options for what this entry sets."""
@@ -53,6 +56,8 @@ class NodeSpec(Strict):
             out += ["--threads", self.threads]
         if self.precision is not None:
             out += ["--precision", self.precision]
+        if self.onnx is not None:
+            out += ["--runtime", "onnx", "--onnx", self.onnx]
         return out
 
 

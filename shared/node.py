@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.checkpoint import Checkpoint, load_pipeline
 from shared.data.loader import V2IDataset
@@ -49,6 +49,18 @@ class NodeConfig(BaseModel):
     profile: Profile = Field(
         "default", description="the stages after the network (a vehicle's; the RSU runs the network only)"
     )
+    runtime: Literal["torch", "onnx"] = Field(
+        "torch", description="onnx: the network and the fitted heads on onnxruntime, from --onnx"
+    )
+    onnx: Path | None = Field(None, description="the checkpoint's export folder (v2i export CKPT --out DIR)")
+
+    @model_validator(mode="after")
+    def _onnx_needs_its_export(self) -> NodeConfig:
+        if self.runtime == "onnx" and self.onnx is None:
+            raise ValueError(
+                f"runtime onnx runs an export folder: give onnx (v2i export {self.checkpoint} --out DIR)"
+            )
+        return self
 
 
 def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], MapPipeline, Checkpoint]:
@@ -59,4 +71,8 @@ def load_node(cfg: NodeConfig) -> tuple[V2IDataset, str, list[Sample], MapPipeli
     ds = V2IDataset(cfg.data, split=cfg.split)
     sequence = cfg.sequence or default_sequence(ds)
     pipeline, ckpt = load_pipeline(cfg.checkpoint, cfg.profile, precision=cfg.precision)
+    if cfg.runtime == "onnx":
+        from shared.export.onnx_runtime import onnx_pipeline  # onnxruntime only where asked for
+
+        pipeline = onnx_pipeline(pipeline, cfg.onnx, cfg.checkpoint, cfg.threads)
     return ds, sequence, sequence_samples(ds, sequence), pipeline, ckpt

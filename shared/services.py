@@ -156,6 +156,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--precision", choices=PRECISION_NAMES, help="bf16: convolutions under bf16 autocast")
+    p.add_argument(
+        "--runtime", choices=["torch", "onnx"], help="onnx: the --onnx export on onnxruntime (default torch)"
+    )
+    p.add_argument("--onnx", type=Path, help="the checkpoint's export folder (v2i export CKPT --out DIR)")
 
 
 def add_service_parsers(sub: argparse._SubParsersAction) -> None:

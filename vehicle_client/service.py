@@ -248,6 +248,7 @@ class Vehicle:
         report["frame_errors"] = self.frame_errors  # skipped frames; their GT counts as missed
         # how the map was made: the profile's stages and their settings
         report["profile"] = self.cfg.profile
+        report["runtime"] = self.cfg.runtime  # torch, or the --onnx export on onnxruntime
         report["pipeline"] = self.pipeline.cfg.model_dump(mode="json")
         if hold is not None:
             report["link_emulation"].update(hold.counts())

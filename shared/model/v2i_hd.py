@@ -61,6 +61,9 @@ class V2IHD(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.dense_dtype: torch.dtype | None = None  # set_precision
+        # for an exported graph (shared/onnx): no shape that depends on the data (every camera
+        # slot through the backbone, the whole RSU grid decompressed), the same outputs
+        self.static_shapes = False
         c = cfg.backbone.channels
         self.backbone = Backbone(
             cfg.backbone.name, c, cfg.backbone.pretrained, cfg.backbone.stages
@@ -133,7 +136,7 @@ class V2IHD(nn.Module):
         blank images out of the backbone's batch statistics in training.
         """
         mask = cam_mask.to(device=images.device, dtype=torch.bool)
-        if bool(mask.all()) or not bool(mask.any()):
+        if self.static_shapes or bool(mask.all()) or not bool(mask.any()):
             return self.dense(self.backbone, images.flatten(0, 1)).unflatten(0, images.shape[:2])
         real = self.dense(self.backbone, images[mask])  # (M, C, H/s, W/s), M real cameras
         out = real.new_zeros((*images.shape[:2], *real.shape[1:]))
@@ -200,8 +203,11 @@ class V2IHD(nn.Module):
             features, confidence = rsu_message[:, :-1], rsu_message[:, -1:]
             # only the RSU cells the ego grid reads are decompressed: the rest of the grid would
             # be computed and never looked at
-            rows, cols = window = self.warp.window(grid_from_ego, DECOMPRESSOR_REACH)
-            decoded = self.decompress(features[..., rows, cols], rsu_present)
+            if self.static_shapes:
+                window, decoded = None, self.decompressor(features)
+            else:
+                rows, cols = window = self.warp.window(grid_from_ego, DECOMPRESSOR_REACH)
+                decoded = self.decompress(features[..., rows, cols], rsu_present)
             warped, valid = self.warp(decoded, grid_from_ego, window)
             conf, _ = self.warp(confidence, grid_from_ego)
             if rsu_present is not None:
