@@ -1,6 +1,6 @@
 """The report's sections on the running system's parts: the signed message path, hostile input,
-attacks and faults, the ground tile, what the cameras see, the generator and the system on
-shared cores (benchmarks/report.py places them)."""
+attacks and faults, the ground tile, what the cameras see, the generator, the training
+dataloader and the system on shared cores (benchmarks/report.py places them)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,96 @@ ATTACKS = [  # (what the attacker sent, as trust.json names it, what the vehicle
 
 def yes(flag: bool) -> str:
     return "yes" if flag else "NO"
+
+
+def share(ms: dict, *stages: str) -> int:
+    """The stages' percentage of a sample's total."""
+    return round(100 * sum(ms[k] for k in stages) / ms["total"])
+
+
+def loader_demand(d: dict) -> str:
+    """What the GPU consumes (measured or assumed, and where from) and which workers keep up."""
+    gpu = d["gpu"][d["gpu"]["used"]]
+    demand = gpu["samples_per_s"]
+    if d["gpu"]["used"] == "assumed":
+        line = (
+            f"GPU demand {demand} samples/s, a step of {gpu['step_s']} s ({gpu['source']}); "
+            "`python -m benchmarks.bench_loader --device cuda` measures it where a GPU is lent."
+        )
+    else:
+        line = (
+            f"GPU demand {demand} samples/s: {gpu['device']}, a step of {gpu['step_s']} s ({gpu['source']})."
+        )
+    fed = d["fed"]["fed_by_workers"]
+    if fed:
+        line += f" Kept fed with {', '.join(map(str, fed))} worker(s)."
+    else:
+        best = max(d["rows"], key=lambda x: x["samples_per_s"])
+        line += (
+            f" No worker count keeps it fed here: the best, {best['samples_per_s']} samples/s with "
+            f"{best['workers']} worker(s), is {100 * best['samples_per_s'] / demand:.0f}% of the demand."
+        )
+    line += (
+        f" At 0 workers' {d['stages']['ms_per_sample']['total']} ms of a core a sample, that demand takes "
+        f"about {d['fed']['cores_needed']} cores of loading alone."
+    )
+    over = [str(x["workers"]) for x in d["rows"] if x["workers"] > d["cores"]]
+    if over:
+        line += f" {', '.join(over)} workers oversubscribe the {d['cores']} cores."
+    load = d["load_average"]
+    return line + f" 1-minute load average {load['before']} before the run, {load['after']} after."
+
+
+def loader(d: dict) -> list[str]:
+    """bench_loader: samples/s per worker count, against the GPU's demand, and where the time goes."""
+    demand = d["gpu"][d["gpu"]["used"]]["samples_per_s"]
+    rows = [
+        [
+            x["workers"],
+            x["samples_per_s"],
+            x["epoch_samples_per_s"],
+            x["first_batch_s"],
+            yes(x["samples_per_s"] >= demand),
+        ]
+        for x in d["rows"]
+    ]
+    ms, stages = d["stages"]["ms_per_sample"], d["stages"]
+    h, w = d["front_image"]
+    return [
+        f"`v2i train`'s data path for {d['preset']} ({w} x {h} front and RSU images, {d['mode']} with "
+        f"augmentation, batch {d['batch_size']}; {d['loader']}) on {d['data']['train_samples']} train "
+        f"samples, {d['passes']} epochs a row. samples/s: after each epoch's first round of batches "
+        "(one per worker); epoch samples/s: with the workers' start-up, which train.py pays every epoch.",
+        table(["workers", "samples/s", "epoch samples/s", "first batch s", "keeps the GPU fed"], rows),
+        loader_demand(d),
+        f"Where the time goes with 0 workers, ms a sample ({stages['images_per_sample']} images, "
+        f"{stages['batch_mb']} MB a batch): reading the sample {ms['read_sample']}, JPEG decoding "
+        f"{ms['decode_jpeg']}, RSU targets {ms['rsu_targets']}, encoding {ms['encode']} (images to "
+        f"normalised float tensors {ms['to_tensor']}, GT targets {ms['gt_targets']}, the zero-padded RSU "
+        f"slots and the rest {ms['encode_rest']}), collate {ms['collate']}; {ms['total']} in all. "
+        f"{share(ms, 'decode_jpeg')}% is decoding; {share(ms, 'to_tensor', 'encode_rest', 'collate')}% "
+        "is making, padding and copying float32 tensors at full size.",
+    ]
+
+
+def onnx(d: dict) -> list[str]:
+    """bench_onnx: each half on onnxruntime against PyTorch, side by side."""
+    rows = [
+        [stage, x["torch_ms"], x["onnxruntime_ms"], f"{x['speedup']:.2f}x"]
+        for stage, x in d["stages"].items()
+    ]
+    goal = d["goal"]
+    verdict = "met" if goal["met"] else "not met"
+    return [
+        f"`v2i export {d['checkpoint']}` ({d['export_s']} s), then each stage of {d['frames']} val frames "
+        f"on both runtimes in turn, batch 1, {d['threads']} threads each (median ms):",
+        table(["stage", "PyTorch ms", "onnxruntime ms", "speedup"], rows),
+        f"Goal: the vehicle half at least {goal['vehicle_speedup']}x faster on onnxruntime: **{verdict}**. "
+        "PyTorch already runs every convolution channels-last through oneDNN, and decompresses only the "
+        "window of the RSU grid the ego grid reads (the graph decompresses all of it); onnxruntime's gain "
+        "is the rest of the graph's overhead. vehicle_frame adds the default profile's stages: the heads' "
+        "cores on onnxruntime, their sampling and placement in PyTorch either way.",
+    ]
 
 
 def trust_sections(r: Report) -> None:
@@ -201,3 +291,5 @@ def part_sections(r: Report) -> None:
     r.section("The ground tile", "tile", "python -m benchmarks.bench_tile", tile)
     r.section("What the cameras see", "coverage", "python -m benchmarks.bench_coverage", coverage)
     r.section("The synthetic generator", "generator_tiny", "python -m benchmarks.bench_generator", generator)
+    r.section("The training dataloader", "loader", "python -m benchmarks.bench_loader", loader)
+    r.section("ONNX export on onnxruntime", "onnx", "python -m benchmarks.bench_onnx", onnx)

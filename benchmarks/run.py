@@ -35,6 +35,8 @@ STEPS: list[tuple[str, list[str]]] = [
     ("fps", ["benchmarks.bench_fps", "--device", "cpu", "--precisions", "fp32", "bf16"]),
     ("fusion-cost", ["benchmarks.bench_fusion_cost"]),
     ("generator", ["benchmarks.bench_generator"]),
+    ("loader", ["benchmarks.bench_loader"]),
+    ("onnx", ["benchmarks.bench_onnx"]),
     ("signing", ["benchmarks.bench_signing"]),
     ("fuzz", ["benchmarks.bench_fuzz"]),
     ("trust", ["benchmarks.bench_trust"]),

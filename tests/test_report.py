@@ -107,6 +107,56 @@ def fake_results(folder: Path) -> None:
         "uplink_growth": {"1_rsus_1_to_16_vehicles": 1.0},
     }
     (folder / "scale.json").write_text(json.dumps(stamp("scale", scale)))
+    (folder / "loader.json").write_text(json.dumps(stamp("loader", loader_result())))
+    (folder / "onnx.json").write_text(json.dumps(stamp("onnx", onnx_result())))
+
+
+def onnx_result() -> dict:
+    """bench_onnx's file: the vehicle half short of its goal."""
+    stages = {
+        name: {"torch_ms": t, "onnxruntime_ms": o, "speedup": round(t / o, 3)}
+        for name, t, o in (("rsu", 50.0, 45.0), ("vehicle", 60.0, 50.0), ("vehicle_frame", 53.0, 51.0))
+    }
+    return {
+        "checkpoint": "checkpoints/tiny-vi.pt",
+        "threads": 2,
+        "frames": 20,
+        "repeats": 3,
+        "export_s": 40.0,
+        "stages": stages,
+        "goal": {"vehicle_speedup": 1.3, "met": False},
+    }
+
+
+def loader_result(measured: dict | None = None) -> dict:
+    """bench_loader's file: two worker counts, one of them fast enough for the assumed GPU."""
+    assumed = {"samples_per_s": 18.8, "step_s": 0.213, "rtx3090_samples_per_s": 6.3, "source": "assumed: X"}
+    rows = [
+        {"workers": w, "samples_per_s": r, "epoch_samples_per_s": r - 1, "first_batch_s": 2.0}
+        for w, r in ((0, 2.5), (4, 20.5))
+    ]
+    ms = dict.fromkeys(("read_sample", "decode_jpeg", "rsu_targets", "encode", "to_tensor"), 10.0)
+    ms.update(gt_targets=2.0, encode_rest=3.0, collate=40.0, total=111.0)
+    demand = (measured or assumed)["samples_per_s"]
+    return {
+        "preset": "paper-r18",
+        "front_image": [1080, 1920],
+        "rsu_image": [1080, 1920],
+        "data": {"path": "data/paper-loader", "train_samples": 64},
+        "batch_size": 4,
+        "mode": "vi-dropout",
+        "passes": 3,
+        "loader": "train.py's",
+        "rows": rows,
+        "stages": {"ms_per_sample": ms, "samples": 64, "images_per_sample": 3.5, "batch_mb": 497.7},
+        "gpu": {"assumed": assumed, "measured": measured, "used": "measured" if measured else "assumed"},
+        "fed": {
+            "fed_by_workers": [r["workers"] for r in rows if r["samples_per_s"] >= demand],
+            "cores_needed": round(demand * 0.111, 1),
+        },
+        "cores": 2,
+        "load_average": {"before": 1.5, "after": 2.5},
+    }
 
 
 def test_every_section_and_plot_is_written(tmp_path: Path) -> None:
@@ -121,6 +171,8 @@ def test_every_section_and_plot_is_written(tmp_path: Path) -> None:
         "Bandwidth against accuracy",
         "Scale on one machine",
         "Across a city",
+        "The training dataloader",
+        "ONNX export on onnxruntime",
         "GPU",
     ):
         assert f"# {title}" in text, title
@@ -128,6 +180,7 @@ def test_every_section_and_plot_is_written(tmp_path: Path) -> None:
     # the paper's figures beside ours, and the goal judged from the rows
     assert "38.9" in text and "11621 MB" in text and "**3.0**" in text.replace("**4.0**", "")
     assert "NOT met (lowest 0.9 on lte)" in text
+    assert "| vehicle | 60.0 | 50.0 | 1.20x |" in text and "faster on onnxruntime: **not met**" in text
     assert "commit abc1234" in text and "Test CPU" in text
     images = re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)
     assert len(images) >= 7
@@ -144,3 +197,21 @@ def test_a_missing_result_names_its_command(tmp_path: Path) -> None:
         in text
     )
     assert "no GPU has been lent" in text
+
+
+def test_the_loader_section_judges_each_worker_count_against_the_gpu(tmp_path: Path) -> None:
+    (tmp_path / "results").mkdir()
+    path = tmp_path / "results" / "loader.json"
+    path.write_text(json.dumps(stamp("loader", loader_result())))
+    text = write(tmp_path / "results", tmp_path / "BENCHMARKS.md", ["loader"]).read_text()
+    assert "`python -m benchmarks.bench_loader` · commit abc1234" in text
+    assert "| 0 | 2.5 | 1.5 | 2.0 | NO |" in text and "| 4 | 20.5 | 19.5 | 2.0 | yes |" in text
+    assert "GPU demand 18.8 samples/s" in text and "--device cuda` measures it" in text
+    assert "Kept fed with 4 worker(s)" in text and "4 workers oversubscribe the 2 cores" in text
+    assert "collate 40.0; 111.0 in all. 9% is decoding; 48% is making" in text
+    assert "takes about 2.1 cores of loading alone" in text and "load average 1.5 before" in text
+    measured = {"samples_per_s": 40.0, "step_s": 0.1, "device": "NVIDIA H100", "source": "measured: 20 steps"}
+    path.write_text(json.dumps(stamp("loader", loader_result(measured))))
+    text = write(tmp_path / "results", tmp_path / "BENCHMARKS.md", ["loader"]).read_text()
+    assert "GPU demand 40.0 samples/s: NVIDIA H100" in text and "| 4 | 20.5 | 19.5 | 2.0 | NO |" in text
+    assert "No worker count keeps it fed here: the best, 20.5 samples/s with 4 worker(s), is 51%" in text
