@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from shared.training.recipe import Recipe, load_recipe, plan, result_of
+from shared.training.distributed import scaled_lr
+from shared.training.recipe import Recipe, load_recipe, plan, result_of, stage_config
 
 
 def test_paper_tables_rows_train_to_one_budget_and_fit_nothing(tmp_path: Path) -> None:
@@ -32,3 +33,14 @@ def test_a_fitted_network_still_needs_somewhere_to_end() -> None:
         Recipe(
             datasets={"d": {"seed": 0}}, configs={"c": {}}, networks={"n": {"mode": "v", "stages": [stage]}}
         )
+
+
+def test_the_paper_r18_recipe_trains_the_paper_network_at_the_paper_schedule(tmp_path: Path) -> None:
+    recipe = load_recipe(Path("recipes/paper-r18.yaml"))
+    names = [s.name for s in plan(recipe, tmp_path)]
+    assert names[0].startswith("generate paper (seed 0")
+    assert names[1] == "train vi-r18 stage 1 (39990 steps)"  # 10669 samples // 8 x 30 epochs
+    net = recipe.networks["vi-r18"]
+    cfg = stage_config(recipe, net, net.stages[0], bf16=True)
+    assert cfg.network.image_size == (1080, 1920) and cfg.network.backbone.channels == 256
+    assert cfg.train.precision == "bf16" and scaled_lr(cfg.train) == pytest.approx(2e-4 * 8**0.5)
