@@ -75,11 +75,11 @@ def ensure_dataset(folder: Path, config: GeneratorConfig) -> Path:
 
 
 def train_dataset(folder: Path, run: RunConfig) -> MapDataset:
-    """The train split as `v2i train` reads it: vi-dropout with augmentation and its link draws."""
+    """The train split as `v2i train` reads it: vi-dropout with augmentation and its link draws,
+    uint8 images (normalized on the device)."""
     t = run.train
-    return MapDataset(
-        V2IDataset(folder, split="train"), run.network, t.mode, augment=True, seed=t.seed, link=t
-    )
+    split = V2IDataset(folder, split="train")
+    return MapDataset(split, run.network, t.mode, augment=True, seed=t.seed, link=t, raw_images=True)
 
 
 def epoch_batches(n: int, run: RunConfig, epoch: int) -> list[list[int]]:
@@ -145,11 +145,13 @@ def sample_stages(dataset: MapDataset, i: int) -> tuple[Encoded, list[float], in
     t2 = time.perf_counter()
     relevance, lines = dataset.rsu_targets(sample) if views and sample.rsu_grids else (None, None)
     t3 = time.perf_counter()
-    item = encode(sample, front, rsu, cfg, rsu_views=views, rsu_relevance=relevance, rsu_lines=lines)
+    item = encode(
+        sample, front, rsu, cfg, rsu_views=views, rsu_relevance=relevance, rsu_lines=lines, raw=True
+    )
     t4 = time.perf_counter()
-    image_tensor(front, cfg.image_size)
+    image_tensor(front, cfg.image_size, raw=True)
     for image in rsu:
-        image_tensor(image, cfg.rsu_input_size)
+        image_tensor(image, cfg.rsu_input_size, raw=True)
     t5 = time.perf_counter()
     targets_of(sample.gt, cfg.ego_bev.to_grid(), cfg.decoder.points)
     t6 = time.perf_counter()

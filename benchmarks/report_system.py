@@ -84,10 +84,10 @@ def loader(d: dict) -> list[str]:
         f"Where the time goes with 0 workers, ms a sample ({stages['images_per_sample']} images, "
         f"{stages['batch_mb']} MB a batch): reading the sample {ms['read_sample']}, JPEG decoding "
         f"{ms['decode_jpeg']}, RSU targets {ms['rsu_targets']}, encoding {ms['encode']} (images to "
-        f"normalised float tensors {ms['to_tensor']}, GT targets {ms['gt_targets']}, the zero-padded RSU "
+        f"uint8 RGB tensors {ms['to_tensor']}, GT targets {ms['gt_targets']}, the zero-padded RSU "
         f"slots and the rest {ms['encode_rest']}), collate {ms['collate']}; {ms['total']} in all. "
         f"{share(ms, 'decode_jpeg')}% is decoding; {share(ms, 'to_tensor', 'encode_rest', 'collate')}% "
-        "is making, padding and copying float32 tensors at full size.",
+        "is making, padding and copying the image tensors at full size (uint8; the GPU normalizes them).",
     ]
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from pydantic import ValidationError
 
 from shared.cli import main
@@ -152,3 +153,26 @@ def test_elements_and_poses_are_checked_as_they_are_read() -> None:
         PoseModel(rotation=skewed, translation=[0.0, 0.0, 0.0])
     with pytest.raises(ValidationError, match="finite number"):
         PoseModel(rotation=np.eye(3).tolist(), translation=[float("inf"), 0.0, 0.0])
+
+
+def test_raw_images_normalize_on_the_device_to_exactly_what_the_loader_made(small_dataset: Path) -> None:
+    """Training's loader carries uint8 images; to_device makes the same floats of them, and the
+    RSU's padding slots stay zero."""
+    from shared.model.config import NetworkConfig
+    from shared.model.inputs import collate, encode
+    from shared.training.data import to_device
+
+    ds, cfg = V2IDataset(small_dataset), NetworkConfig()
+    items = {raw: [] for raw in (False, True)}
+    for i in range(3):
+        s = ds[i]
+        images = [ds.load_image(r.view) for r in s.roadside]
+        for raw in items:
+            items[raw].append(encode(s, ds.load_image(s.front), images, cfg, raw=raw))
+    floats, raws = collate(items[False]), collate(items[True])
+    assert raws["front"].dtype == torch.uint8 and raws["rsu_images"].nbytes * 4 == floats["rsu_images"].nbytes
+    moved = to_device(raws, torch.device("cpu"))
+    assert torch.equal(moved["front"], floats["front"]) and torch.equal(
+        moved["rsu_images"], floats["rsu_images"]
+    )
+    assert not bool(raws["rsu_mask"].all())  # padding slots were there to stay zero

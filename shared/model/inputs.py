@@ -23,11 +23,22 @@ MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255
 STD = np.array([0.229, 0.224, 0.225], np.float32) * 255
 
 
-def image_tensor(image_bgr: np.ndarray, size_hw: tuple[int, int]) -> Tensor:
-    """(H0, W0, 3) uint8 BGR -> (3, H, W) float normalized RGB."""
+def image_tensor(image_bgr: np.ndarray, size_hw: tuple[int, int], raw: bool = False) -> Tensor:
+    """(H0, W0, 3) uint8 BGR -> (3, H, W) float normalized RGB; raw: (3, H, W) uint8 RGB, which
+    ``normalized`` turns into the same floats later (on the GPU, a quarter of the bytes moved)."""
     h, w = size_hw
     rgb = cv2.cvtColor(cv2.resize(image_bgr, (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+    if raw:
+        return torch.from_numpy(rgb.transpose(2, 0, 1).copy())
     return torch.from_numpy(((rgb.astype(np.float32) - MEAN) / STD).transpose(2, 0, 1).copy())
+
+
+def normalized(images: Tensor) -> Tensor:
+    """Raw images (..., 3, H, W) uint8 -> what ``image_tensor`` makes of them: the same float32
+    operations, on whatever device they are."""
+    mean = torch.from_numpy(MEAN).to(images.device)[:, None, None]
+    std = torch.from_numpy(STD).to(images.device)[:, None, None]
+    return (images.float() - mean) / std
 
 
 def scaled_intrinsics(view: CameraView, size_hw: tuple[int, int]) -> np.ndarray:
@@ -131,25 +142,32 @@ class Encoded:
     token: str
 
 
-def front_inputs(sample: Sample, image: np.ndarray, cfg: NetworkConfig) -> dict[str, Tensor]:
-    """The vehicle's own camera: front (3, H, W), front_intrinsics (3, 3), cam_from_ego (4, 4)."""
+def front_inputs(
+    sample: Sample, image: np.ndarray, cfg: NetworkConfig, raw: bool = False
+) -> dict[str, Tensor]:
+    """The vehicle's own camera: front (3, H, W), front_intrinsics (3, 3), cam_from_ego (4, 4);
+    raw: the image as uint8 (``image_tensor``)."""
     return {
-        "front": image_tensor(image, cfg.image_size),
+        "front": image_tensor(image, cfg.image_size, raw),
         "front_intrinsics": torch.from_numpy(scaled_intrinsics(sample.front, cfg.image_size)).float(),
         "cam_from_ego": torch.from_numpy(sample.camera_from_ego.as_matrix()).float(),
     }
 
 
 def rsu_inputs(
-    views: list[CameraView], images: list[np.ndarray], world_from_grid: Pose | None, cfg: NetworkConfig
+    views: list[CameraView],
+    images: list[np.ndarray],
+    world_from_grid: Pose | None,
+    cfg: NetworkConfig,
+    raw: bool = False,
 ) -> dict[str, Tensor]:
     """Roadside cameras, padded to max_rsu_cameras: rsu_images (Nr, 3, Hi, Wi) with (Hi, Wi) =
-    cfg.rsu_input_size, rsu_intrinsics (Nr, 3, 3),
+    cfg.rsu_input_size (raw: uint8, ``image_tensor``), rsu_intrinsics (Nr, 3, 3),
     rsu_cam_from_grid (Nr, 4, 4), rsu_mask (Nr,) bool."""
     n_max, size = cfg.max_rsu_cameras, cfg.rsu_input_size
     h, w = size
     out = {
-        "rsu_images": torch.zeros(n_max, 3, h, w),
+        "rsu_images": torch.zeros(n_max, 3, h, w, dtype=torch.uint8 if raw else torch.float32),
         "rsu_intrinsics": torch.eye(3).repeat(n_max, 1, 1),
         "rsu_cam_from_grid": torch.eye(4).repeat(n_max, 1, 1),
         "rsu_mask": torch.zeros(n_max, dtype=torch.bool),
@@ -157,7 +175,7 @@ def rsu_inputs(
     if world_from_grid is None:
         return out
     for i, (view, image) in enumerate(list(zip(views, images, strict=True))[:n_max]):
-        out["rsu_images"][i] = image_tensor(image, size)
+        out["rsu_images"][i] = image_tensor(image, size, raw)
         out["rsu_intrinsics"][i] = torch.from_numpy(scaled_intrinsics(view, size)).float()
         cam_from_grid = view.camera.camera_from_world @ world_from_grid
         out["rsu_cam_from_grid"][i] = torch.from_numpy(cam_from_grid.as_matrix()).float()
@@ -173,15 +191,17 @@ def encode(
     rsu_views: list[CameraView] | None = None,
     rsu_relevance: np.ndarray | None = None,
     rsu_lines: np.ndarray | None = None,
+    raw: bool = False,
 ) -> Encoded:
     """rsu_views: the roadside views to use (default: the sample's own; a delayed run passes older ones).
+    raw: the images as uint8, for ``normalized`` on the device (training's loader).
     rsu_relevance: the RSU grid's relevance_mask (Hr, Wr), the target of the RSU confidence
     (target["rsu_relevance"]; zeros without it). rsu_lines: its rsu_line_masks (K, Hr, Wr), the
     target of the RSU line head (target["rsu_lines"], only when given: a network without the head
     carries no such target)."""
     views = [r.view for r in sample.roadside] if rsu_views is None else rsu_views
     world_from_grid = sample.rsu_grids[0].world_from_grid if sample.rsu_grids else None
-    rsu = rsu_inputs(views, rsu_images, world_from_grid, cfg)
+    rsu = rsu_inputs(views, rsu_images, world_from_grid, cfg, raw)
     target = targets_of(sample.gt, cfg.ego_bev.to_grid(), cfg.decoder.points)
     if rsu_relevance is None:
         rsu_relevance = np.zeros(cfg.rsu_bev.to_grid().shape, np.float32)
@@ -192,7 +212,7 @@ def encode(
         (world_from_grid.inverse() @ sample.ego_pose).as_matrix() if world_from_grid else np.eye(4)
     )
     return Encoded(
-        **front_inputs(sample, front_image, cfg),
+        **front_inputs(sample, front_image, cfg, raw),
         **rsu,
         grid_from_ego=torch.from_numpy(grid_from_ego).float(),
         rsu_present=bool(rsu["rsu_mask"].any()),

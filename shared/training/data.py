@@ -14,7 +14,7 @@ from torch.utils.data import Dataset
 from shared.data.loader import V2IDataset
 from shared.data.sample import Sample
 from shared.model.config import NetworkConfig
-from shared.model.inputs import BATCH_TENSORS, Encoded, encode, relevance_mask, rsu_line_masks
+from shared.model.inputs import BATCH_TENSORS, Encoded, encode, normalized, relevance_mask, rsu_line_masks
 from shared.model.v2i_hd import V2IHD
 from shared.training.config import TrainConfig
 
@@ -34,8 +34,10 @@ class MapDataset(Dataset):
         augment: bool,
         seed: int = 0,
         link: TrainConfig | None = None,
+        raw_images: bool = False,
     ) -> None:
         self.ds, self.cfg, self.mode, self.augment, self.seed = ds, cfg, mode, augment, seed
+        self.raw_images = raw_images  # uint8 images, normalized on the device by to_device
         self.link = link or TrainConfig()
         self.epoch = 0
         self._rsu_targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -67,7 +69,14 @@ class MapDataset(Dataset):
         relevance, lines = self.rsu_targets(sample) if views and sample.rsu_grids else (None, None)
         front = self.ds.load_image(sample.front)
         return encode(
-            sample, front, images, self.cfg, rsu_views=views, rsu_relevance=relevance, rsu_lines=lines
+            sample,
+            front,
+            images,
+            self.cfg,
+            rsu_views=views,
+            rsu_relevance=relevance,
+            rsu_lines=lines,
+            raw=self.raw_images,
         )
 
     def rsu_targets(self, sample: Sample) -> tuple[np.ndarray, np.ndarray | None]:
@@ -84,9 +93,15 @@ class MapDataset(Dataset):
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
+    """The batch's tensors on ``device``; raw (uint8) images normalized there, the RSU's padding
+    slots zero as ``rsu_inputs`` pads them."""
     out = dict(batch)
     for k in (*BATCH_TENSORS, "rsu_present"):
         out[k] = batch[k].to(device, non_blocking=True)
+    if out["front"].dtype == torch.uint8:
+        out["front"] = normalized(out["front"])
+        slots = out["rsu_mask"].to(torch.float32)[:, :, None, None, None]  # (B, Nr, 1, 1, 1)
+        out["rsu_images"] = normalized(out["rsu_images"]) * slots
     out["targets"] = [{k: v.to(device) for k, v in t.items()} for t in batch["targets"]]
     return out
 

@@ -153,7 +153,11 @@ def train(
         torch.manual_seed(t.seed)  # the same initial weights in every process
         micro, accumulate = micro_batching(t, world)
         train_split = V2IDataset(data_dir, split="train")
-        dataset = MapDataset(train_split, cfg.network, t.mode, augment=True, seed=t.seed, link=t)
+        # uint8 images through the loader, normalized on the device: a quarter of the bytes to
+        # make, pad, collate and copy (at 1920 x 1080 most of a sample's loading time)
+        dataset = MapDataset(
+            train_split, cfg.network, t.mode, augment=True, seed=t.seed, link=t, raw_images=True
+        )
         steps_per_epoch = len(dataset) // t.batch_size
         if steps_per_epoch == 0:
             raise ValueError(
@@ -224,6 +228,7 @@ def train(
                 batch_sampler=GlobalBatchSampler(batches, world, micro, accumulate),
                 collate_fn=collate,
                 num_workers=t.workers,
+                pin_memory=dev.type == "cuda",  # page-locked batches: copies to the GPU overlap its work
                 generator=torch.Generator().manual_seed(t.seed + epoch),
             )
             for micro_batches in batched(loader, accumulate):
