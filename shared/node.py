@@ -58,7 +58,8 @@ class NodeConfig(BaseModel):
     def _onnx_needs_its_export(self) -> NodeConfig:
         if self.runtime == "onnx" and self.onnx is None:
             raise ValueError(
-                f"runtime onnx runs an export folder: give onnx (v2i export {self.checkpoint} --out DIR)"
+                f"runtime onnx runs an export folder, which onnx (--onnx DIR) names: "
+                f"v2i export {self.checkpoint} --out DIR makes one"
             )
         return self
 

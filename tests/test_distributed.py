@@ -136,7 +136,7 @@ def test_a_global_batch_that_does_not_split_is_refused() -> None:
     assert micro_batching(TrainConfig(batch_size=8), World(0, 4)) == (2, 1)
     with pytest.raises(ValueError, match="batch_size 6 does not split evenly over 4 processes"):
         micro_batching(TrainConfig(batch_size=6), World(0, 4))
-    with pytest.raises(ValueError, match="micro_batch 3 does not divide the 4 samples"):
+    with pytest.raises(ValueError, match="micro_batch 3 does not divide the 4 samples a process takes"):
         micro_batching(TrainConfig(batch_size=8, micro_batch=3), World(0, 2))
 
 

@@ -139,3 +139,22 @@ def test_rsu_and_vehicle_run_on_onnxruntime_over_zenoh(
     assert rsu["published"] == 3 and vehicle["rsu_messages"]["used"] >= 1  # ONNX message, ONNX fusion
     assert vehicle["signed"] and vehicle["rsu_messages"]["rejected"] == {}
     assert vehicle["accuracy"]["mAP"] >= 0  # scored against the drive's GT like any run
+
+
+def test_runtime_onnx_without_its_export_folder_is_refused_at_the_command_line(tmp_path: Path) -> None:
+    v2i = str(Path(sys.executable).with_name("v2i"))
+    command = [
+        v2i,
+        "vehicle",
+        "--data",
+        str(tmp_path),
+        "--checkpoint",
+        str(CHECKPOINTS["vi"]),
+        "--runtime",
+        "onnx",
+    ]
+    done = subprocess.run(command, capture_output=True, text=True)
+    assert (
+        done.returncode == 2
+        and "runtime onnx runs an export folder, which onnx (--onnx DIR) names" in done.stderr
+    )

@@ -98,8 +98,8 @@ def micro_batching(t: TrainConfig, world: World) -> tuple[int, int]:
     micro = t.micro_batch or per_process
     if per_process % micro:
         raise ValueError(
-            f"train.micro_batch {micro} does not divide the {per_process} samples each of the "
-            f"{world.size} processes takes of train.batch_size {t.batch_size}"
+            f"train.micro_batch {micro} does not divide the {per_process} samples a process takes "
+            f"of each step's train.batch_size {t.batch_size} ({world.size} process(es))"
         )
     return micro, per_process // micro
 
