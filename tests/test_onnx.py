@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +10,7 @@ import pytest
 import torch
 
 from shared.checkpoint import CheckpointError, load_pipeline
+from shared.cli import main
 from shared.data.loader import V2IDataset
 from shared.export.onnx_graphs import export_checkpoint
 from shared.export.onnx_runtime import onnx_pipeline
@@ -25,12 +24,22 @@ CHECKPOINTS = {"vi": ROOT / "checkpoints" / "tiny-vi.pt", "v": ROOT / "checkpoin
 POINTS_M, SCORES = 1e-3, 1e-4  # the issue's tolerances; measured here: 6e-4 m and 5e-7 at the network
 
 
+class Exports:
+    """Each shipped file's export folder, made the first time a test asks for it (about 40 s)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+
+    def __getitem__(self, name: str) -> Path:
+        folder = self.root / name
+        if not (folder / "manifest.json").is_file():
+            export_checkpoint(CHECKPOINTS[name], folder)
+        return folder
+
+
 @pytest.fixture(scope="module")
-def exports(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    out = tmp_path_factory.mktemp("onnx")
-    for name, checkpoint in CHECKPOINTS.items():
-        export_checkpoint(checkpoint, out / name)
-    return {name: out / name for name in CHECKPOINTS}
+def exports(tmp_path_factory: pytest.TempPathFactory) -> Exports:
+    return Exports(tmp_path_factory.mktemp("onnx"))
 
 
 def frame_inputs(ds: V2IDataset, i: int, cfg) -> tuple[tuple, tuple, torch.Tensor]:
@@ -56,8 +65,9 @@ def run(pipeline, rsu: tuple, front: tuple, grid_from_ego: torch.Tensor, fused: 
     return message, last, items
 
 
-@pytest.mark.parametrize("name", ["vi", "v"])
-def test_onnxruntime_maps_what_pytorch_maps(exports: dict[str, Path], small_dataset: Path, name: str) -> None:
+# the vehicle-only file's export in make test-all only: the same graphs, 30 s more
+@pytest.mark.parametrize("name", ["vi", pytest.param("v", marks=pytest.mark.slow)])
+def test_onnxruntime_maps_what_pytorch_maps(exports: Exports, small_dataset: Path, name: str) -> None:
     checkpoint = CHECKPOINTS[name]
     torch_pipeline, _ = load_pipeline(checkpoint)
     ort_pipeline = onnx_pipeline(load_pipeline(checkpoint)[0], exports[name], checkpoint, threads=2)
@@ -81,7 +91,7 @@ def test_onnxruntime_maps_what_pytorch_maps(exports: dict[str, Path], small_data
             assert abs(s1 - s0) < SCORES and float(np.abs(e1.points - e0.points).max()) < POINTS_M
 
 
-def test_the_manifest_names_every_graph_and_what_runs_outside(exports: dict[str, Path]) -> None:
+def test_the_manifest_names_every_graph_and_what_runs_outside(exports: Exports) -> None:
     manifest = json.loads((exports["vi"] / "manifest.json").read_text())
     assert set(manifest["graphs"]) == {
         "rsu", "vehicle_ego", "vehicle_map", "vehicle_map_alone",
@@ -92,32 +102,26 @@ def test_the_manifest_names_every_graph_and_what_runs_outside(exports: dict[str,
     assert rsu["runs_on"] == "rsu" and [i["name"] for i in rsu["inputs"]][-1] == "cam_mask"
     assert rsu["outputs"][0]["name"] == "message" and rsu["outputs"][0]["shape"][:2] == [1, 17]
     assert manifest["graphs"]["strip_refiner"]["inputs"][0]["shape"][0] == "elements"  # any count
-    # a vehicle-only network has no RSU half to export
-    assert "rsu" not in json.loads((exports["v"] / "manifest.json").read_text())["graphs"]
 
 
-def test_an_export_of_another_checkpoint_is_refused(exports: dict[str, Path]) -> None:
-    with pytest.raises(CheckpointError, match="exported from .*tiny-v.pt, not from .*tiny-vi.pt"):
-        onnx_pipeline(load_pipeline(CHECKPOINTS["vi"])[0], exports["v"], CHECKPOINTS["vi"], threads=1)
+@pytest.mark.slow
+def test_a_vehicle_only_network_has_no_rsu_half_to_export(exports: Exports) -> None:
+    graphs = json.loads((exports["v"] / "manifest.json").read_text())["graphs"]
+    assert "rsu" not in graphs and "vehicle_map" not in graphs and "vehicle_map_alone" in graphs
 
 
-def test_v2i_export_refuses_a_missing_checkpoint(tmp_path: Path) -> None:
-    done = subprocess.run(
-        [
-            str(Path(sys.executable).with_name("v2i")),
-            "export",
-            str(tmp_path / "nope.pt"),
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode != 0 and "nope.pt: checkpoint file is missing" in done.stderr
+def test_an_export_of_another_checkpoint_is_refused(exports: Exports) -> None:
+    with pytest.raises(CheckpointError, match="exported from .*tiny-vi.pt, not from .*tiny-v.pt"):
+        onnx_pipeline(load_pipeline(CHECKPOINTS["v"])[0], exports["vi"], CHECKPOINTS["v"], threads=1)
+
+
+def test_v2i_export_refuses_a_missing_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["export", str(tmp_path / "nope.pt"), "--out", str(tmp_path)]) == 2
+    assert "nope.pt: checkpoint file is missing" in capsys.readouterr().err
 
 
 def test_rsu_and_vehicle_run_on_onnxruntime_over_zenoh(
-    exports: dict[str, Path], small_dataset: Path, tmp_path: Path
+    exports: Exports, small_dataset: Path, tmp_path: Path
 ) -> None:
     sequence = V2IDataset(small_dataset, split="val")[0].sequence
     onnx = exports["vi"]
@@ -126,7 +130,7 @@ def test_rsu_and_vehicle_run_on_onnxruntime_over_zenoh(
         data=small_dataset,
         checkpoint=CHECKPOINTS["vi"],
         port=free_port(),
-        start_delay_s=15,  # both processes up, sessions built and the RSU heard, on 2 cores
+        start_delay_s=12,  # both processes up, sessions built and the RSU heard, on 2 cores
         speed=0.25,  # a quarter of the recorded rate: two ONNX models on 2 cores keep up
         timeout_s=120,
         rsus=[RsuSpec(sequence=sequence, onnx=onnx)],
@@ -141,20 +145,9 @@ def test_rsu_and_vehicle_run_on_onnxruntime_over_zenoh(
     assert vehicle["accuracy"]["mAP"] >= 0  # scored against the drive's GT like any run
 
 
-def test_runtime_onnx_without_its_export_folder_is_refused_at_the_command_line(tmp_path: Path) -> None:
-    v2i = str(Path(sys.executable).with_name("v2i"))
-    command = [
-        v2i,
-        "vehicle",
-        "--data",
-        str(tmp_path),
-        "--checkpoint",
-        str(CHECKPOINTS["vi"]),
-        "--runtime",
-        "onnx",
-    ]
-    done = subprocess.run(command, capture_output=True, text=True)
-    assert (
-        done.returncode == 2
-        and "runtime onnx runs an export folder, which onnx (--onnx DIR) names" in done.stderr
-    )
+def test_runtime_onnx_without_its_export_folder_is_refused_at_the_command_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["vehicle", "--data", str(tmp_path), "--checkpoint", str(CHECKPOINTS["vi"]), "--runtime", "onnx"]
+    assert main(args) == 2
+    assert "runtime onnx runs an export folder, which onnx (--onnx DIR) names" in capsys.readouterr().err
