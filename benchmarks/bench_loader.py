@@ -35,9 +35,10 @@ from shared.model.config import PRECISION_NAMES
 from shared.model.inputs import BATCH_TENSORS, Encoded, collate, encode, image_tensor, targets_of
 from shared.model.v2i_hd import build_network
 from shared.training.config import RunConfig, load_run_config
-from shared.training.criterion import build_criterion, total_loss
-from shared.training.data import MapDataset, forward_batch, to_device
-from shared.training.train import build_optimizer, epoch_order, sparse_link
+from shared.training.criterion import build_criterion
+from shared.training.data import BatchForward, MapDataset, to_device
+from shared.training.distributed import World
+from shared.training.train import build_optimizer, epoch_loader, sparse_link, train_step
 
 PRESET = "paper-r18"
 # What a GPU consumes when none is measured. The paper gives inference only: V&I R18 at 18.8 FPS
@@ -82,23 +83,9 @@ def train_dataset(folder: Path, run: RunConfig) -> MapDataset:
     return MapDataset(split, run.network, t.mode, augment=True, seed=t.seed, link=t, raw_images=True)
 
 
-def epoch_batches(n: int, run: RunConfig, epoch: int) -> list[list[int]]:
-    """One epoch's batches as train.py draws them (whole batches only)."""
-    b = run.train.batch_size
-    order = epoch_order(n, run.train.seed, epoch)[: (n // b) * b]
-    return [order[i : i + b] for i in range(0, len(order), b)]
-
-
 def train_loader(dataset: MapDataset, run: RunConfig, epoch: int, workers: int) -> DataLoader:
-    """train.py's DataLoader call: no persistent workers, default prefetch, its own generator."""
-    dataset.epoch = epoch
-    return DataLoader(
-        dataset,
-        batch_sampler=epoch_batches(len(dataset), run, epoch),
-        collate_fn=collate,
-        num_workers=workers,
-        generator=torch.Generator().manual_seed(run.train.seed + epoch),
-    )
+    """train.py's own loader of one epoch, in one process, on ``workers`` loader processes."""
+    return epoch_loader(dataset, run.train, epoch, World(), torch.device("cpu"), workers=workers)
 
 
 def time_workers(dataset: MapDataset, run: RunConfig, workers: int, passes: int) -> dict:
@@ -163,7 +150,7 @@ def stage_costs(dataset: MapDataset, run: RunConfig) -> dict:
     acc = dict.fromkeys([*STAGES, "collate"], 0.0)
     n = images = 0
     batch_bytes = 0
-    for indices in epoch_batches(len(dataset), run, 0):
+    for indices in train_loader(dataset, run, 0, 0).batch_sampler:
         items = []
         for i in indices:
             item, seconds, count = sample_stages(dataset, i)
@@ -218,16 +205,11 @@ def train_steps(
     model.train()
     criterion = build_criterion(run.loss)
     optimizer, scheduler = build_optimizer(model, t, steps + 3)
-    link = sparse_link(t.rsu_sparse_prob, t.rsu_sparse_threshold)
+    runner = BatchForward(model, sparse_link(t.rsu_sparse_prob, t.rsu_sparse_threshold))
     cuda = device.type == "cuda"
 
     def step(batch: dict) -> None:
-        outputs = forward_batch(model, batch, link)
-        losses = total_loss(run.loss, criterion, outputs, batch["targets"])
-        optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
-        optimizer.step()
+        train_step(runner, model, criterion, run, optimizer, [batch], World(), device)
         scheduler.step()
 
     for k in range(3):  # cuDNN autotuning and the allocator's first growth

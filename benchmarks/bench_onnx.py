@@ -31,7 +31,7 @@ from shared.checkpoint import load_pipeline
 from shared.data.loader import V2IDataset
 from shared.export.onnx_graphs import export_checkpoint
 from shared.export.onnx_runtime import onnx_pipeline
-from shared.model.inputs import front_inputs, rsu_inputs
+from shared.model.inputs import collate, encode
 from shared.pipeline.pipeline import FrameInputs, MapPipeline
 
 STAGES = ("rsu", "vehicle_ego", "vehicle_map", "vehicle", "vehicle_frame")
@@ -41,12 +41,11 @@ GOAL = 1.3  # onnxruntime over PyTorch on the vehicle half
 def frame_calls(pipeline: MapPipeline, ds: V2IDataset, i: int) -> dict[str, Callable[[], object]]:
     """Each stage of sample ``i`` as a call without arguments, on ``pipeline``'s runtime."""
     s, net = ds[i], pipeline.network
-    views = [r.view for r in s.roadside]
-    x = rsu_inputs(views, [ds.load_image(v) for v in views], s.rsu_grids[0].world_from_grid, net.cfg)
-    rsu = tuple(x[k][None] for k in ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask"))
-    f = front_inputs(s, ds.load_image(s.front), net.cfg)
-    front = tuple(f[k][None] for k in ("front", "front_intrinsics", "cam_from_ego"))
-    pose = torch.from_numpy((s.rsu_grids[0].world_from_grid.inverse() @ s.ego_pose).as_matrix()).float()[None]
+    images = [ds.load_image(r.view) for r in s.roadside]
+    batch = collate([encode(s, ds.load_image(s.front), images, net.cfg)])
+    rsu = tuple(batch[k] for k in ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask"))
+    front = tuple(batch[k] for k in ("front", "front_intrinsics", "cam_from_ego"))
+    pose = batch["grid_from_ego"]
     with torch.no_grad():
         message, ego = net.encode_rsu(*rsu), net.encode_ego(*front)
     inputs = FrameInputs(torch.tensor([True]), *front, [None])

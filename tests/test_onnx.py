@@ -15,7 +15,7 @@ from shared.data.loader import V2IDataset
 from shared.export.onnx_graphs import export_checkpoint
 from shared.export.onnx_runtime import onnx_pipeline
 from shared.launch import RsuSpec, Scenario, VehicleSpec, launch
-from shared.model.inputs import front_inputs, rsu_inputs
+from shared.model.inputs import collate, encode
 from shared.pipeline.pipeline import FrameInputs
 from tests.test_system import free_port
 
@@ -43,15 +43,13 @@ def exports(tmp_path_factory: pytest.TempPathFactory) -> Exports:
 
 
 def frame_inputs(ds: V2IDataset, i: int, cfg) -> tuple[tuple, tuple, torch.Tensor]:
-    """A real sample's RSU cameras, front camera and grid_from_ego, batched as the services do."""
+    """A real sample's RSU cameras, front camera and grid_from_ego, as a batch of one."""
     s = ds[i]
-    views = [r.view for r in s.roadside]
-    x = rsu_inputs(views, [ds.load_image(v) for v in views], s.rsu_grids[0].world_from_grid, cfg)
-    rsu = tuple(x[k][None] for k in ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask"))
-    f = front_inputs(s, ds.load_image(s.front), cfg)
-    front = tuple(f[k][None] for k in ("front", "front_intrinsics", "cam_from_ego"))
-    grid_from_ego = (s.rsu_grids[0].world_from_grid.inverse() @ s.ego_pose).as_matrix()
-    return rsu, front, torch.from_numpy(grid_from_ego).float()[None]
+    images = [ds.load_image(r.view) for r in s.roadside]
+    batch = collate([encode(s, ds.load_image(s.front), images, cfg)])
+    rsu = tuple(batch[k] for k in ("rsu_images", "rsu_intrinsics", "rsu_cam_from_grid", "rsu_mask"))
+    front = tuple(batch[k] for k in ("front", "front_intrinsics", "cam_from_ego"))
+    return rsu, front, batch["grid_from_ego"]
 
 
 def run(pipeline, rsu: tuple, front: tuple, grid_from_ego: torch.Tensor, fused: bool) -> tuple:

@@ -50,10 +50,9 @@ class Graph:
 class OnnxNetwork:
     """The network halves of an export, with ``V2IHD``'s signatures (batch 1)."""
 
-    def __init__(self, folder: Path, cfg: NetworkConfig, threads: int = 1) -> None:
+    def __init__(self, folder: Path, manifest: dict, cfg: NetworkConfig, threads: int = 1) -> None:
         self.cfg = cfg
-        graphs = read_manifest(folder)["graphs"]
-        self.graphs = {name: Graph(folder / g["file"], threads) for name, g in graphs.items()}
+        self.graphs = {name: Graph(folder / g["file"], threads) for name, g in manifest["graphs"].items()}
 
     def encode_rsu(
         self, images: Tensor, intrinsics: Tensor, cam_from_grid: Tensor, cam_mask: Tensor
@@ -102,7 +101,7 @@ def onnx_pipeline(pipeline: MapPipeline, folder: Path, checkpoint: Path, threads
             f"{folder / 'manifest.json'}: exported from {manifest['checkpoint']}, not from {checkpoint} "
             f"(v2i export {checkpoint} --out {folder})"
         )
-    network = OnnxNetwork(folder, pipeline.network.cfg, threads)
+    network = OnnxNetwork(folder, manifest, pipeline.network.cfg, threads)
     run_heads_on_onnx(pipeline, network)
     pipeline.network = network  # type: ignore[assignment]  # the calls MapPipeline makes
     return pipeline

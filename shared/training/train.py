@@ -151,7 +151,7 @@ def train(
     with training_world(device) as (world, dev):
         t = cfg.train
         torch.manual_seed(t.seed)  # the same initial weights in every process
-        micro, accumulate = micro_batching(t, world)
+        _, accumulate = micro_batching(t, world)  # refused here, before anything loads
         train_split = V2IDataset(data_dir, split="train")
         # uint8 images through the loader, normalized on the device: a quarter of the bytes to
         # make, pad, collate and copy (at 1920 x 1080 most of a sample's loading time)
@@ -216,21 +216,7 @@ def train(
         runner = wrap(BatchForward(model, link), world, dev)
         model.train()
         while step < total:
-            dataset.epoch = epoch
-            order = epoch_order(len(dataset), t.seed, epoch)[
-                step_in_epoch * t.batch_size : steps_per_epoch * t.batch_size
-            ]
-            batches = [order[i : i + t.batch_size] for i in range(0, len(order), t.batch_size)]
-            # its own generator: a loader drawing its base seed from the global RNG would shift the
-            # dropout stream of a resumed run
-            loader = DataLoader(
-                dataset,
-                batch_sampler=GlobalBatchSampler(batches, world, micro, accumulate),
-                collate_fn=collate,
-                num_workers=t.workers,
-                pin_memory=dev.type == "cuda",  # page-locked batches: copies to the GPU overlap its work
-                generator=torch.Generator().manual_seed(t.seed + epoch),
-            )
+            loader = epoch_loader(dataset, t, epoch, world, dev, first_step=step_in_epoch)
             for micro_batches in batched(loader, accumulate):
                 shown = mean_over_world(
                     train_step(runner, model, criterion, cfg, optimizer, micro_batches, world, dev), world
@@ -269,6 +255,35 @@ def train(
         exported = Checkpoint(cfg.network, model.state_dict(), training, meta=meta)
         write_checkpoint(exported, out_dir / "model.pt")
         return out_dir / "model.pt"
+
+
+def epoch_loader(
+    dataset: MapDataset,
+    t: TrainConfig,
+    epoch: int,
+    world: World,
+    device: torch.device,
+    first_step: int = 0,
+    workers: int | None = None,
+) -> DataLoader:
+    """This process's micro-batches of epoch ``epoch`` from its step ``first_step`` on: the
+    epoch's whole global batches in ``epoch_order``, split by ``GlobalBatchSampler``, on
+    ``workers`` loader processes (default train.workers)."""
+    dataset.epoch = epoch
+    micro, accumulate = micro_batching(t, world)
+    steps = len(dataset) // t.batch_size
+    order = epoch_order(len(dataset), t.seed, epoch)[first_step * t.batch_size : steps * t.batch_size]
+    batches = [order[i : i + t.batch_size] for i in range(0, len(order), t.batch_size)]
+    return DataLoader(
+        dataset,
+        batch_sampler=GlobalBatchSampler(batches, world, micro, accumulate),
+        collate_fn=collate,
+        num_workers=t.workers if workers is None else workers,
+        pin_memory=device.type == "cuda",  # page-locked batches: copies to the GPU overlap its work
+        # its own generator: a loader drawing its base seed from the global RNG would shift the
+        # dropout stream of a resumed run
+        generator=torch.Generator().manual_seed(t.seed + epoch),
+    )
 
 
 def batched(loader: DataLoader, size: int) -> Iterator[list[dict]]:
